@@ -1,0 +1,1 @@
+"""ugrt.calib: ChArUco detection, intrinsics, classical hand-eye and the GTSAM factor graph."""

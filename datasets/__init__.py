@@ -1,0 +1,1 @@
+"""ugrt.datasets: the phantom world with ground truth, and session-format I/O."""

@@ -1,0 +1,91 @@
+"""3D Slicer point markups: `.mrk.json` (schema markups-schema-v1.0.3) and legacy `.fcsv`.
+
+Slicer stores control points in millimetres; `coordinateSystem` is LPS (current Slicer) or RAS
+(older files and .fcsv without a header saying otherwise). Points come back in metres, LPS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .io import FormatError, as_vector, atomic_write_json, get, read_json
+
+MARKUPS_SCHEMA = "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#"
+
+
+@dataclass
+class Markup:
+    name: str
+    lps_m: np.ndarray
+    description: str = ""
+
+
+def write_mrk_json(path: Path | str, points: list[Markup], list_name: str = "targets") -> None:
+    cps = [{"id": str(i + 1), "label": p.name, "description": p.description, "associatedNodeID": "",
+            "position": (np.asarray(p.lps_m) * 1000.0).tolist(),
+            "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
+            "selected": True, "locked": False, "visibility": True, "positionStatus": "defined"}
+           for i, p in enumerate(points)]
+    doc = {"@schema": MARKUPS_SCHEMA,
+           "markups": [{"type": "Fiducial", "coordinateSystem": "LPS", "coordinateUnits": "mm",
+                        "locked": False, "fixedNumberOfControlPoints": False, "labelFormat": "%N-%d",
+                        "lastUsedControlPointNumber": len(cps), "controlPoints": cps,
+                        "measurements": [], "display": {"visibility": True, "opacity": 1.0}}],
+           "name": list_name}
+    atomic_write_json(path, doc)
+
+
+def read_markups(path: Path | str) -> list[Markup]:
+    path = Path(path)
+    if path.suffix == ".fcsv":
+        return _read_fcsv(path)
+    doc = read_json(path)
+    out: list[Markup] = []
+    for m_i, m in enumerate(get(doc, "markups", path)):
+        system = str(m.get("coordinateSystem", "LPS")).upper()
+        if system not in ("LPS", "RAS"):
+            raise FormatError(path, f"markups[{m_i}].coordinateSystem", f"expected LPS or RAS, got {system!r}")
+        units = str(m.get("coordinateUnits", "mm"))
+        if units != "mm":
+            raise FormatError(path, f"markups[{m_i}].coordinateUnits", f"expected 'mm', got {units!r}")
+        flip = np.array([-1.0, -1.0, 1.0]) if system == "RAS" else np.ones(3)
+        for c_i, cp in enumerate(m.get("controlPoints", [])):
+            field = f"markups[{m_i}].controlPoints[{c_i}].position"
+            pos = as_vector(get(cp, "position", path, f"markups[{m_i}].controlPoints[{c_i}]."), path, field, 3)
+            out.append(Markup(str(cp.get("label", f"P{c_i + 1}")), pos * flip / 1000.0, str(cp.get("description", ""))))
+    if not out:
+        raise FormatError(path, "markups", "no control points")
+    return out
+
+
+def _read_fcsv(path: Path) -> list[Markup]:
+    if not path.is_file():
+        raise FormatError(path, None, "file not found")
+    system, columns, out = "RAS", None, []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.startswith("#"):
+            body = line[1:].strip()
+            if body.startswith("CoordinateSystem"):
+                value = body.split("=", 1)[1].strip().upper()
+                system = {"0": "RAS", "1": "LPS"}.get(value, value)
+            elif body.startswith("columns"):
+                columns = [c.strip() for c in body.split("=", 1)[1].split(",")]
+            continue
+        if not line.strip():
+            continue
+        cells = line.split(",")
+        cols = columns or ["id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID"]
+        row = dict(zip(cols, cells))
+        try:
+            p = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
+        except (KeyError, ValueError):
+            raise FormatError(path, f"line {n}", "expected numeric x, y, z columns") from None
+        if system == "RAS":
+            p = p * np.array([-1.0, -1.0, 1.0])
+        out.append(Markup(row.get("label", f"F-{len(out) + 1}"), p / 1000.0, row.get("desc", "")))
+    if not out:
+        raise FormatError(path, None, "no control points")
+    return out

@@ -1,0 +1,383 @@
+"""The session folder: what real hardware produces, read and written as typed data.
+
+Readers validate as they read and name the file and field of anything wrong. The session
+reader resolves every path inside the session folder and refuses anything else, so the
+pipeline can never reach the sibling `truth/` folder.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .io import (FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_json,
+                 atomic_write_jsonl, get, read_json, read_jsonl)
+
+SESSION_SCHEMA = "ugrt.session/1"
+MOUNTS = ("eye-in-hand", "eye-to-hand")
+
+
+@dataclass
+class StreamIntrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    model: str = "brown_conrady"
+    coeffs: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def to_json(self) -> dict:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy,
+                "cx": self.cx, "cy": self.cy, "model": self.model, "coeffs": list(map(float, self.coeffs))}
+
+    @classmethod
+    def from_json(cls, d: Any, path: Path, prefix: str) -> "StreamIntrinsics":
+        w = int(as_float(get(d, "width", path, prefix), path, prefix + "width", positive=True))
+        h = int(as_float(get(d, "height", path, prefix), path, prefix + "height", positive=True))
+        vals = {k: as_float(get(d, k, path, prefix), path, prefix + k, positive=k in ("fx", "fy"))
+                for k in ("fx", "fy", "cx", "cy")}
+        coeffs = as_vector(d.get("coeffs", [0.0] * 5), path, prefix + "coeffs")
+        if coeffs.shape[0] not in (4, 5, 8, 12, 14):
+            raise FormatError(path, prefix + "coeffs", f"expected 4, 5, 8, 12 or 14 coefficients, got {coeffs.shape[0]}")
+        return cls(w, h, model=str(d.get("model", "brown_conrady")), coeffs=coeffs, **vals)
+
+
+@dataclass
+class CameraIntrinsics:
+    color: StreamIntrinsics
+    depth: StreamIntrinsics
+    T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    aligned: bool = True  # depth registered to the colour image (same pixel grid)
+
+    def to_json(self) -> dict:
+        return {"color": self.color.to_json(), "depth": self.depth.to_json(),
+                "T_color_depth": self.T_color_depth.tolist(), "aligned": self.aligned}
+
+    @classmethod
+    def from_json(cls, d: Any, path: Path) -> "CameraIntrinsics":
+        return cls(color=StreamIntrinsics.from_json(get(d, "color", path), path, "color."),
+                   depth=StreamIntrinsics.from_json(get(d, "depth", path), path, "depth."),
+                   T_color_depth=as_pose(d.get("T_color_depth", np.eye(4).tolist()), path, "T_color_depth", 1.0),
+                   aligned=bool(d.get("aligned", True)))
+
+
+@dataclass
+class BoardSpec:
+    type: str = "charuco"  # "charuco" or "chessboard"
+    squares: tuple[int, int] = (9, 6)
+    square_m: float = 0.030
+    marker_m: float = 0.022
+    dictionary: str = "DICT_5X5_100"
+
+    def to_json(self) -> dict:
+        return {"type": self.type, "squares": list(self.squares), "square_m": self.square_m,
+                "marker_m": self.marker_m, "dictionary": self.dictionary}
+
+    @classmethod
+    def from_json(cls, d: Any, path: Path) -> "BoardSpec":
+        kind = str(get(d, "type", path))
+        if kind not in ("charuco", "chessboard"):
+            raise FormatError(path, "type", f"expected 'charuco' or 'chessboard', got {kind!r}")
+        sq = as_vector(get(d, "squares", path), path, "squares", 2)
+        if np.any(sq < 2) or np.any(sq != np.round(sq)):
+            raise FormatError(path, "squares", f"expected two whole numbers >= 2, got {sq.tolist()}")
+        mm = " (it looks like millimetres where metres are due)"
+        square = as_float(get(d, "square_m", path), path, "square_m", lo=1e-3, hi=0.5, hint=mm)
+        marker = as_float(d.get("marker_m", 0.7 * square), path, "marker_m", lo=1e-3, hi=0.5, hint=mm)
+        if kind == "charuco" and marker >= square:
+            raise FormatError(path, "marker_m", f"marker ({marker} m) must be smaller than the square ({square} m)")
+        dictionary = str(d.get("dictionary", "DICT_5X5_100"))
+        if kind == "charuco" and not hasattr(cv2.aruco, dictionary):
+            raise FormatError(path, "dictionary", f"unknown ArUco dictionary {dictionary!r}")
+        return cls(kind, (int(sq[0]), int(sq[1])), square, marker, dictionary)
+
+
+@dataclass
+class Station:
+    """One calibration station: the arm's reported pose and the images taken there."""
+
+    id: int
+    joints_rad: np.ndarray | None
+    T_base_flange: np.ndarray
+    color: str
+    depth: str | None = None
+
+    def to_json(self) -> dict:
+        d = {"id": self.id, "joints_rad": None if self.joints_rad is None else list(map(float, self.joints_rad)),
+             "T_base_flange": self.T_base_flange.tolist(), "color": self.color}
+        if self.depth:
+            d["depth"] = self.depth
+        return d
+
+
+@dataclass
+class ScanFrame:
+    color: str
+    depth: str
+    t: float = 0.0
+
+
+@dataclass
+class ScanView:
+    """One scan view: the arm's reported pose and a burst of RGBD frames."""
+
+    id: int
+    joints_rad: np.ndarray | None
+    T_base_flange: np.ndarray
+    frames: list[ScanFrame]
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "joints_rad": None if self.joints_rad is None else list(map(float, self.joints_rad)),
+                "T_base_flange": self.T_base_flange.tolist(),
+                "frames": [{"color": f.color, "depth": f.depth, "t": f.t} for f in self.frames]}
+
+
+@dataclass
+class SessionInfo:
+    created: str
+    robot: str = "RM65-6F"
+    camera_model: str = "D435i"
+    camera_serial: str = ""
+    mount: str = "eye-in-hand"
+    depth_units_m: float = 0.0001
+    notes: str = ""
+
+    def to_json(self) -> dict:
+        return {"schema": SESSION_SCHEMA, "created": self.created, "robot": self.robot,
+                "camera": {"model": self.camera_model, "serial": self.camera_serial},
+                "mount": self.mount, "depth_units_m": self.depth_units_m, "notes": self.notes}
+
+    @classmethod
+    def from_json(cls, d: Any, path: Path) -> "SessionInfo":
+        schema = get(d, "schema", path)
+        if schema != SESSION_SCHEMA:
+            raise FormatError(path, "schema", f"expected {SESSION_SCHEMA!r}, got {schema!r}")
+        mount = str(d.get("mount", "eye-in-hand"))
+        if mount not in MOUNTS:
+            raise FormatError(path, "mount", f"expected one of {MOUNTS}, got {mount!r}")
+        units = as_float(get(d, "depth_units_m", path), path, "depth_units_m", lo=1e-6, hi=0.01,
+                         hint=" (depth units are metres per count, e.g. 0.0001 or 0.001)")
+        cam = d.get("camera", {}) or {}
+        return cls(created=str(get(d, "created", path)), robot=str(d.get("robot", "")),
+                   camera_model=str(cam.get("model", "")), camera_serial=str(cam.get("serial", "")),
+                   mount=mount, depth_units_m=units, notes=str(d.get("notes", "")))
+
+
+@dataclass
+class CTFiles:
+    """Paths (absolute) of the planning CT and its optional companions."""
+
+    volume: Path
+    labels: Path | None = None
+    labels_names: dict[int, str] | None = None
+    targets: Path | None = None
+
+
+@dataclass
+class Session:
+    root: Path
+    info: SessionInfo
+    intrinsics: CameraIntrinsics | None = None
+    board: BoardSpec | None = None
+    stations: list[Station] = field(default_factory=list)
+    views: list[ScanView] = field(default_factory=list)
+    ct: CTFiles | None = None
+
+    def path(self, rel: str) -> Path:
+        return resolve_inside(self.root, rel, self.root / "session.json", "path")
+
+    def load_color(self, rel: str) -> np.ndarray:
+        """BGR uint8 image, as OpenCV reads it."""
+        return read_color(self.path(rel))
+
+    def load_depth_m(self, rel: str) -> np.ndarray:
+        """Depth in metres (float32), 0 where the camera gave no data."""
+        return read_depth_png(self.path(rel), self.info.depth_units_m)
+
+
+# ---- path safety -----------------------------------------------------------------------
+
+def resolve_inside(root: Path, rel: str, source: Path, field_name: str) -> Path:
+    """Resolve `rel` under `root`; refuse paths that leave the session (and so reach truth/)."""
+    root = Path(root).resolve()
+    p = (root / rel).resolve()
+    if p != root and root not in p.parents:
+        raise FormatError(source, field_name, f"path {rel!r} leaves the session folder {root}")
+    return p
+
+
+# ---- images ----------------------------------------------------------------------------
+
+def read_color(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise FormatError(path, None, "image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FormatError(path, None, "not a readable image")
+    return img
+
+
+def read_depth_png(path: Path, depth_units_m: float) -> np.ndarray:
+    if not path.is_file():
+        raise FormatError(path, None, "depth file not found")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+        raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
+    return raw.astype(np.float32) * np.float32(depth_units_m)
+
+
+def write_png(path: Path, img: np.ndarray) -> Path:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ValueError(f"could not encode {path}")
+    return atomic_write_bytes(path, buf.tobytes())
+
+
+def write_depth_png(path: Path, depth_m: np.ndarray, depth_units_m: float) -> Path:
+    counts = np.round(np.nan_to_num(depth_m, nan=0.0) / depth_units_m)
+    return write_png(path, np.clip(counts, 0, 65535).astype(np.uint16))
+
+
+# ---- reading ---------------------------------------------------------------------------
+
+def _read_pose_list(rows: list[Any], path: Path, kind: str) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
+    out, seen = [], set()
+    for i, r in enumerate(rows):
+        pre = f"{kind}[{i}]."
+        sid = int(as_float(get(r, "id", path, pre), path, pre + "id"))
+        if sid in seen:
+            raise FormatError(path, pre + "id", f"duplicate id {sid}")
+        seen.add(sid)
+        q = r.get("joints_rad")
+        joints = None if q is None else as_vector(q, path, pre + "joints_rad", 6)
+        if joints is not None and np.any(np.abs(joints) > 2 * np.pi + 1e-6):
+            raise FormatError(path, pre + "joints_rad", "values beyond 2 pi: they look like degrees where radians are due")
+        T = as_pose(get(r, "T_base_flange", path, pre), path, pre + "T_base_flange")
+        out.append((sid, joints, T, r))
+    return out
+
+
+def read_session(root: Path | str) -> Session:
+    root = Path(root)
+    info_path = root / "session.json"
+    if not root.is_dir():
+        raise FormatError(root, None, "session folder not found")
+    info = SessionInfo.from_json(read_json(info_path), info_path)
+    s = Session(root=root, info=info)
+
+    ip = root / "camera" / "intrinsics.json"
+    if ip.exists():
+        s.intrinsics = CameraIntrinsics.from_json(read_json(ip), ip)
+
+    bp = root / "calib" / "board.json"
+    if bp.exists():
+        s.board = BoardSpec.from_json(read_json(bp), bp)
+    sp = root / "calib" / "stations.jsonl"
+    if sp.exists():
+        for sid, q, T, r in _read_pose_list(read_jsonl(sp), sp, "stations"):
+            color = str(get(r, "color", sp, f"stations[{sid}]."))
+            resolve_inside(root, color, sp, f"stations[{sid}].color")
+            depth = r.get("depth")
+            if depth:
+                resolve_inside(root, depth, sp, f"stations[{sid}].depth")
+            s.stations.append(Station(sid, q, T, color, depth))
+        if s.board is None:
+            raise FormatError(bp, None, "calib/stations.jsonl is present but calib/board.json is missing")
+
+    vp = root / "scan" / "views.jsonl"
+    if vp.exists():
+        for vid, q, T, r in _read_pose_list(read_jsonl(vp), vp, "views"):
+            frames_raw = get(r, "frames", vp, f"views[{vid}].")
+            if not isinstance(frames_raw, list) or not frames_raw:
+                raise FormatError(vp, f"views[{vid}].frames", "expected a non-empty list of frames")
+            frames = []
+            for k, f in enumerate(frames_raw):
+                pre = f"views[{vid}].frames[{k}]."
+                c, d = str(get(f, "color", vp, pre)), str(get(f, "depth", vp, pre))
+                resolve_inside(root, c, vp, pre + "color")
+                resolve_inside(root, d, vp, pre + "depth")
+                frames.append(ScanFrame(c, d, float(f.get("t", 0.0))))
+            s.views.append(ScanView(vid, q, T, frames))
+
+    s.ct = find_ct(root / "ct")
+    if (s.stations or s.views) and s.intrinsics is None:
+        raise FormatError(ip, None, "camera/intrinsics.json is required when the session has images")
+    return s
+
+
+CT_VOLUME_NAMES = ("ct.nii.gz", "ct.nii", "ct.nrrd", "ct.mha", "ct.mhd", "dicom")
+
+
+def find_ct(ct_dir: Path) -> CTFiles | None:
+    if not ct_dir.is_dir():
+        return None
+    volume = next((ct_dir / n for n in CT_VOLUME_NAMES if (ct_dir / n).exists()), None)
+    if volume is None:
+        dcm = sorted(ct_dir.glob("*.dcm"))
+        if dcm:
+            volume = ct_dir
+    if volume is None:
+        raise FormatError(ct_dir, None, f"no CT volume: expected one of {CT_VOLUME_NAMES} or a DICOM series")
+    labels = next((ct_dir / n for n in ("labels.nii.gz", "labels.nii", "labels.nrrd", "labels.seg.nrrd", "labels.mha")
+                   if (ct_dir / n).exists()), None)
+    names = None
+    lj = ct_dir / "labels.json"
+    if lj.exists():
+        raw = read_json(lj)
+        if not isinstance(raw, dict):
+            raise FormatError(lj, None, "expected an object mapping label values to names")
+        try:
+            names = {int(k): str(v) for k, v in raw.items()}
+        except ValueError:
+            raise FormatError(lj, None, "keys must be integer label values") from None
+    targets = next((ct_dir / n for n in ("targets.mrk.json", "targets.fcsv") if (ct_dir / n).exists()), None)
+    return CTFiles(volume, labels, names, targets)
+
+
+# ---- writing ---------------------------------------------------------------------------
+
+def now_iso() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+
+
+def write_session_info(root: Path, info: SessionInfo) -> None:
+    atomic_write_json(Path(root) / "session.json", info.to_json())
+
+
+def write_intrinsics(root: Path, intr: CameraIntrinsics) -> None:
+    atomic_write_json(Path(root) / "camera" / "intrinsics.json", intr.to_json())
+
+
+def write_board(root: Path, board: BoardSpec) -> None:
+    atomic_write_json(Path(root) / "calib" / "board.json", board.to_json())
+
+
+def write_stations(root: Path, stations: list[Station]) -> None:
+    atomic_write_jsonl(Path(root) / "calib" / "stations.jsonl", [s.to_json() for s in stations])
+
+
+def write_views(root: Path, views: list[ScanView]) -> None:
+    atomic_write_jsonl(Path(root) / "scan" / "views.jsonl", [v.to_json() for v in views])
+
+
+def append_jsonl(path: Path, row: dict) -> None:
+    """Append one line and flush it to disk: capture writes each station as it is taken."""
+    import json
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        os.fsync(f.fileno())

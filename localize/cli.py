@@ -1,0 +1,37 @@
+"""`ugrt` entry point: every command module registers on the shared app, errors become messages.
+
+A `UgrtError` (bad input, degenerate data, a failed gate) prints one clear line and exits 2,
+with no traceback: the user must act on the message, not debug our stack.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from ..robot.errors import UgrtError
+from .cli_app import app, err_console
+
+# Each module adds its commands to `app` on import; a missing one only hides its commands.
+COMMAND_MODULES = ["cli_phantom", "cli_calib", "cli_registration", "cli_robot", "cli_localize"]
+for _name in COMMAND_MODULES:
+    try:
+        importlib.import_module(f"{__package__}.{_name}")
+    except ModuleNotFoundError as e:
+        if e.name != f"{__package__}.{_name}":
+            raise
+
+
+def main() -> None:
+    try:
+        app()
+    except UgrtError as e:
+        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        err_console.print("[bold red]interrupted[/]")
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

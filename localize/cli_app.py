@@ -1,0 +1,20 @@
+"""The typer application and its command groups; each `cli_*.py` module adds its commands."""
+
+from __future__ import annotations
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(help="ugrt: radiation-free tumour localisation for robotic ultrasound-guided radiotherapy",
+                  no_args_is_help=True, pretty_exceptions_enable=False, add_completion=False)
+phantom_app = typer.Typer(help="Synthetic phantom world with ground truth", no_args_is_help=True)
+calib_app = typer.Typer(help="Camera and hand-eye calibration", no_args_is_help=True)
+ct_app = typer.Typer(help="Planning CT: body surface, tumour, skin targets", no_args_is_help=True)
+scan_app = typer.Typer(help="RGBD scan capture and import", no_args_is_help=True)
+app.add_typer(phantom_app, name="phantom")
+app.add_typer(calib_app, name="calib")
+app.add_typer(ct_app, name="ct")
+app.add_typer(scan_app, name="scan")
+
+console = Console(stderr=False)
+err_console = Console(stderr=True)

@@ -1,0 +1,1 @@
+"""ugrt.registration: RGBD to clouds, kiss-icp stitching, CT surfaces, CT-to-camera alignment."""
