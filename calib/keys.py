@@ -12,8 +12,9 @@ T_BASE_CAM = gtsam.symbol("h", 1)      # eye-to-hand: static camera
 T_BASE_BOARD = gtsam.symbol("b", 0)    # eye-in-hand: board fixed in the workspace
 T_FLANGE_BOARD = gtsam.symbol("b", 1)  # eye-to-hand: board on the flange
 T_BASE_CT = gtsam.symbol("c", 0)       # planning CT in the robot base frame
-DEPTH = gtsam.symbol("d", 0)           # gtsam.Point2 [scale, offset_m]: depth_true = scale * depth + offset
-INTRINSICS = gtsam.symbol("k", 0)      # gtsam.Cal3DS2 when intrinsics are refined
+DEPTH = gtsam.symbol("d", 0)           # Vector [scale, offset_m] (values.atVector): depth_true = scale * depth + offset
+INTRINSICS = gtsam.symbol("k", 0)      # Vector [fx, fy, cx, cy] of undistorted pixels, when refined
+BOARD_SCALE = gtsam.symbol("s", 0)     # float (values.atDouble): printed / nominal size of the target
 
 
 def T_BASE_FLANGE(station: int) -> int:

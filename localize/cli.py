@@ -13,7 +13,7 @@ from ..robot.errors import UgrtError
 from .cli_app import app, err_console
 
 # Each module adds its commands to `app` on import; a missing one only hides its commands.
-COMMAND_MODULES = ["cli_phantom", "cli_calib", "cli_registration", "cli_robot", "cli_localize"]
+COMMAND_MODULES = ["cli_phantom", "cli_calib", "cli_registration", "cli_robot", "cli_localize", "cli_capture"]
 for _name in COMMAND_MODULES:
     try:
         importlib.import_module(f"{__package__}.{_name}")

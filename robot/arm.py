@@ -11,6 +11,15 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from .errors import UgrtError
+
+
+class ArmError(UgrtError):
+    """A driver or controller failure (refused command, lost connection, timeout, motion cut short).
+
+    Drivers raise it only after they have asked the arm to stop.
+    """
+
 
 @dataclass
 class ArmState:

@@ -1,0 +1,114 @@
+"""Corner detection per image: ids, sub-pixel corners, homography error, and a reason when refused.
+
+The homography error (RMS of the best plane-to-image homography, on undistorted corners) measures
+detection quality independently of any calibration: a planar target seen through a pinhole maps
+by a homography, so a large residual means a bad corner, motion blur or a wrong distortion model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .targets import Target
+
+
+@dataclass
+class DetectionConfig:
+    min_corners: int = 8                 # fewer corners cannot give a stable board pose
+    max_homography_rms_px: float = 1.0   # refuse images whose corners do not fit a plane
+    subpix: bool = True
+
+
+@dataclass
+class Detection:
+    station_id: int
+    image: str
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, int))           # (N,) corner ids
+    corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))    # (N, 2) raw (distorted) pixels
+    homography_rms_px: float = float("nan")
+    accepted: bool = False
+    reason: str = ""
+    image_size: tuple[int, int] = (0, 0)
+
+    @property
+    def n(self) -> int:
+        return int(self.ids.shape[0])
+
+
+def _refine(gray: np.ndarray, corners: np.ndarray, target: Target) -> np.ndarray:
+    """cornerSubPix with a window of about a quarter of the imaged square (larger ones see neighbouring edges; measured on rendered boards: 0.12 x spacing halves the error of 0.3 x)."""
+    if corners.shape[0] < 2:
+        return corners
+    d = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
+    d[d == 0] = np.inf
+    half = int(np.clip(np.median(d.min(axis=1)) * 0.12, 2, 8))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    c = corners.reshape(-1, 1, 2).astype(np.float32)
+    return cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit).reshape(-1, 2).astype(float)
+
+
+def _orient_chessboard(gray: np.ndarray, corners: np.ndarray, inner: tuple[int, int]) -> np.ndarray:
+    """Order corners so that square (0, 0) of the board frame is the black one.
+
+    OpenCV returns the grid starting at either end; the colour of the outer square next to the
+    first corner says which (our boards are printed with a black square at the origin).
+    """
+    nx, ny = inner
+    g = corners.reshape(ny, nx, 2)
+    dx, dy = g[0, 1] - g[0, 0], g[1, 0] - g[0, 0]
+    def at(p):
+        x, y = np.clip(np.round(p).astype(int), 0, [gray.shape[1] - 1, gray.shape[0] - 1])
+        return float(gray[y, x])
+    origin_square = at(g[0, 0] - 0.5 * (dx + dy))   # square (0, 0): must be black
+    next_square = at(g[0, 0] + 0.5 * (dx - dy))     # square (1, 0): white
+    return corners[::-1].copy() if origin_square > next_square else corners
+
+
+def homography_rms(points_board: np.ndarray, corners_px: np.ndarray, K: np.ndarray | None = None,
+                   dist: np.ndarray | None = None) -> float:
+    if points_board.shape[0] < 5:
+        return float("nan")
+    uv = corners_px
+    if K is not None:
+        uv = cv2.undistortPoints(corners_px.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
+    H, _ = cv2.findHomography(points_board[:, :2], uv, 0)
+    if H is None:
+        return float("inf")
+    p = np.c_[points_board[:, :2], np.ones(len(uv))] @ H.T
+    r = p[:, :2] / p[:, 2:3] - uv
+    return float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+
+
+def detect(target: Target, img_bgr: np.ndarray, station_id: int = -1, image: str = "",
+           K: np.ndarray | None = None, dist: np.ndarray | None = None,
+           config: DetectionConfig | None = None) -> Detection:
+    cfg = config or DetectionConfig()
+    gray = img_bgr if img_bgr.ndim == 2 else cv2.cvtColor(img_bgr, cv2.COLOR_BGR2GRAY)
+    det = Detection(station_id, image, image_size=(gray.shape[1], gray.shape[0]))
+    if target.board is not None:
+        cc, ci, _, mi = cv2.aruco.CharucoDetector(target.board).detectBoard(gray)
+        if ci is None or len(ci) == 0:
+            det.reason = "no board found" if mi is None or len(mi) == 0 else f"{len(mi)} markers but no ChArUco corners"
+            return det
+        ids, corners = ci.ravel().astype(int), cc.reshape(-1, 2).astype(float)
+    else:
+        ok, cc = cv2.findChessboardCornersSB(gray, target.inner, cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+        if not ok:
+            det.reason = "no chessboard found"
+            return det
+        corners = _orient_chessboard(gray, cc.reshape(-1, 2).astype(float), target.inner)
+        ids = np.arange(corners.shape[0])
+    if cfg.subpix:
+        corners = _refine(gray, corners, target)
+    det.ids, det.corners_px = ids, corners
+    det.homography_rms_px = homography_rms(target.corners_board[ids], corners, K, dist)
+    if det.n < cfg.min_corners:
+        det.reason = f"only {det.n} corners (need {cfg.min_corners})"
+    elif not det.homography_rms_px <= cfg.max_homography_rms_px:
+        det.reason = f"homography error {det.homography_rms_px:.2f} px over {cfg.max_homography_rms_px} px"
+    else:
+        det.accepted = True
+    return det

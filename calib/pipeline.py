@@ -1,0 +1,307 @@
+"""Session -> Calibration: detect, intrinsics, observations, observability, classical, graph, uncertainty.
+
+Reads only the session folder. Images that cannot be read or show no usable board are skipped
+with a warning naming the file and the reason; too few remaining stations is a refusal.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..datasets.io import FormatError
+from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics
+from ..robot.errors import DegenerateError, NotConvergedError
+from ..robot.transforms import inv_T, pose_error
+from . import keys as K
+from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
+from .detection import Detection, DetectionConfig, detect
+from .graph import CalibrationGraph, GraphConfig, GraphSolution, build_calibration_graph, depth_residuals_sigma, residuals_px
+from .intrinsics import IntrinsicsResult, calibrate, from_camera
+from .observability import ObservabilityConfig, ObservabilityReport, require_observable
+from .observations import DepthSamples, StationObservation
+from .result import Calibration
+from .targets import Target, make_target
+from .uncertainty import PoseSigmas, pose_param_names, pose_sigmas, strong_correlations
+
+METHODS = ("graph",) + tuple(HAND_EYE_METHODS)   # what the CLI offers; "all" adds shah and li too
+
+
+@dataclass
+class CalibConfig:
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    observability: ObservabilityConfig = field(default_factory=ObservabilityConfig)
+    calibrate_intrinsics: bool = False    # False: trust camera/intrinsics.json
+    depth_pixels_per_image: int = 400
+    depth_subpixel: float = 0.08          # D435i disparity noise (px), for the a-priori depth sigma
+    depth_baseline_m: float = 0.050
+    correlation_threshold: float = 0.8
+
+
+@dataclass
+class MethodRow:
+    method: str
+    T_hand_eye: np.ndarray | None
+    rms_px: float
+    d_rot_deg: float = float("nan")    # difference from the graph solution (no ground truth here)
+    d_trans_mm: float = float("nan")
+    error: str = ""
+
+
+@dataclass
+class CalibrationRun:
+    calibration: Calibration
+    graph: CalibrationGraph | None = None
+    solution: GraphSolution | None = None
+    methods: list[MethodRow] = field(default_factory=list)
+    detections: list[Detection] = field(default_factory=list)
+    observations: list[StationObservation] = field(default_factory=list)
+    observability: ObservabilityReport | None = None
+    sigmas: list[PoseSigmas] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    timing_s: dict[str, float] = field(default_factory=dict)
+
+
+def undistort_px(pixels: np.ndarray, intr: StreamIntrinsics) -> np.ndarray:
+    if not np.any(intr.coeffs):
+        return np.asarray(pixels, float)
+    return cv2.undistortPoints(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, P=intr.K).reshape(-1, 2)
+
+
+def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.ndarray, corners_board: np.ndarray,
+                  cfg: CalibConfig, depth_units_m: float) -> DepthSamples | None:
+    """Depth pixels inside the detected corners' hull (shrunk 10 %, away from the board's edges)."""
+    ds = intr.color if intr.aligned else intr.depth
+    T_cam_depth = np.eye(4) if intr.aligned else intr.T_color_depth
+    T_depth_board = inv_T(T_cam_depth) @ T_cam_board
+    p = corners_board @ T_depth_board[:3, :3].T + T_depth_board[:3, 3]
+    uv = p[:, :2] / p[:, 2:3] * [ds.fx, ds.fy] + [ds.cx, ds.cy]
+    if ds.coeffs is not None and np.any(ds.coeffs):
+        uv = cv2.projectPoints(corners_board, cv2.Rodrigues(T_depth_board[:3, :3])[0], T_depth_board[:3, 3], ds.K, ds.coeffs)[0].reshape(-1, 2)
+    c = uv.mean(axis=0)
+    hull = cv2.convexHull(((uv - c) * 0.9 + c).astype(np.float32))
+    mask = np.zeros(depth_m.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32).reshape(-1, 2), 1)
+    vs, us = np.nonzero(mask & (depth_m > 0))
+    if us.size < 20:
+        return None
+    step = max(1, us.size // cfg.depth_pixels_per_image)
+    us, vs = us[::step], vs[::step]
+    d = depth_m[vs, us].astype(float)
+    pix = np.stack([us, vs], axis=1).astype(float)
+    if np.any(ds.coeffs):
+        pix = cv2.undistortPoints(pix.reshape(-1, 1, 2), ds.K, ds.coeffs, P=ds.K).reshape(-1, 2)
+    rays_d = np.c_[(pix[:, 0] - ds.cx) / ds.fx, (pix[:, 1] - ds.cy) / ds.fy, np.ones(len(d))]
+    rays_cam = rays_d @ T_cam_depth[:3, :3].T
+    n_cam = T_cam_board[:3, 2]
+    sigma_z = np.hypot(d ** 2 * cfg.depth_subpixel / (ds.fx * cfg.depth_baseline_m), depth_units_m / np.sqrt(12))
+    sigma = sigma_z * np.abs(rays_cam @ n_cam)
+    return DepthSamples(rays_cam, d, sigma, None if intr.aligned else T_cam_depth[:3, 3].copy())
+
+
+def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings: list[str]) -> tuple[list[Detection], dict[int, np.ndarray]]:
+    intr = session.intrinsics.color
+    dets, images_ok = [], {}
+    for st in session.stations:
+        try:
+            img = session.load_color(st.color)
+        except FormatError as e:
+            warnings.append(f"station {st.id}: skipped, {e}")
+            dets.append(Detection(st.id, st.color, reason=str(e)))
+            continue
+        d = detect(target, img, st.id, st.color, intr.K, intr.coeffs, cfg.detection)
+        if not d.accepted:
+            warnings.append(f"station {st.id} ({st.color}): skipped, {d.reason}")
+        dets.append(d)
+    return dets, images_ok
+
+
+def build_observations(session: Session, target: Target, dets: list[Detection], intr: StreamIntrinsics,
+                       cfg: CalibConfig, warnings: list[str]) -> list[StationObservation]:
+    by_id = {s.id: s for s in session.stations}
+    obs = []
+    cam = CameraIntrinsics(intr, session.intrinsics.depth, session.intrinsics.T_color_depth, session.intrinsics.aligned)
+    for d in dets:
+        if not d.accepted:
+            continue
+        st = by_id[d.station_id]
+        P = target.corners_board[d.ids]
+        T_cb = board_pose_pnp(P, d.corners_px, intr.K, intr.coeffs)
+        px = undistort_px(d.corners_px, intr)
+        uvp = P @ T_cb[:3, :3].T + T_cb[:3, 3]
+        uvp = uvp[:, :2] / uvp[:, 2:3] * [intr.fx, intr.fy] + [intr.cx, intr.cy]
+        o = StationObservation(st.id, st.T_base_flange, T_cb, d.ids, P, px,
+                               float(np.sqrt(np.mean(np.sum((uvp - px) ** 2, axis=1)))))
+        if st.depth and cfg.graph.use_depth:
+            try:
+                o.depth = depth_samples(session.load_depth_m(st.depth), cam, T_cb, P, cfg, session.info.depth_units_m)
+                if o.depth is None:
+                    warnings.append(f"station {st.id}: no valid depth on the board in {st.depth}")
+            except FormatError as e:
+                warnings.append(f"station {st.id}: depth skipped, {e}")
+        obs.append(o)
+    return obs
+
+
+def calibrate_session(session: Session, method: str = "graph", mount: str | None = None,
+                      config: CalibConfig | None = None) -> CalibrationRun:
+    cfg = config or CalibConfig()
+    mount = mount or session.info.mount
+    if not session.stations or session.board is None:
+        raise FormatError(session.root / "calib", None, "the session has no calibration stations (calib/stations.jsonl)")
+    if session.intrinsics is None:
+        raise FormatError(session.root / "camera" / "intrinsics.json", None, "missing: needed to calibrate")
+    t0 = time.perf_counter()
+    warnings: list[str] = []
+    target = make_target(session.board)
+    dets, _ = detect_session(session, target, cfg, warnings)
+    t_det = time.perf_counter()
+    intr_res: IntrinsicsResult = from_camera(session.intrinsics.color)
+    if cfg.calibrate_intrinsics:
+        intr_res = calibrate(target, dets, (session.intrinsics.color.width, session.intrinsics.color.height))
+    usable = sum(d.accepted for d in dets)
+    if usable < cfg.observability.min_stations:
+        raise DegenerateError(f"only {usable} of {len(dets)} stations have a usable board image "
+                              f"(need {cfg.observability.min_stations}); see the warnings: " + "; ".join(warnings[:5]))
+    obs = build_observations(session, target, dets, intr_res.intrinsics, cfg, warnings)
+    intrinsics = CameraIntrinsics(intr_res.intrinsics, session.intrinsics.depth, session.intrinsics.T_color_depth,
+                                  session.intrinsics.aligned)
+    run = solve_observations(obs, intrinsics, mount, method, cfg, warnings)
+    run.detections = dets
+    for row in run.calibration.per_station:
+        d = next(x for x in dets if x.station_id == row["id"])
+        row["homography_rms_px"] = d.homography_rms_px
+        row["n_corners"] = d.n
+    run.calibration.extra["skipped_stations"] = [{"id": d.station_id, "image": d.image, "reason": d.reason}
+                                                 for d in dets if not d.accepted]
+    run.calibration.extra["intrinsics_source"] = intr_res.source
+    if intr_res.source == "calibrated":
+        run.calibration.extra["intrinsics_rms_px"] = intr_res.rms_px
+    run.timing_s["detect"] = t_det - t0
+    return run
+
+
+def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsics, mount: str, method: str,
+                       cfg: CalibConfig, warnings: list[str] | None = None) -> CalibrationRun:
+    """Everything after detection; shared by sessions and precomputed pose pairs."""
+    warnings = [] if warnings is None else warnings
+    if method not in METHODS + ("shah", "li", "all"):
+        raise FormatError("--method", None, f"unknown method {method!r}; expected one of {METHODS + ('shah', 'li', 'all')}")
+    obs_rep = require_observable([o.T_base_flange for o in obs], cfg.observability)
+    intr = intrinsics.color
+    k = np.array([intr.fx, intr.fy, intr.cx, intr.cy])
+    he_name = "T_flange_cam" if mount == "eye-in-hand" else "T_base_cam"
+    tg_name = "T_base_board" if mount == "eye-in-hand" else "T_flange_board"
+    t0 = time.perf_counter()
+    cg, sol = None, None
+    rows: list[MethodRow] = []
+    if method in ("graph", "all"):
+        cg = build_calibration_graph(obs, intr, None, mount, cfg.graph)
+        sol = cg.optimize(cfg.graph.max_iterations)
+        if not sol.converged:
+            raise NotConvergedError(f"the calibration graph did not converge in {sol.iterations} iterations "
+                                    f"(error {sol.error_initial:.1f} -> {sol.error_final:.1f})")
+        X, W = sol.pose(cg.hand_eye_key), sol.pose(cg.target_key)
+        res = residuals_px(cg, sol.values)
+        rms = float(np.sqrt(np.mean(np.concatenate([np.sum(r ** 2, axis=1) for r in res.values()])))) if res else float("nan")
+        rows.append(MethodRow("graph", X, rms, 0.0, 0.0))
+        classical = cg.classical
+    else:
+        from .classical import run_all_classical
+        classical = run_all_classical(mount, obs, k, (method,))
+        X = W = None
+    t_solve = time.perf_counter() - t0
+    for m in CLASSICAL_METHODS:
+        if m in classical and (method == "all" or method == m):
+            c = classical[m]
+            row = MethodRow(m, None if c.result is None else c.result.T_hand_eye, c.rms_px, error=c.error)
+            if c.result is not None and X is not None:
+                dr, dt = pose_error(c.result.T_hand_eye, X)
+                row.d_rot_deg, row.d_trans_mm = np.rad2deg(dr), dt * 1e3
+            rows.append(row)
+    if method not in ("graph", "all"):
+        c = classical[method]
+        if c.result is None:
+            raise DegenerateError(f"{method} failed: {c.error}")
+        X, W = c.result.T_hand_eye, c.result.T_world_target
+    cal = Calibration(mount=mount, method="graph" if method == "all" else method, T_flange_cam=None,
+                      cov_T_flange_cam=None, T_base_board=None, intrinsics=intrinsics)
+    per_station = []
+    if cg is not None and sol is not None:
+        res = residuals_px(cg, sol.values)
+        dres = depth_residuals_sigma(cg, sol.values)
+        for o in obs:
+            row = {"id": o.station_id}
+            if o.station_id in res:
+                r = res[o.station_id]
+                row["rms_px"] = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+                row["max_px"] = float(np.sqrt(np.sum(r ** 2, axis=1)).max())
+            if o.station_id in dres:
+                # back to metres: residuals are in units of each pixel's (scaled) sigma
+                row["depth_rms_m"] = float(np.sqrt(np.mean((dres[o.station_id] * o.depth.sigma_m) ** 2)))
+            per_station.append(row)
+        cal.rms_px = rows[0].rms_px
+    else:
+        for o in obs:
+            if o.has_corners:
+                per_station.append({"id": o.station_id, "rms_px": chain_rms_px(mount, X, W, [o], k)})
+        cal.rms_px = chain_rms_px(mount, X, W, obs, k)
+    cal.per_station = per_station
+    cal.stations_used = [o.station_id for o in obs]
+    run = CalibrationRun(cal, cg, sol, rows, observations=obs, observability=obs_rep, warnings=warnings)
+    cov = None
+    if sol is not None:
+        keys = [cg.hand_eye_key, cg.target_key]
+        J = sol.joint_covariance(keys)
+        cov = J[:6, :6]
+        run.sigmas = [pose_sigmas(he_name, "cam", cov), pose_sigmas(tg_name, "board", J[6:, 6:])]
+        for a, b, c in strong_correlations(J, pose_param_names(he_name) + pose_param_names(tg_name), cfg.correlation_threshold):
+            warnings.append(f"correlation {c:+.2f} between {a} and {b}: the stations vary too little to separate them "
+                            "(add stations with other tilts and distances)")
+        if K.BOARD_SCALE in [int(x) for x in sol.values.keys()]:
+            cal.extra["board_scale"] = sol.scalar(K.BOARD_SCALE)
+            cal.extra["board_scale_sigma"] = float(np.sqrt(sol.marginals.marginalCovariance(K.BOARD_SCALE)[0, 0]))
+        if cg.depth:
+            ds = sol.vector(K.DEPTH)
+            cal.depth_scale, cal.depth_offset_m = float(ds[0]), float(ds[1])
+            cd = sol.covariance(K.DEPTH)
+            cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cd[0, 0])), "offset_m": float(np.sqrt(cd[1, 1]))}
+        if cfg.graph.refine_intrinsics:
+            kk = sol.vector(K.INTRINSICS)
+            cal.intrinsics = CameraIntrinsics(StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs),
+                                              intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
+        cal.extra["sigmas"] = [s.to_json() for s in run.sigmas]
+        cal.extra["noise"] = {"corner_sigma_px": cg.sigma_px, "depth_sigma_scale": cg.depth_sigma_scale}
+        cal.extra["solver"] = {"init": cg.init_method, "iterations": sol.iterations, "error_initial": sol.error_initial,
+                               "error_final": sol.error_final}
+    if mount == "eye-in-hand":
+        cal.T_flange_cam, cal.cov_T_flange_cam, cal.T_base_board = X, cov, W
+    else:
+        cal.T_base_cam, cal.cov_T_base_cam = X, cov
+        cal.extra["T_flange_board"] = W
+    cal.extra["methods"] = [{"method": r.method, "rms_px": r.rms_px, "d_rot_deg": r.d_rot_deg, "d_trans_mm": r.d_trans_mm,
+                             "error": r.error} for r in rows]
+    cal.extra["observability"] = {"axis_spread": obs_rep.axis_spread, "max_angle_deg": obs_rep.max_angle_deg,
+                                  "median_angle_deg": obs_rep.median_angle_deg}
+    cal.extra["warnings"] = warnings
+    run.timing_s["solve"] = t_solve
+    return run
+
+
+def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand",
+                         config: CalibConfig | None = None) -> CalibrationRun:
+    """Hand-eye from precomputed (T_base_flange, T_cam_board) pairs (calib/poses_io.py)."""
+    from .poses_io import VIRTUAL_K, observations_from_pairs
+    cfg = config or CalibConfig()
+    cfg.graph.use_depth = False
+    cfg.graph.estimate_board_scale = False   # a pose carries no separate scale information
+    cfg.graph.refine_intrinsics = False
+    fx, fy, cx, cy = VIRTUAL_K
+    virt = StreamIntrinsics(int(2 * cx), int(2 * cy), fx, fy, cx, cy)
+    run = solve_observations(observations_from_pairs(pairs), CameraIntrinsics(virt, virt), mount, method, cfg)
+    run.calibration.extra["intrinsics_source"] = "none (precomputed poses; a virtual pinhole weights them)"
+    return run

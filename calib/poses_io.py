@@ -1,0 +1,129 @@
+"""Precomputed target poses: pairs of `T_base_flange` and `T_cam_board` from the user's own detector.
+
+Accepted forms (each pose a 4x4 row-major nested list, or `[x, y, z, qx, qy, qz, qw]`):
+  JSON / YAML  {"mount": optional, "pairs": [{"T_base_flange": ..., "T_cam_board": ...}, ...]}
+               or the bare list of pairs
+  CSV          a header and one row per station, either
+               bf_x,bf_y,bf_z,bf_qx,bf_qy,bf_qz,bf_qw,cb_x,...,cb_qw       (14 columns) or
+               bf_00..bf_33,cb_00..cb_33                                   (32 columns)
+               an optional leading `id` column.
+For the graph each measured board pose becomes the image of a virtual 3 x 3 grid through a
+virtual pinhole, so the pose's depth is weighted less than its bearing, as an image would.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..datasets.io import FormatError, as_pose, read_json
+from ..robot.transforms import quat_xyzw_to_T
+from .observations import StationObservation
+
+VIRTUAL_K = np.array([600.0, 600.0, 320.0, 240.0])   # [fx, fy, cx, cy]
+VIRTUAL_GRID_M = 0.20
+
+
+@dataclass
+class PosePair:
+    id: int
+    T_base_flange: np.ndarray
+    T_cam_board: np.ndarray
+
+
+def _pose(value, path: Path, field: str) -> np.ndarray:
+    a = np.asarray(value, dtype=float) if not isinstance(value, dict) else None
+    if a is None:
+        raise FormatError(path, field, "expected a 4x4 list or [x, y, z, qx, qy, qz, qw]")
+    if a.shape == (7,):
+        q = a[3:]
+        if not np.all(np.isfinite(a)) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+            raise FormatError(path, field, f"quaternion [qx, qy, qz, qw] must have unit norm, got {np.linalg.norm(q):.4f}")
+        return quat_xyzw_to_T(q / np.linalg.norm(q), a[:3])
+    return as_pose(value, path, field)
+
+
+def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
+    """(pairs, mount or None)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, None, "pose file not found")
+    suffix = path.suffix.lower()
+    mount = None
+    if suffix == ".csv":
+        return _read_csv(path), None
+    if suffix in (".yaml", ".yml"):
+        import yaml
+        try:
+            d = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise FormatError(path, None, f"not valid YAML: {e}") from None
+    elif suffix == ".json":
+        d = read_json(path)
+    else:
+        raise FormatError(path, None, "expected a .json, .yaml/.yml or .csv pose file")
+    if isinstance(d, dict):
+        mount = d.get("mount")
+        rows = d.get("pairs")
+        if rows is None:
+            raise FormatError(path, "pairs", "missing: expected a list of {T_base_flange, T_cam_board}")
+    else:
+        rows = d
+    if not isinstance(rows, list):
+        raise FormatError(path, "pairs", "expected a list")
+    pairs = []
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict) or "T_base_flange" not in r or "T_cam_board" not in r:
+            raise FormatError(path, f"pairs[{i}]", "expected an object with T_base_flange and T_cam_board")
+        pairs.append(PosePair(int(r.get("id", i)), _pose(r["T_base_flange"], path, f"pairs[{i}].T_base_flange"),
+                              _pose(r["T_cam_board"], path, f"pairs[{i}].T_cam_board")))
+    return pairs, mount
+
+
+def _read_csv(path: Path) -> list[PosePair]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if len(rows) < 2:
+        raise FormatError(path, None, "expected a header line and one line per station")
+    header = [h.strip() for h in rows[0]]
+    has_id = header[:1] == ["id"]
+    cols = header[1:] if has_id else header
+    q7 = [f"{p}_{c}" for p in ("bf", "cb") for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+    m16 = [f"{p}_{i}{j}" for p in ("bf", "cb") for i in range(4) for j in range(4)]
+    if cols not in (q7, m16):
+        raise FormatError(path, "header", f"expected columns {','.join(q7)} or bf_00..bf_33,cb_00..cb_33 (optional leading id)")
+    pairs = []
+    for n, r in enumerate(rows[1:], start=2):
+        if not r or all(not c.strip() for c in r):
+            continue
+        try:
+            vals = np.array([float(c) for c in r], dtype=float)
+        except ValueError:
+            raise FormatError(path, f"line {n}", "expected numbers only") from None
+        if vals.size != len(header):
+            raise FormatError(path, f"line {n}", f"expected {len(header)} values, got {vals.size}")
+        sid = int(vals[0]) if has_id else n - 2
+        v = vals[1:] if has_id else vals
+        if len(cols) == 14:
+            A, B = _pose(v[:7], path, f"line {n} bf"), _pose(v[7:], path, f"line {n} cb")
+        else:
+            A, B = _pose(v[:16].reshape(4, 4).tolist(), path, f"line {n} bf"), _pose(v[16:].reshape(4, 4).tolist(), path, f"line {n} cb")
+        pairs.append(PosePair(sid, A, B))
+    return pairs
+
+
+def observations_from_pairs(pairs: list[PosePair]) -> list[StationObservation]:
+    g = np.linspace(-VIRTUAL_GRID_M / 2, VIRTUAL_GRID_M / 2, 3)
+    gx, gy = np.meshgrid(g, g)
+    P = np.stack([gx.ravel(), gy.ravel(), np.zeros(9)], axis=1)
+    obs = []
+    for p in pairs:
+        q = P @ p.T_cam_board[:3, :3].T + p.T_cam_board[:3, 3]
+        if np.any(q[:, 2] <= 0):
+            raise FormatError("pose pairs", f"station {p.id}.T_cam_board", "the board is behind the camera (z <= 0)")
+        uv = q[:, :2] / q[:, 2:3] * VIRTUAL_K[:2] + VIRTUAL_K[2:]
+        obs.append(StationObservation(p.id, p.T_base_flange, p.T_cam_board, np.arange(9), P, uv, 0.0))
+    return obs

@@ -1,0 +1,248 @@
+"""RealSense recordings without a camera, and recordings into sessions.
+
+`RecordingWriter` builds a `rs.software_device` with a depth (Z16) and a colour (RGB8) sensor
+carrying the given intrinsics, extrinsics and depth units, wraps it in `rs.recorder` and injects
+frames: the file it writes is the same `.db3` a D435i recording is, and plays back through
+`RealSenseCamera`. pyrealsense2 2.59 writes only `.db3` (ROS 2 storage); it still reads `.bag`.
+
+A recording holds frames but no arm poses, so a scan recording travels with a sidecar
+`NAME.poses.jsonl` (one line a view: id, joints_rad, T_base_flange, frames), which
+`session_to_recording` writes and `import_recording` reads.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from ..datasets.io import FormatError, as_float, as_pose, as_vector, atomic_write_jsonl, get, read_jsonl
+from ..datasets.session import CameraIntrinsics, Session, read_session
+from .realsense import (CameraConfig, CameraError, EndOfRecording, RGBDFrame, RealSenseCamera, T_to_extrinsics,
+                        _rs, check_recording_path, rs_intrinsics)
+
+DEFAULT_SERIAL = "000000000000"
+DEFAULT_NAME = "Intel RealSense D435I"
+
+
+def poses_path_for(recording: Path | str) -> Path:
+    p = Path(recording)
+    return p.with_name(p.stem + ".poses.jsonl")
+
+
+class RecordingWriter:
+    """Write RGBD frames to a RealSense recording; the file appears (renamed) only when closed cleanly."""
+
+    def __init__(self, path: Path | str, intrinsics: CameraIntrinsics, depth_units_m: float = 0.0001,
+                 fps: int = 30, serial: str = DEFAULT_SERIAL, name: str = DEFAULT_NAME):
+        self.path = Path(path)
+        if self.path.suffix != ".db3":
+            raise FormatError(self.path, None, "pyrealsense2 2.59 writes recordings only as .db3 files")
+        rs = _rs()
+        self._rs = rs
+        self.depth_units_m = float(depth_units_m)
+        self.fps = int(fps)
+        self.n = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.stem}.tmp.", suffix=".db3")
+        os.close(fd)
+        os.unlink(tmp)  # the recorder creates the database itself
+        self._tmp = Path(tmp)
+
+        c, d = intrinsics.color, intrinsics.depth
+        dev = rs.software_device()
+        dev.register_info(rs.camera_info.name, name)
+        dev.register_info(rs.camera_info.serial_number, serial)
+        depth_sensor = dev.add_sensor("Stereo Module")
+        color_sensor = dev.add_sensor("RGB Camera")
+        self._depth_profile = depth_sensor.add_video_stream(self._stream(rs.stream.depth, 0, d, rs.format.z16, 2), True)
+        self._color_profile = color_sensor.add_video_stream(self._stream(rs.stream.color, 1, c, rs.format.rgb8, 3), True)
+        T_color_depth = np.eye(4) if intrinsics.aligned else intrinsics.T_color_depth
+        self._depth_profile.register_extrinsics_to(self._color_profile, T_to_extrinsics(rs, T_color_depth))
+        depth_sensor.add_read_only_option(rs.option.depth_units, self.depth_units_m)
+        self._recorder = rs.recorder(str(self._tmp), dev)
+        self._dev, self._sensors = dev, (depth_sensor, color_sensor)
+        depth_sensor.open(self._depth_profile)
+        color_sensor.open(self._color_profile)
+        depth_sensor.start(lambda f: None)
+        color_sensor.start(lambda f: None)
+        self._size = ((d.height, d.width), (c.height, c.width))
+
+    def _stream(self, kind, uid, intr, fmt, bpp):
+        rs = self._rs
+        s = rs.video_stream()
+        s.type, s.index, s.uid = kind, 0, uid
+        s.width, s.height, s.fps, s.bpp, s.fmt = int(intr.width), int(intr.height), self.fps, bpp, fmt
+        s.intrinsics = rs_intrinsics(rs, intr)
+        return s
+
+    def _frame(self, pixels: np.ndarray, bpp: int, profile, t_ms: float):
+        rs = self._rs
+        f = rs.software_video_frame()
+        f.pixels = np.ascontiguousarray(pixels)
+        f.bpp, f.stride = bpp, bpp * pixels.shape[1]
+        f.timestamp, f.domain, f.frame_number = t_ms, rs.timestamp_domain.hardware_clock, self.n
+        f.profile = profile.as_video_stream_profile()
+        return f
+
+    def write(self, color_bgr: np.ndarray, depth_counts: np.ndarray, timestamp_s: float | None = None) -> None:
+        """One frame pair: colour BGR uint8, depth uint16 counts of `depth_units_m`."""
+        (dh, dw), (ch, cw) = self._size
+        if depth_counts.shape != (dh, dw) or depth_counts.dtype != np.uint16:
+            raise ValueError(f"depth must be uint16 of shape {(dh, dw)}, got {depth_counts.dtype} {depth_counts.shape}")
+        if color_bgr.shape != (ch, cw, 3) or color_bgr.dtype != np.uint8:
+            raise ValueError(f"colour must be uint8 of shape {(ch, cw, 3)}, got {color_bgr.dtype} {color_bgr.shape}")
+        t_ms = (self.n * 1000.0 / self.fps) if timestamp_s is None else float(timestamp_s) * 1000.0
+        depth_sensor, color_sensor = self._sensors
+        fd = self._frame(depth_counts, 2, self._depth_profile, t_ms)
+        fd.depth_units = self.depth_units_m
+        depth_sensor.on_video_frame(fd)
+        color_sensor.on_video_frame(self._frame(np.ascontiguousarray(color_bgr[..., ::-1]), 3, self._color_profile, t_ms))
+        self.n += 1
+
+    def write_frame(self, frame: RGBDFrame) -> None:
+        counts = frame.depth_counts
+        if abs(frame.depth_units_m - self.depth_units_m) > 1e-12:
+            counts = np.clip(np.round(frame.depth_m / self.depth_units_m), 0, 65535).astype(np.uint16)
+        self.write(frame.color_bgr, counts, frame.timestamp_s)
+
+    def _release(self) -> None:
+        # The recorder finishes its database only when the last reference to it goes.
+        for s in getattr(self, "_sensors", ()):
+            for step in (s.stop, s.close):
+                try:
+                    step()
+                except RuntimeError:
+                    pass
+        self._sensors = ()
+        self._recorder = self._dev = self._depth_profile = self._color_profile = None
+        gc.collect()
+
+    def close(self) -> Path:
+        self._release()
+        os.replace(self._tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        self._release()
+        for p in self._tmp.parent.glob(self._tmp.name + "*"):
+            p.unlink()
+
+    def __enter__(self) -> "RecordingWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_recording(path: Path | str, frames: Iterable[RGBDFrame], intrinsics: CameraIntrinsics,
+                    depth_units_m: float = 0.0001, fps: int = 30, serial: str = DEFAULT_SERIAL) -> Path:
+    with RecordingWriter(path, intrinsics, depth_units_m, fps, serial) as w:
+        for f in frames:
+            w.write_frame(f)
+    return Path(path)
+
+
+# ---- sessions <-> recordings ----------------------------------------------------------
+
+@dataclass
+class PoseLine:
+    """A view's arm pose as the sidecar carries it; `frames` of the recording belong to it."""
+
+    id: int
+    joints_rad: np.ndarray | None
+    T_base_flange: np.ndarray
+    frames: int
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "joints_rad": None if self.joints_rad is None else list(map(float, self.joints_rad)),
+                "T_base_flange": self.T_base_flange.tolist(), "frames": self.frames}
+
+
+def read_poses(path: Path | str) -> list[PoseLine]:
+    path = Path(path)
+    rows = read_jsonl(path)
+    if not rows:
+        raise FormatError(path, None, "no poses: expected one line a view")
+    out = []
+    for i, r in enumerate(rows):
+        pre = f"line {i + 1}."
+        q = r.get("joints_rad") if isinstance(r, dict) else None
+        out.append(PoseLine(id=int(as_float(get(r, "id", path, pre), path, pre + "id")),
+                            joints_rad=None if q is None else as_vector(q, path, pre + "joints_rad", 6),
+                            T_base_flange=as_pose(get(r, "T_base_flange", path, pre), path, pre + "T_base_flange"),
+                            frames=int(as_float(r.get("frames", 0), path, pre + "frames", lo=0))))
+    return out
+
+
+def session_to_recording(session_dir: Path | str, path: Path | str, part: str = "scan",
+                         fps: int = 30) -> tuple[Path, Path]:
+    """Write a session's scan bursts (view after view) or calibration images (station after
+    station; no depth becomes zeros) to `path`, and their poses to the sidecar."""
+    s: Session = read_session(session_dir)
+    if part == "scan":
+        items = [(v.id, v.joints_rad, v.T_base_flange, [(f.color, f.depth) for f in v.frames]) for v in s.views]
+    elif part == "calib":
+        items = [(st.id, st.joints_rad, st.T_base_flange, [(st.color, st.depth)]) for st in s.stations]
+    else:
+        raise ValueError(f"part must be 'scan' or 'calib', not {part!r}")
+    if not items:
+        raise FormatError(Path(session_dir), None, f"the session has no {part} images to record")
+    units = s.info.depth_units_m
+    serial = s.info.camera_serial or DEFAULT_SERIAL
+    with RecordingWriter(path, s.intrinsics, units, fps, serial) as w:
+        for _, _, _, frames in items:
+            for color_rel, depth_rel in frames:
+                color = s.load_color(color_rel)
+                if depth_rel:
+                    counts = np.round(s.load_depth_m(depth_rel) / units).astype(np.uint16)
+                else:
+                    counts = np.zeros((s.intrinsics.depth.height, s.intrinsics.depth.width), np.uint16)
+                w.write(color, counts)
+    poses = poses_path_for(path)
+    atomic_write_jsonl(poses, [PoseLine(i, q, T, len(fr)).to_json() for i, q, T, fr in items])
+    return Path(path), poses
+
+
+def import_recording(path: Path | str, session_dir: Path | str, poses: Path | str | None = None,
+                     frames_per_view: int | None = None, progress=None) -> Session:
+    """Read a scan recording into `session_dir` (scan/views.jsonl and its frames).
+
+    The arm poses come from `poses` (default: the recording's sidecar NAME.poses.jsonl). Each
+    pose line takes its `frames` count of consecutive frames, or `frames_per_view` when given.
+    """
+    from .capture import SessionWriter  # capture owns the on-disk layout of captured data
+
+    path = check_recording_path(Path(path))
+    poses_file = Path(poses) if poses else poses_path_for(path)
+    if not poses_file.is_file():
+        raise FormatError(poses_file, None, "pose file not found: a recording holds no arm poses; pass --poses "
+                          "FILE (one JSON line a view: id, joints_rad, T_base_flange, frames)")
+    lines = read_poses(poses_file)
+    counts = [frames_per_view or pl.frames for pl in lines]
+    if any(n < 1 for n in counts):
+        raise FormatError(poses_file, "frames", "every view needs a frame count >= 1 (or pass --frames-per-view)")
+    with RealSenseCamera(recording=path, config=CameraConfig(timeout_s=2.0)) as cam:
+        writer = SessionWriter.open(session_dir, cam, notes=f"imported from {path.name}")
+        done = writer.existing_scan_ids()
+        if done:
+            raise CameraError(f"{session_dir} already holds scan views {sorted(done)}: import into a new session folder")
+        for pl, n in zip(lines, counts):
+            try:
+                frames = cam.grab_burst(n)
+            except EndOfRecording as e:
+                raise FormatError(path, None, f"{e}; {poses_file.name} asks for {sum(counts)}") from None
+            with writer.scan_view(pl.id, pl.joints_rad, pl.T_base_flange, {"imported_from": path.name}) as view:
+                for f in frames:
+                    view.add(f)
+            if progress:
+                progress(pl.id)
+    return read_session(session_dir)

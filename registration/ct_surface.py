@@ -1,0 +1,230 @@
+"""Planning CT -> body surface (points + outward normals), tumour centroid and extent, skin targets.
+
+Body mask: the "body" label when there is one, else HU above a threshold; largest connected
+component after a small opening (that cuts the couch off where it touches the back); holes filled
+slice by slice (air in bowel or lungs is inside the body). The surface is the marching-cubes
+iso-surface of the HU volume at the air/tissue midpoint inside the dilated mask, which keeps
+partial-volume sub-voxel accuracy; with a label map only, of the lightly smoothed mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from ..datasets.io import FormatError
+from ..robot.errors import DegenerateError
+from .ct_io import Volume, find_label, read_labels, read_volume
+
+BODY_NAMES = ("body", "skin", "external", "outer contour", "outline")
+TUMOUR_NAMES = ("tumor", "tumour", "gtv", "ctv", "ptv", "lesion")
+ANTERIOR_CT = np.array([0.0, -1.0, 0.0])  # LPS: anterior is -y
+
+
+@dataclass
+class CTTarget:
+    name: str
+    ct_m: np.ndarray
+    normal_ct: np.ndarray | None = None
+    source: str = "markups"  # or "above-tumour"
+
+
+@dataclass
+class CTModel:
+    points_ct: np.ndarray         # N x 3 surface points (LPS, m)
+    normals_ct: np.ndarray        # N x 3 outward unit normals
+    vertices_ct: np.ndarray       # mesh vertices
+    triangles: np.ndarray         # mesh faces (int)
+    tumour_centroid_ct: np.ndarray | None
+    tumour_extent_m: np.ndarray | None       # bounding-box size along the CT axes
+    tumour_axes_ct: np.ndarray | None = None  # 3x3 principal axes (columns), std along each in tumour_std_m
+    tumour_std_m: np.ndarray | None = None
+    targets: list[CTTarget] = field(default_factory=list)
+    body_volume_m3: float = 0.0
+    source: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def centroid_ct(self) -> np.ndarray | None:
+        return self.tumour_centroid_ct
+
+
+@dataclass
+class CTSurfaceConfig:
+    hu_threshold: float = -300.0   # air/tissue (fat is ~ -100 HU)
+    iso_hu: float = -500.0         # surface level: midpoint of air (-1000) and soft tissue (~0)
+    opening_mm: float = 3.0        # cuts thin contacts (couch) before picking the largest component
+    sample_m: float = 0.002        # voxel size for the surface point sample
+    smooth_label_vox: float = 0.7  # Gaussian sigma on a label-only mask before marching cubes
+
+
+def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) -> np.ndarray:
+    if labels is not None:
+        body_val = find_label(labels.names, *BODY_NAMES)
+        raw = labels.array == body_val if body_val is not None else labels.array > 0
+        if body_val is None and ct is not None:
+            raw = ct.array > cfg.hu_threshold
+    elif ct is not None:
+        raw = ct.array > cfg.hu_threshold
+    else:
+        raise ValueError("need a CT or a label map")
+    ref = ct if ct is not None else labels
+    if not raw.any():
+        raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
+    r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
+    st = np.ones(tuple(2 * r_vox + 1), bool)
+    opened = ndimage.binary_opening(raw, structure=st) if r_vox.any() else raw
+    lab, n = ndimage.label(opened if opened.any() else raw)
+    if n == 0:
+        raise DegenerateError(f"{ref.path}: no body component found")
+    sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    main = lab == (1 + int(np.argmax(sizes)))
+    # Undo the opening's erosion of the skin, without re-attaching the couch.
+    main = ndimage.binary_dilation(main, structure=st) & raw if r_vox.any() else main
+    # Fill holes per axial slice, then in 3-D.
+    for k in range(main.shape[0]):
+        main[k] = ndimage.binary_fill_holes(main[k])
+    return ndimage.binary_fill_holes(main)
+
+
+def _marching(vol: Volume, field_kji: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+    from skimage import measure
+
+    verts_kji, faces, _, _ = measure.marching_cubes(field_kji, level=level, allow_degenerate=False)
+    verts_ct = vol.ijk_to_ct(verts_kji[:, ::-1])
+    return verts_ct, faces.astype(np.int64)
+
+
+def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    fn = np.cross(v1 - v0, v2 - v0)
+    vn = np.zeros_like(verts)
+    for c in range(3):
+        np.add.at(vn, faces[:, c], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+
+
+def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg: CTSurfaceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ref = ct if ct is not None else labels
+    support = ndimage.binary_dilation(mask, iterations=2)
+    if ct is not None:
+        # Voxels inside the mask are lifted above the iso level (no internal surfaces at air in the
+        # bowel); tissue outside the mask (the couch) is pushed to air; partial-volume voxels stay.
+        hu = ct.array
+        field_ = np.where(mask, np.maximum(hu, cfg.iso_hu + 1.0),
+                          np.where(support & (hu <= cfg.hu_threshold), hu, -1000.0)).astype(np.float32)
+        level = cfg.iso_hu
+    else:
+        field_ = ndimage.gaussian_filter(mask.astype(np.float32), cfg.smooth_label_vox)
+        level = 0.5
+    field_ = np.pad(field_, 1, constant_values=field_.min())
+    verts, faces = _marching(ref, field_, level)
+    verts = verts - ref.direction @ (ref.spacing_m * 1.0)  # undo the one-voxel pad
+    normals = _vertex_normals(verts, faces)
+    # Marching-cubes winding depends on the index-to-LPS handedness: fix the sign globally.
+    c = verts.mean(axis=0)
+    if np.mean(np.einsum("ij,ij->i", normals, verts - c)) < 0:
+        normals = -normals
+        faces = faces[:, ::-1].copy()
+    return verts, faces, normals
+
+
+def _sample(verts: np.ndarray, normals: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    key = np.floor(verts / voxel_m).astype(np.int64)
+    _, first = np.unique(key, axis=0, return_index=True)
+    return verts[first], normals[first]
+
+
+def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    val = find_label(labels.names, *TUMOUR_NAMES)
+    if val is None:
+        return None
+    kji = np.argwhere(labels.array == val)
+    if len(kji) == 0:
+        raise FormatError(labels.path, "labels", f"tumour label {val} ({labels.names[val]!r}) has no voxel")
+    p = labels.ijk_to_ct(kji[:, ::-1].astype(float))
+    c = p.mean(axis=0)
+    extent = p.max(axis=0) - p.min(axis=0) + np.abs(labels.direction @ labels.spacing_m)
+    w, V = np.linalg.eigh(np.cov((p - c).T) if len(p) > 3 else np.eye(3) * 1e-8)
+    return c, extent, V, np.sqrt(np.maximum(w, 0))
+
+
+def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
+               direction_ct: np.ndarray = ANTERIOR_CT) -> np.ndarray | None:
+    """Where the ray from `origin_ct` along `direction_ct` leaves the body surface (last hit)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    d = direction_ct / np.linalg.norm(direction_ct)
+    hits, t0 = [], 0.0
+    o = np.asarray(origin_ct, float)
+    for _ in range(8):  # walk through nested crossings; the last one is the skin
+        ray = o3d.core.Tensor([[*(o + (t0 + 1e-5) * d), *d]], dtype=o3d.core.Dtype.Float32)
+        t = float(scene.cast_rays(ray)["t_hit"].numpy()[0])
+        if not np.isfinite(t):
+            break
+        t0 += 1e-5 + t
+        hits.append(o + t0 * d)
+    return hits[-1] if hits else None
+
+
+def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None,
+                     labels_names: dict[int, str] | None = None, targets: Path | str | None = None,
+                     config: CTSurfaceConfig | None = None) -> CTModel:
+    """Read the CT (and label map, markups) and build the CTModel registration and planning use."""
+    from ..datasets.markups import read_markups
+
+    cfg = config or CTSurfaceConfig()
+    ct = read_volume(volume) if volume is not None else None
+    lab = read_labels(labels, labels_names, reference=ct) if labels is not None else None
+    if ct is None and lab is None:
+        raise ValueError("extract_ct_model needs a CT volume or a label map")
+    mask = body_mask(ct, lab, cfg)
+    verts, faces, vnormals = surface_mesh(ct, lab, mask, cfg)
+    pts, nrm = _sample(verts, vnormals, cfg.sample_m)
+    ref = ct if ct is not None else lab
+    model = CTModel(pts, nrm, verts, faces, None, None,
+                    body_volume_m3=float(mask.sum() * np.prod(ref.spacing_m)),
+                    source={"volume": str(volume) if volume is not None else "",
+                            "labels": str(labels) if labels is not None else ""})
+    if lab is not None:
+        st = tumour_stats(lab)
+        if st is not None:
+            model.tumour_centroid_ct, model.tumour_extent_m, model.tumour_axes_ct, model.tumour_std_m = st
+    from scipy.spatial import cKDTree
+    tree = cKDTree(verts)
+    if targets is not None:
+        for m in read_markups(targets):
+            _, i = tree.query(m.lps_m)
+            model.targets.append(CTTarget(m.name, np.asarray(m.lps_m, float), vnormals[i], "markups"))
+    elif model.tumour_centroid_ct is not None:
+        p = skin_above(verts, faces, model.tumour_centroid_ct)
+        if p is not None:
+            _, i = tree.query(p)
+            model.targets.append(CTTarget("above-tumour", p, vnormals[i], "above-tumour"))
+    return model
+
+
+def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
+    """`surface.ply` (mesh with normals) and `ct_model.json` (tumour, targets) into out_dir."""
+    import open3d as o3d
+
+    from ..datasets.io import atomic_write_json, atomic_write_with
+
+    out = Path(out_dir)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices_ct),
+                                     o3d.utility.Vector3iVector(model.triangles.astype(np.int32)))
+    mesh.compute_vertex_normals()
+    ply = atomic_write_with(out / "surface.ply", lambda p: o3d.io.write_triangle_mesh(str(p), mesh, write_ascii=False))
+    doc = {"schema": "ugrt.ct_model/1", "frame": "ct (LPS, m)", "source": model.source,
+           "n_surface_points": int(len(model.points_ct)), "body_volume_m3": model.body_volume_m3,
+           "tumor": None if model.tumour_centroid_ct is None else {
+               "ct_m": model.tumour_centroid_ct, "extent_m": model.tumour_extent_m,
+               "axes_ct": model.tumour_axes_ct, "std_m": model.tumour_std_m},
+           "targets": [{"name": t.name, "ct_m": t.ct_m, "normal_ct": t.normal_ct, "source": t.source}
+                       for t in model.targets]}
+    js = atomic_write_json(out / "ct_model.json", doc)
+    return ply, js

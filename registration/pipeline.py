@@ -1,0 +1,276 @@
+"""Session + calibration -> T_base_ct with covariance: the registration pipeline, stage by stage.
+
+    views   -> burst fusion -> clouds (cam)          rgbd.py, filters.py
+    clouds  -> kiss-icp stitching from FK (base)     stitching.py
+    CT      -> skin surface, tumour, targets         ct_surface.py
+    surface -> set-up start, bounded coarse, ICP     alignment.py
+    surface factors + calibration prior -> GTSAM     joint.py
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..calib.result import Calibration
+from ..datasets.session import Session
+from ..robot.errors import DegenerateError, NotConvergedError
+from ..robot.transforms import inv_T, pose_error
+from .alignment import AlignConfig, AlignResult, align_ct_to_scan, overlap_fraction, score, setup_start
+from .ct_surface import CTModel, CTSurfaceConfig, extract_ct_model
+from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
+from .joint import JointConfig, JointSolution, ViewPoints, solve_joint
+from .result import RegistrationRecord
+from .rgbd import Cloud, depth_to_cloud, fuse_burst
+from .stitching import StitchConfig, StitchResult, merge, stitch
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class RegistrationConfig:
+    fusion: str = "weighted"             # "weighted", "median" or "best" (the paper)
+    gaussian_sigma_px: float = 0.0       # the paper's Gaussian filter (0: off; fusion already denoises)
+    dbscan: bool = True
+    dbscan_eps_m: float = 0.008
+    view_voxel_m: float = 0.002
+    pixel_stride: int = 1
+    z_range_m: tuple[float, float] = (0.15, 1.2)
+    workspace_lo_base: tuple[float, float, float] | None = None   # optional crop box in the base frame
+    workspace_hi_base: tuple[float, float, float] | None = None
+    up_base: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    remove_couch: bool = True
+    stitch: StitchConfig = field(default_factory=StitchConfig)
+    ct: CTSurfaceConfig = field(default_factory=CTSurfaceConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    joint: JointConfig = field(default_factory=JointConfig)
+    use_joint: bool = True
+    T_base_ct_start: np.ndarray | None = None   # the set-up (e.g. from the couch position); else supine prior
+    head_base: tuple[float, float, float] | None = None  # patient superior direction in base, if known
+    max_joint_vs_icp_mm: float = 5.0
+    raise_on_failure: bool = True
+
+    @classmethod
+    def paper(cls) -> "RegistrationConfig":
+        """The paper's pipeline: best frame, Gaussian, DBSCAN, voxel, pairwise FPFH+ICP stitching, FPFH+ICP alignment."""
+        return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, view_voxel_m=0.003,
+                   stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
+
+
+@dataclass
+class RegistrationResult:
+    T_base_ct: np.ndarray
+    cov_T_base_ct: np.ndarray
+    T_flange_cam: np.ndarray
+    cov_T_flange_cam: np.ndarray | None
+    fitness: float
+    rmse_m: float
+    overlap: float
+    converged: bool
+    timing_s: dict[str, float]
+    body_cloud_base: np.ndarray
+    ct_model: CTModel
+    warnings: list[str] = field(default_factory=list)
+    failure: str = ""
+    T_base_ct_icp: np.ndarray | None = None       # the surface-only (ICP) answer, before the joint graph
+    T_base_ct_start: np.ndarray | None = None
+    stitch_corrections: list[np.ndarray] = field(default_factory=list)
+    joint: JointSolution | None = None
+
+    def to_record(self) -> RegistrationRecord:
+        extra = {"n_body_points": int(len(self.body_cloud_base)),
+                 "stitch_corrections": [C for C in self.stitch_corrections]}
+        if self.joint is not None:
+            extra["joint"] = {"rounds": self.joint.rounds, "n_points": self.joint.n_points,
+                              "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m}
+        return RegistrationRecord(self.T_base_ct, self.cov_T_base_ct, self.T_flange_cam, self.fitness, self.rmse_m,
+                                  self.overlap, self.converged, self.timing_s, self.cov_T_flange_cam,
+                                  list(self.warnings), self.failure, extra)
+
+
+class _Timer:
+    def __init__(self, progress: Progress | None):
+        self.t: dict[str, float] = {}
+        self.progress = progress
+        self._t0 = time.perf_counter()
+        self._name = ""
+
+    def stage(self, name: str) -> None:
+        now = time.perf_counter()
+        if self._name:
+            self.t[self._name] = self.t.get(self._name, 0.0) + now - self._t0
+        self._name, self._t0 = name, now
+        if self.progress and name:
+            self.progress(name)
+
+    def done(self) -> dict[str, float]:
+        self.stage("")
+        self.t["total"] = float(sum(v for k, v in self.t.items() if k != "total"))
+        return self.t
+
+
+def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
+                timer: _Timer | None = None) -> list[Cloud]:
+    """One filtered cloud per scan view in the depth camera frame."""
+    if not session.views:
+        raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
+    intr_all = calibration.intrinsics or session.intrinsics
+    # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
+    intr = intr_all.color if intr_all.aligned else intr_all.depth
+    T_depth_grid = inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+    out = []
+    for v in session.views:
+        if timer:
+            timer.stage("load")
+        depths = [session.load_depth_m(f.depth) for f in v.frames]
+        color = session.load_color(v.frames[0].color)
+        if timer:
+            timer.stage("fuse")
+        try:
+            fused = fuse_burst(depths, cfg.fusion, fx_px=intr.fx)
+        except DegenerateError as e:
+            raise DegenerateError(f"scan view {v.id}: {e}") from None
+        d = fused.depth_m
+        if timer:
+            timer.stage("filter")
+        if cfg.gaussian_sigma_px > 0:
+            d = gaussian_depth(d, cfg.gaussian_sigma_px)
+        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,
+                           stride=cfg.pixel_stride)
+        if not np.allclose(T_depth_grid, np.eye(4)):
+            c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
+        if cfg.view_voxel_m > 0:
+            c = voxel_down(c, cfg.view_voxel_m)
+        if cfg.dbscan and len(c) > 50:
+            c = dbscan_largest(c, cfg.dbscan_eps_m, 8)
+        out.append(c)
+    return out
+
+
+def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> Cloud:
+    p = c.points @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
+    keep = np.ones(len(p), bool)
+    if plane is not None:
+        keep &= p @ plane[:3] + plane[3] > margin
+    if lo is not None:
+        keep &= np.all(p >= np.asarray(lo), axis=1)
+    if hi is not None:
+        keep &= np.all(p <= np.asarray(hi), axis=1)
+    return c.select(keep)
+
+
+def register_session(session: Session, calibration: Calibration, config: RegistrationConfig | None = None,
+                     progress: Progress | None = None, ct_model: CTModel | None = None,
+                     graph=None) -> RegistrationResult:
+    """Register the session's planning CT to its RGBD scan; `graph` may be a joint CalibrationGraph."""
+    cfg = config or RegistrationConfig()
+    timer = _Timer(progress)
+    if calibration.T_flange_cam is None:
+        raise DegenerateError("registration needs an eye-in-hand calibration (T_flange_cam)")
+    if session.ct is None:
+        raise DegenerateError(f"{session.root}: the session has no ct/ folder")
+    Y0 = calibration.T_flange_cam
+    up = np.asarray(cfg.up_base, float)
+    warnings: list[str] = []
+
+    clouds = view_clouds(session, calibration, cfg, timer)
+    timer.stage("ct_surface")
+    ct = ct_model or extract_ct_model(session.ct.volume, session.ct.labels, session.ct.labels_names,
+                                      session.ct.targets, cfg.ct)
+    timer.stage("stitch")
+    T_fk = [v.T_base_flange @ Y0 for v in session.views]
+    st: StitchResult = stitch(clouds, T_fk, cfg.stitch)
+    warnings += st.warnings
+    timer.stage("filter")
+    body = st.cloud_base
+    plane = None
+    if cfg.remove_couch:
+        body, plane = remove_couch(body, up)
+        if plane is None:
+            warnings.append("no couch plane found: kept every point")
+    body = _cut(body, np.eye(4), None, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.0)
+    clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
+    if len(body) < 200:
+        raise DegenerateError(f"only {len(body)} body points after filtering: is the body in view?")
+
+    timer.stage("coarse")
+    starts = _starts(body.points, ct, cfg)
+    best: AlignResult | None = None
+    for S in starts:
+        r = align_ct_to_scan(body.points, ct, S, cfg.align)
+        if best is None or (r.converged, r.fitness, -r.rmse_m) > (best.converged, best.fitness, -best.rmse_m):
+            best = r
+    al = best
+    timing_align = al.timing_s
+
+    T_bc, Y, cov_Y = al.T_base_ct, Y0, calibration.cov_T_flange_cam
+    cov_bc = np.full((6, 6), np.nan)
+    joint = None
+    if cfg.use_joint and al.converged:
+        timer.stage("joint")
+        views = [ViewPoints(c.points, v.T_base_flange) for c, v in zip(clouds, session.views)]
+        joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
+                            cfg.joint, graph=graph)
+        dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)
+        if dt * 1e3 > cfg.max_joint_vs_icp_mm:
+            warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")
+        T_bc, Y, cov_bc, cov_Y = joint.T_base_ct, joint.T_flange_cam, joint.cov_T_base_ct, joint.cov_T_flange_cam
+    elif not cfg.use_joint:
+        cov_bc = _icp_covariance(body.points, ct, T_bc, cfg.align.inlier_m)
+
+    timer.stage("score")
+    # Final quality on the cloud the final answer implies (FK views with the refined hand-eye).
+    final_cloud = merge(clouds, [v.T_base_flange @ Y for v in session.views], cfg.stitch.output_voxel_m) \
+        if cfg.use_joint and joint is not None else body
+    from scipy.spatial import cKDTree
+    fitness, rmse = score(final_cloud.points, cKDTree(ct.points_ct), ct.normals_ct, ct.points_ct, inv_T(T_bc), cfg.align.inlier_m)
+    overlap = overlap_fraction(final_cloud.points, ct, T_bc, up, cfg.align.overlap_m)
+    converged = al.converged
+    failure = al.failure
+    if converged and joint is not None and not joint.converged:
+        warnings.append("joint graph optimiser hit its iteration limit")
+    timing = timer.done()
+    timing.update({f"align_{k}": v for k, v in timing_align.items()})
+    res = RegistrationResult(T_bc, cov_bc, Y, cov_Y, fitness, rmse, overlap, converged, timing, final_cloud.points,
+                             ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint)
+    if not converged and cfg.raise_on_failure:
+        raise NotConvergedError(f"registration of {session.root} failed: {failure}")
+    return res
+
+
+def _starts(body_base: np.ndarray, ct: CTModel, cfg: RegistrationConfig) -> list[np.ndarray]:
+    """Set-up starts: the given one, or the supine prior for the known (else both) head directions."""
+    if cfg.T_base_ct_start is not None:
+        return [np.asarray(cfg.T_base_ct_start, float)]
+    up = np.asarray(cfg.up_base, float)
+    if cfg.head_base is not None:
+        return [setup_start(body_base, ct, np.asarray(cfg.head_base, float), up)]
+    # Unknown head direction: the scan's long horizontal axis, both ways.
+    c = body_base - body_base.mean(axis=0)
+    c_h = c - np.outer(c @ up, up)
+    w, V = np.linalg.eigh(c_h.T @ c_h)
+    axis = V[:, -1]
+    return [setup_start(body_base, ct, axis, up), setup_start(body_base, ct, -axis, up)]
+
+
+def _icp_covariance(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, dist_m: float) -> np.ndarray:
+    """Surface-only covariance (point-to-plane information), for the non-joint (paper) pipeline."""
+    from scipy.spatial import cKDTree
+
+    T_ct_base = inv_T(T_base_ct)
+    p = body_base @ T_ct_base[:3, :3].T + T_ct_base[:3, 3]
+    d, i = cKDTree(ct.points_ct).query(p, distance_upper_bound=dist_m)
+    ok = np.isfinite(d)
+    if ok.sum() < 10:
+        return np.full((6, 6), np.nan)
+    n = ct.normals_ct[i[ok]]
+    J = np.hstack([np.cross(n, p[ok]), -n])
+    r = np.einsum("ij,ij->i", n, p[ok] - ct.points_ct[i[ok]])
+    s2 = max(float(np.var(r)), 1e-8)
+    try:
+        return np.linalg.inv(J.T @ J / s2)
+    except np.linalg.LinAlgError:
+        return np.full((6, 6), np.nan)

@@ -1,0 +1,72 @@
+"""`registration.json`: what `ugrt register` writes and localisation reads (DESIGN.md contract)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..calib.result import _cov, _version
+from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, get, read_json
+from ..datasets.session import now_iso
+
+REGISTRATION_SCHEMA = "ugrt.registration/1"
+
+
+@dataclass
+class RegistrationRecord:
+    T_base_ct: np.ndarray
+    cov_T_base_ct: np.ndarray
+    T_flange_cam: np.ndarray
+    fitness: float
+    rmse_m: float
+    overlap: float
+    converged: bool
+    timing_s: dict[str, float]
+    cov_T_flange_cam: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+    failure: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+    created: str = field(default_factory=now_iso)
+
+    def to_json(self) -> dict:
+        d = {"schema": REGISTRATION_SCHEMA, "T_base_ct": self.T_base_ct, "cov_T_base_ct": self.cov_T_base_ct,
+             "cov_frame": "tangent [rot, trans] of T_base_ct, body (ct) frame",
+             "T_flange_cam": self.T_flange_cam, "cov_T_flange_cam": self.cov_T_flange_cam,
+             "fitness": self.fitness, "rmse_m": self.rmse_m, "overlap": self.overlap, "converged": self.converged,
+             "failure": self.failure, "timing_s": self.timing_s, "warnings": self.warnings,
+             "created": self.created, "ugrt_version": _version()}
+        d.update(self.extra)
+        return d
+
+
+def write_registration(path: Path | str, rec: RegistrationRecord) -> Path:
+    return atomic_write_json(path, rec.to_json())
+
+
+def read_registration(path: Path | str) -> RegistrationRecord:
+    path = Path(path)
+    d = read_json(path)
+    if get(d, "schema", path) != REGISTRATION_SCHEMA:
+        raise FormatError(path, "schema", f"expected {REGISTRATION_SCHEMA!r}, got {d.get('schema')!r}")
+    cov = _cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct")
+    timing = d.get("timing_s", {}) or {}
+    if not isinstance(timing, dict):
+        raise FormatError(path, "timing_s", "expected an object of stage -> seconds")
+    known = {"schema", "T_base_ct", "cov_T_base_ct", "cov_frame", "T_flange_cam", "cov_T_flange_cam", "fitness",
+             "rmse_m", "overlap", "converged", "failure", "timing_s", "warnings", "created", "ugrt_version"}
+    conv = get(d, "converged", path)
+    if not isinstance(conv, bool):
+        raise FormatError(path, "converged", f"expected true or false, got {conv!r}")
+    return RegistrationRecord(
+        T_base_ct=as_pose(get(d, "T_base_ct", path), path, "T_base_ct"), cov_T_base_ct=cov,
+        T_flange_cam=as_pose(get(d, "T_flange_cam", path), path, "T_flange_cam", 1.0),
+        fitness=as_float(get(d, "fitness", path), path, "fitness", lo=0.0, hi=1.0),
+        rmse_m=as_float(get(d, "rmse_m", path), path, "rmse_m", lo=0.0),
+        overlap=as_float(get(d, "overlap", path), path, "overlap", lo=0.0, hi=1.0),
+        converged=conv, timing_s={str(k): float(v) for k, v in timing.items()},
+        cov_T_flange_cam=_cov(d.get("cov_T_flange_cam"), path, "cov_T_flange_cam"),
+        warnings=[str(w) for w in d.get("warnings", [])], failure=str(d.get("failure", "")),
+        extra={k: v for k, v in d.items() if k not in known}, created=str(d.get("created", "")))

@@ -1,0 +1,154 @@
+"""Depth + colour frames to coloured point clouds in the depth optical frame, and burst fusion.
+
+A burst is 10-15 frames taken at one arm station. The paper keeps the "best" one; fusing all of
+them per pixel lowers the temporal noise by ~sqrt(n) (median: ~sqrt(n / 1.57)) and fills
+dropouts, so `fuse_burst(method="weighted")` is the default and "best" stays as the baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..datasets.session import StreamIntrinsics
+from ..robot.errors import DegenerateError
+
+FUSION_METHODS = ("weighted", "median", "best")
+
+
+@dataclass
+class Cloud:
+    """Points (N x 3, metres) in the frame its name says, with optional colours (N x 3, 0..1 RGB)."""
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    sigma_m: np.ndarray | None = None  # per-point depth std (after fusion), when known
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def select(self, mask_or_index: np.ndarray) -> "Cloud":
+        return Cloud(self.points[mask_or_index],
+                     None if self.colors is None else self.colors[mask_or_index],
+                     None if self.sigma_m is None else self.sigma_m[mask_or_index])
+
+
+@dataclass
+class FusedDepth:
+    depth_m: np.ndarray       # H x W, 0 where no data
+    sigma_m: np.ndarray       # H x W per-pixel std of the fused value (0 where no data)
+    n_valid: np.ndarray       # H x W number of frames that contributed
+    frame_index: int | None = None  # for "best": which frame was kept
+
+
+def d435_sigma_z(z_m: np.ndarray, fx_px: float, baseline_m: float = 0.050, subpixel: float = 0.08) -> np.ndarray:
+    """Single-frame RMS depth noise of an active stereo camera: z^2 * subpixel / (f * B)."""
+    return np.asarray(z_m) ** 2 * subpixel / (fx_px * baseline_m)
+
+
+def check_depth(depth_m: np.ndarray, what: str = "depth image") -> np.ndarray:
+    """Refuse depth that cannot give a cloud (empty, all zero, all NaN) with a clear message."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    if d.ndim != 2 or d.size == 0:
+        raise DegenerateError(f"{what}: expected a non-empty 2-D depth image, got shape {d.shape}")
+    valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        raise DegenerateError(f"{what}: no valid depth (all pixels are zero or NaN); "
+                              "check the camera exposure, range and depth units")
+    return np.where(valid, d, 0.0).astype(np.float32)
+
+
+def fuse_burst(depths_m: list[np.ndarray], method: str = "weighted", fx_px: float = 424.0,
+               min_valid_fraction: float = 0.5) -> FusedDepth:
+    """Fuse a burst of depth frames (same station) per pixel.
+
+    - "median": temporal median of the valid samples.
+    - "weighted": inverse-variance weighted mean of the samples within 3 sigma of the median
+      (sigma from the stereo noise model at that depth), which rejects flying pixels and is
+      ~1.25x more efficient than the median on Gaussian noise.
+    - "best": the paper's choice: the single frame with the most valid pixels.
+    A pixel needs valid data in at least `min_valid_fraction` of the frames (flickering pixels
+    at edges and grazing angles are the unreliable ones).
+    """
+    if method not in FUSION_METHODS:
+        raise ValueError(f"fusion method must be one of {FUSION_METHODS}, got {method!r}")
+    if not depths_m:
+        raise DegenerateError("burst has no depth frames")
+    shapes = {np.shape(d) for d in depths_m}
+    if len(shapes) != 1:
+        raise DegenerateError(f"burst frames differ in size: {sorted(shapes)}")
+    stack = np.stack([np.asarray(d, dtype=np.float32) for d in depths_m])
+    valid = np.isfinite(stack) & (stack > 0)
+    if not valid.any():
+        raise DegenerateError("burst: no valid depth in any frame (all pixels zero or NaN)")
+    n = stack.shape[0]
+    if method == "best":
+        k = int(np.argmax(valid.reshape(n, -1).sum(axis=1)))
+        d = np.where(valid[k], stack[k], 0.0).astype(np.float32)
+        sig = np.where(valid[k], d435_sigma_z(d, fx_px), 0.0).astype(np.float32)
+        return FusedDepth(d, sig, valid[k].astype(np.int32), k)
+
+    data = np.where(valid, stack, np.nan)
+    count = valid.sum(axis=0)
+    enough = count >= max(1, int(np.ceil(min_valid_fraction * n)))
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(data, axis=0)
+    med = np.where(enough, med, np.nan)
+    sigma1 = d435_sigma_z(np.nan_to_num(med), fx_px)
+    if method == "median":
+        fused = med
+        std = 1.2533 * sigma1 / np.sqrt(np.maximum(count, 1))
+        used = count
+    else:
+        # Equal-depth samples have equal model variance, so the weights only matter through the
+        # inlier gate; the 1 mm floor keeps quantised (1 mm units) depth from gating everything.
+        gate = 3.0 * np.maximum(sigma1, 1e-3)
+        inl = valid & (np.abs(stack - med[None]) <= gate[None])
+        w = inl / np.maximum(sigma1, 1e-6)[None] ** 2
+        wsum = w.sum(axis=0)
+        with np.errstate(all="ignore"):
+            fused = np.where(wsum > 0, (w * np.nan_to_num(stack)).sum(axis=0) / np.maximum(wsum, 1e-30), np.nan)
+        used = inl.sum(axis=0)
+        std = sigma1 / np.sqrt(np.maximum(used, 1))
+        fused = np.where(enough & (used > 0), fused, np.nan)
+    ok = np.isfinite(fused)
+    if not ok.any():
+        raise DegenerateError(f"burst: no pixel is valid in at least {min_valid_fraction:.0%} of the {n} frames")
+    return FusedDepth(np.where(ok, fused, 0.0).astype(np.float32), np.where(ok, std, 0.0).astype(np.float32),
+                      np.where(ok, used, 0).astype(np.int32))
+
+
+def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.ndarray | None = None,
+                   depth_scale: float = 1.0, depth_offset_m: float = 0.0, z_range_m: tuple[float, float] = (0.15, 2.0),
+                   sigma_m: np.ndarray | None = None, stride: int = 1) -> Cloud:
+    """Back-project a depth image (metres) through pinhole intrinsics into the camera frame.
+
+    The calibrated depth model `z_true = scale * z + offset` is applied first. Lens distortion of the
+    depth stream is ignored (the D435i reports zero coefficients for it); `stride` sub-samples pixels.
+    """
+    d = check_depth(depth_m)
+    if d.shape != (intr.height, intr.width):
+        raise DegenerateError(f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics say "
+                              f"{intr.width}x{intr.height}")
+    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
+    z = d[::stride, ::stride]
+    valid = z > 0
+    z = np.where(valid, depth_scale * z + depth_offset_m, 0.0)
+    valid &= (z >= z_range_m[0]) & (z <= z_range_m[1])
+    if not valid.any():
+        raise DegenerateError(f"no depth inside the working range {z_range_m[0]}-{z_range_m[1]} m")
+    zz, uu, vv = z[valid], u[valid], v[valid]
+    x = (uu - intr.cx) / intr.fx * zz
+    y = (vv - intr.cy) / intr.fy * zz
+    pts = np.column_stack([x, y, zz]).astype(np.float64)
+    colors = None
+    if color_bgr is not None:
+        c = np.asarray(color_bgr)
+        if c.shape[:2] == d.shape:
+            colors = c[::stride, ::stride][valid][:, ::-1].astype(np.float64) / 255.0
+    sig = None if sigma_m is None else np.asarray(sigma_m)[::stride, ::stride][valid].astype(np.float64) * depth_scale
+    return Cloud(pts, colors, sig)

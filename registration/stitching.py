@@ -1,0 +1,166 @@
+"""Multiview stitching of per-view clouds into one body cloud in the base frame.
+
+kiss-icp (default): each view starts at its forward-kinematics pose T_base_flange @ T_flange_cam
+and is aligned to a VoxelHashMap of the views before it with kiss-icp's point-to-point ICP and
+robust kernel, at RGBD scale (voxels of a few mm, correspondences within ~1.5 cm, and a map
+that is never pruned by distance). The per-view correction T_est @ T_fk^-1 says how far the arm
+and hand-eye chain was off. Corrections beyond a bound are refused (the FK pose is kept): a
+large jump means the overlap was too small to trust, not that the arm is 2 cm off.
+
+Pairwise FPFH + RANSAC + ICP (Open3D) is the paper's stitching, kept as the baseline.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from ..robot.transforms import inv_T, rotation_angle
+from .filters import to_o3d
+from .rgbd import Cloud
+
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class StitchConfig:
+    method: str = "kiss"                 # "kiss" or "fpfh" (paper baseline) or "none" (FK only)
+    map_voxel_m: float = 0.003
+    max_points_per_voxel: int = 4
+    max_distance_m: float = 100.0        # kiss-icp prunes map points this far from the sensor: never here
+    source_voxel_m: float = 0.005
+    max_correspondence_m: float = 0.015
+    kernel_m: float = 0.002
+    max_iterations: int = 100
+    convergence: float = 1e-4
+    max_threads: int = 1
+    max_correction_m: float = 0.02
+    max_correction_deg: float = 5.0
+    output_voxel_m: float = 0.0015       # merged body cloud
+    fpfh_voxel_m: float = 0.005          # baseline only
+
+
+@dataclass
+class StitchResult:
+    cloud_base: Cloud
+    T_base_cam: list[np.ndarray]
+    corrections: list[np.ndarray]        # T_base_cam_est @ inv(T_base_cam_fk), per view
+    timing_s: float
+    warnings: list[str] = field(default_factory=list)
+    view_index: np.ndarray | None = None  # per point of cloud_base (before merging voxels): not kept
+
+
+def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _check(T_est: np.ndarray, T_fk: np.ndarray, cfg: StitchConfig, view: int, warnings: list[str]) -> np.ndarray:
+    C = T_est @ inv_T(T_fk)
+    ang = float(np.degrees(rotation_angle(C[:3, :3])))
+    # translation of the correction measured at the view's own points is what matters; the
+    # centre of the camera is a fair proxy at 0.3-0.6 m range
+    dt = float(np.linalg.norm(T_est[:3, 3] - T_fk[:3, 3]))
+    if ang > cfg.max_correction_deg or dt > cfg.max_correction_m:
+        warnings.append(f"view {view}: stitching correction {dt * 1e3:.1f} mm / {ang:.1f} deg beyond the bound; "
+                        "kept the forward-kinematics pose")
+        return T_fk
+    return T_est
+
+
+def merge(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float) -> Cloud:
+    pts = np.vstack([_transform(T, c.points) for c, T in zip(clouds_cam, T_base_cam)])
+    cols = None
+    if all(c.colors is not None for c in clouds_cam):
+        cols = np.vstack([c.colors for c in clouds_cam])
+    pc = to_o3d(pts, colors=cols)
+    if voxel_m > 0:
+        pc = pc.voxel_down_sample(voxel_m)
+    return Cloud(np.asarray(pc.points), np.asarray(pc.colors) if cols is not None else None)
+
+
+def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None) -> StitchResult:
+    from kiss_icp.mapping import VoxelHashMap
+    from kiss_icp.registration import Registration
+
+    cfg = cfg or StitchConfig()
+    t0 = time.perf_counter()
+    vmap = VoxelHashMap(voxel_size=cfg.map_voxel_m, max_distance=cfg.max_distance_m,
+                        max_points_per_voxel=cfg.max_points_per_voxel)
+    icp = Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=cfg.convergence,
+                       max_num_threads=cfg.max_threads)
+    # Start from the view nearest the middle of the scan: it overlaps most others.
+    order = _order_by_centrality(T_base_cam_fk)
+    est: dict[int, np.ndarray] = {}
+    warnings: list[str] = []
+    for n, v in enumerate(order):
+        src = np.asarray(to_o3d(clouds_cam[v].points).voxel_down_sample(cfg.source_voxel_m).points)
+        T_fk = np.asarray(T_base_cam_fk[v], float)
+        if n == 0:
+            T = T_fk
+        else:
+            T = icp.align_points_to_map(src, vmap, T_fk, cfg.max_correspondence_m, cfg.kernel_m)
+            T = _check(np.asarray(T), T_fk, cfg, v, warnings)
+        est[v] = T
+        vmap.update(src, T)
+    T_list = [est[v] for v in range(len(clouds_cam))]
+    t1 = time.perf_counter()
+    cloud = merge(clouds_cam, T_list, cfg.output_voxel_m)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings)
+
+
+def _order_by_centrality(T_list: list[np.ndarray]) -> list[int]:
+    c = np.array([T[:3, 3] for T in T_list])
+    first = int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))
+    rest = sorted((i for i in range(len(T_list)) if i != first), key=lambda i: np.linalg.norm(c[i] - c[first]))
+    return [first, *rest]
+
+
+def stitch_pairwise_fpfh(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,
+                         seed: int = 0) -> StitchResult:
+    """The paper's stitching: each view to the previous ones by FPFH + RANSAC, then point-to-plane ICP."""
+    cfg = cfg or StitchConfig(method="fpfh")
+    t0 = time.perf_counter()
+    vs = cfg.fpfh_voxel_m
+    param_n = o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * vs, max_nn=30)
+    param_f = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * vs, max_nn=100)
+    o3d.utility.random.seed(seed)
+    T_list: list[np.ndarray] = [np.asarray(T_base_cam_fk[0], float)]
+    acc = to_o3d(_transform(T_list[0], clouds_cam[0].points)).voxel_down_sample(vs)
+    acc.estimate_normals(param_n)
+    warnings: list[str] = []
+    for v in range(1, len(clouds_cam)):
+        T_fk = np.asarray(T_base_cam_fk[v], float)
+        src = to_o3d(_transform(T_fk, clouds_cam[v].points)).voxel_down_sample(vs)
+        src.estimate_normals(param_n)
+        res = reg.registration_ransac_based_on_feature_matching(
+            src, acc, reg.compute_fpfh_feature(src, param_f), reg.compute_fpfh_feature(acc, param_f), True, 1.5 * vs,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * vs)],
+            reg.RANSACConvergenceCriteria(100000, 0.999))
+        D = reg.registration_icp(src, acc, 2 * vs, res.transformation,
+                                 reg.TransformationEstimationPointToPlane()).transformation
+        T = _check(D @ T_fk, T_fk, cfg, v, warnings)
+        T_list.append(T)
+        add = to_o3d(_transform(T, clouds_cam[v].points)).voxel_down_sample(vs)
+        acc = (acc + add).voxel_down_sample(vs)
+        acc.estimate_normals(param_n)
+    t1 = time.perf_counter()
+    cloud = merge(clouds_cam, T_list, cfg.output_voxel_m)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings)
+
+
+def stitch(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None) -> StitchResult:
+    cfg = cfg or StitchConfig()
+    if cfg.method == "kiss":
+        return stitch_kiss(clouds_cam, T_base_cam_fk, cfg)
+    if cfg.method == "fpfh":
+        return stitch_pairwise_fpfh(clouds_cam, T_base_cam_fk, cfg)
+    if cfg.method == "none":
+        t0 = time.perf_counter()
+        T_list = [np.asarray(T, float) for T in T_base_cam_fk]
+        return StitchResult(merge(clouds_cam, T_list, cfg.output_voxel_m), T_list, [np.eye(4)] * len(T_list),
+                            time.perf_counter() - t0)
+    raise ValueError(f"stitch method must be 'kiss', 'fpfh' or 'none', got {cfg.method!r}")

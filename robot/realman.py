@@ -1,0 +1,291 @@
+"""The `Arm` protocol on the official Realman SDK (PyPI `robotic-arm`, `RoboticArm`).
+
+Moves are sent non-blocking and followed here by polling the controller: a blocking SDK call
+sits in C where Ctrl-C cannot reach it, while a Python loop can stop the arm on any error,
+timeout or interrupt. A motion counts as done only when the controller is idle AND the arm is
+at the commanded target; anything else stops the arm and raises `ArmError`.
+
+The driver connects only to the address in the URI (`realman://HOST:PORT`) and checks that the
+controller's DH table matches the kinematic model the plan was computed with.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .arm import ArmError, ArmState
+from .kinematics import RM65_6F, ArmModel
+from .transforms import T_to_pose6, inv_T, pose6_to_T, rotation_angle
+
+RETURN_CODES = {
+    1: "the controller refused the command (bad parameters, out of limits or unreachable)",
+    -1: "sending failed (connection lost?)",
+    -2: "no reply from the controller within the timeout",
+    -3: "the controller's reply could not be parsed",
+    -4: "arrival check failed (the device that arrived is not the arm)",
+    -5: "single-thread mode timeout",
+    -6: "the controller reported another device arrived",
+}
+
+_URI = re.compile(r"^realman://(?P<host>[A-Za-z0-9.\-]+|\[[0-9a-fA-F:]+\]):(?P<port>\d{1,5})/?$")
+_sdk_lock = threading.Lock()   # the SDK's global init is not thread-safe
+_sdk_ready = False
+
+
+@dataclass(frozen=True)
+class RealmanAddress:
+    host: str
+    port: int
+
+    @classmethod
+    def parse(cls, uri: str) -> "RealmanAddress":
+        m = _URI.match(uri.strip())
+        if not m:
+            raise ArmError(f"robot URI {uri!r}: expected realman://HOST:PORT (e.g. realman://192.168.1.18:8080)")
+        port = int(m["port"])
+        if not 0 < port < 65536:
+            raise ArmError(f"robot URI {uri!r}: port {port} out of range 1-65535")
+        return cls(m["host"].strip("[]"), port)
+
+
+def _sdk():
+    """Import the SDK lazily (it loads a C library) and initialise its threads once."""
+    global _sdk_ready
+    try:
+        from Robotic_Arm import rm_robot_interface as rm
+    except ImportError as e:   # pragma: no cover - robotic-arm is a dependency
+        raise ArmError(f"the official Realman SDK is not installed (pip install robotic-arm): {e}") from None
+    with _sdk_lock:
+        if not _sdk_ready:
+            rm.rm_init(rm.rm_thread_mode_e.RM_DUAL_MODE_E)
+            _sdk_ready = True
+    return rm
+
+
+class RealmanArm:
+    """A connected Realman controller. Create with `RealmanArm.connect("realman://HOST:PORT")`."""
+
+    POLL_S = 0.02
+    JOINT_TOL_RAD = np.radians(0.05)
+    POS_TOL_M = 0.2e-3
+    ROT_TOL_RAD = np.radians(0.1)
+
+    def __init__(self, sdk_arm, rm, address: RealmanAddress, model: ArmModel, timeout_s: float):
+        self._arm = sdk_arm
+        self._rm = rm
+        self.address = address
+        self.model = model
+        self.model_name = model.name
+        self.timeout_s = timeout_s
+        self._tool_name = "Arm_Tip"
+        self._T_flange_tool = np.eye(4)
+        self._closed = False
+        self.last_stop_ok: bool | None = None
+
+    # ---- connect / close ---------------------------------------------------------------
+
+    @classmethod
+    def connect(cls, uri: str, model: ArmModel | None = None, timeout_s: float = 1.0) -> "RealmanArm":
+        address = RealmanAddress.parse(uri)
+        rm = _sdk()
+        sdk_arm = rm.RoboticArm()          # no mode: the threads were started once by _sdk()
+        sdk_arm.rm_set_timeout(int(timeout_s * 1000))
+        handle = sdk_arm.rm_create_robot_arm(address.host, address.port, level=3)
+        if handle.id == -1:
+            raise ArmError(f"could not connect to the Realman controller at {address.host}:{address.port} "
+                           "(is it on, and is this its address?)")
+        self = cls(sdk_arm, rm, address, model or RM65_6F, timeout_s)
+        try:
+            self._check_model()
+            ret, tool = sdk_arm.rm_get_current_tool_frame()
+            if ret == 0:
+                self._tool_name = str(tool.get("name", "Arm_Tip"))
+                self._T_flange_tool = pose6_to_T(tool["pose"])
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _check_model(self) -> None:
+        """Refuse a controller whose kinematics differ from ours: every plan would be off."""
+        ret, info = self._arm.rm_get_robot_info()
+        ret_dh, dh = self._arm.rm_get_DH_data()
+        if ret_dh != 0:
+            raise ArmError(f"controller {self.address.host}:{self.address.port}: could not read its DH table "
+                           f"({RETURN_CODES.get(ret_dh, ret_dh)})")
+        d = np.asarray(dh["d"][: self.model.dof], dtype=float)
+        a = np.asarray(dh["a"][: self.model.dof], dtype=float)
+        ours_d = np.array([r.d_m for r in self.model.dh])
+        ours_a = np.array([r.a_prev_m for r in self.model.dh])
+        if not (np.allclose(d, ours_d, atol=1e-4) and np.allclose(a, ours_a, atol=1e-4)):
+            raise ArmError(f"controller {self.address.host}:{self.address.port}: its DH table (d={d.tolist()}, "
+                           f"a={a.tolist()}) is not the {self.model.name} model ugrt plans with")
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self._arm.rm_delete_robot_arm()
+            except Exception:
+                pass
+
+    def __enter__(self) -> "RealmanArm":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---- protocol ----------------------------------------------------------------------
+
+    def _fail(self, what: str, ret: int | None = None, detail: str = "") -> ArmError:
+        """Stop the arm, then build the error to raise."""
+        self.stop()
+        why = RETURN_CODES.get(ret, f"SDK return code {ret}") if ret is not None else ""
+        msg = f"{what} ({self.address.host}:{self.address.port}): " + "; ".join(x for x in (why, detail) if x)
+        stop = "arm stopped" if self.last_stop_ok else "STOP COMMAND NOT CONFIRMED - use the emergency stop"
+        return ArmError(f"{msg} ({stop})")
+
+    def state(self) -> ArmState:
+        ret, st = self._arm.rm_get_current_arm_state()
+        if ret != 0:
+            raise self._fail("reading the arm state", ret)
+        q = np.radians(np.asarray(st["joint"][: self.model.dof], dtype=float))
+        T_base_tool = pose6_to_T(st["pose"])
+        errs = []
+        for e in st.get("err", {}).get("err", []):
+            try:
+                errs.append(int(str(e), 0))
+            except ValueError:
+                errs.append(-1)
+        return ArmState(joints_rad=q, T_base_flange=T_base_tool @ inv_T(self._T_flange_tool), error_codes=errs)
+
+    @staticmethod
+    def _v_percent(speed_frac: float) -> int:
+        if not np.isfinite(speed_frac) or speed_frac <= 0:
+            raise ArmError(f"speed fraction {speed_frac} must be in (0, 1]")
+        return int(np.clip(round(speed_frac * 100), 1, 100))
+
+    def move_joints(self, q_rad: np.ndarray, speed_frac: float, block: bool = True) -> None:
+        q = np.asarray(q_rad, dtype=float).reshape(-1)
+        if q.shape != (self.model.dof,) or not np.all(np.isfinite(q)):
+            raise ArmError(f"move_joints: expected {self.model.dof} finite joint angles, got {q_rad!r}")
+        if not self.model.within_limits(q):
+            raise ArmError(f"move_joints: target {np.degrees(q).round(2).tolist()} deg is outside the joint limits")
+        v = self._v_percent(speed_frac)
+        q_now = self.state().joints_rad
+        ret = self._arm.rm_movej(np.degrees(q).tolist(), v, 0, 0, 0)
+        if ret != 0:
+            raise self._fail("movej", ret)
+        if block:
+            t_est = float(np.max(np.abs(q - q_now) / (self.model.max_speed_rad_s * v / 100.0))) / 0.8
+            self._wait(lambda st: np.max(np.abs(st.joints_rad - q)) <= self.JOINT_TOL_RAD, "movej", t_est)
+
+    def move_linear(self, T_base_tool: np.ndarray, speed_frac: float, block: bool = True) -> None:
+        T = np.asarray(T_base_tool, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ArmError("move_linear: expected a finite 4x4 pose")
+        v = self._v_percent(speed_frac)
+        T_now = self.state().T_base_flange @ self._T_flange_tool
+        ret = self._arm.rm_movel(T_to_pose6(T).tolist(), v, 0, 0, 0)
+        if ret != 0:
+            raise self._fail("movel", ret)
+        if block:
+            t_est = float(np.linalg.norm(T[:3, 3] - T_now[:3, 3])) / (0.25 * v / 100.0) / 0.8
+
+            def arrived(st: ArmState) -> bool:
+                T_tool = st.T_base_flange @ self._T_flange_tool
+                return (np.linalg.norm(T_tool[:3, 3] - T[:3, 3]) <= self.POS_TOL_M
+                        and rotation_angle(T_tool[:3, :3].T @ T[:3, :3]) <= self.ROT_TOL_RAD)
+            self._wait(arrived, "movel", t_est)
+
+    def _wait(self, arrived, what: str, t_est_s: float) -> None:
+        """Poll until the controller is idle; then the arm must be at the target."""
+        deadline = time.monotonic() + 3.0 * t_est_s + 3.0
+        t0 = time.monotonic()
+        seen_moving = False
+        try:
+            while True:
+                # The state query first: its timeout is the short global one, so a lost link shows
+                # within one timeout (the trajectory query waits about a second on its own).
+                self.state()
+                traj = self._arm.rm_get_arm_current_trajectory()
+                ret = traj.get("return_code", -3)
+                if ret != 0:
+                    raise self._fail(f"{what}: following the motion", ret)
+                if traj.get("trajectory_type", 0) != 0:
+                    seen_moving = True
+                else:
+                    st = self.state()   # read after the controller said idle
+                    if arrived(st):
+                        return
+                    # A controller may report idle for a moment before the trajectory starts.
+                    if seen_moving or time.monotonic() - t0 > 0.5:
+                        raise self._fail(f"{what}: the motion ended short of its target",
+                                         detail=f"arm at {np.degrees(st.joints_rad).round(2).tolist()} deg")
+                if time.monotonic() > deadline:
+                    raise self._fail(f"{what}: the motion did not finish within {deadline - t0:.1f} s")
+                time.sleep(self.POLL_S)
+        except KeyboardInterrupt:
+            self.stop()
+            raise
+
+    def set_tool(self, name: str, T_flange_tool: np.ndarray, payload_kg: float = 0.0) -> None:
+        if not re.fullmatch(r"[A-Za-z0-9_]{1,10}", name):
+            raise ArmError(f"tool name {name!r}: 1-10 letters, digits or '_' (a controller limit)")
+        T = np.asarray(T_flange_tool, dtype=float)
+        pose = T_to_pose6(T).tolist()
+        frame = self._rm.rm_frame_t(name, pose, float(payload_kg), 0.0, 0.0, 0.0)
+        ret = self._arm.rm_set_manual_tool_frame(frame)
+        if ret == 1:   # the name exists already on the controller: update it instead
+            ret = self._arm.rm_update_tool_frame(frame)
+        if ret != 0:
+            raise self._fail(f"setting tool frame {name!r}", ret)
+        ret = self._arm.rm_change_tool_frame(name)
+        if ret != 0:
+            raise self._fail(f"switching to tool frame {name!r}", ret)
+        self._tool_name = name
+        self._T_flange_tool = T.copy()
+
+    def stop(self) -> None:
+        """`rm_set_arm_stop`; if the SDK link is down, a fresh connection to the same address."""
+        try:
+            self.last_stop_ok = self._arm.rm_set_arm_stop() == 0
+        except Exception:
+            self.last_stop_ok = False
+        if not self.last_stop_ok:
+            self.last_stop_ok = raw_stop(self.address, timeout_s=max(self.timeout_s, 0.5))
+
+
+def raw_stop(address: RealmanAddress, timeout_s: float = 1.0) -> bool:
+    """Send `set_arm_stop` on a new TCP connection and wait for `arm_stop: true`.
+
+    Independent of the SDK's state (its socket may be the thing that failed).
+    """
+    deadline = time.monotonic() + timeout_s
+    try:
+        with socket.create_connection((address.host, address.port), timeout=timeout_s) as s:
+            s.sendall(b'{"command":"set_arm_stop"}\r\n')
+            buf = b""
+            while time.monotonic() < deadline:
+                s.settimeout(max(deadline - time.monotonic(), 0.01))
+                chunk = s.recv(4096)
+                if not chunk:
+                    return False
+                buf += chunk
+                for line in buf.split(b"\r\n"):
+                    try:
+                        msg = json.loads(line)
+                    except ValueError:
+                        continue
+                    if isinstance(msg, dict) and msg.get("command") == "set_arm_stop":
+                        return bool(msg.get("arm_stop"))
+    except OSError:
+        return False
+    return False

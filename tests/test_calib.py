@@ -1,0 +1,283 @@
+"""Calibration: factors, classical baselines, the graph, observability, inputs and outputs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import gtsam
+import numpy as np
+import pytest
+from gtsam.utils.numerical_derivative import numericalDerivative11
+
+from ugrt.calib import keys as K
+from ugrt.calib.classical import CLASSICAL_METHODS, board_pose_pnp, solve_classical
+from ugrt.calib.detection import detect
+from ugrt.calib.factors import FactorKeys, depth_factor, reprojection_factor
+from ugrt.calib.graph import GraphConfig, build_calibration_graph
+from ugrt.calib.intrinsics import calibrate
+from ugrt.calib.observability import check_observability
+from ugrt.calib.observations import StationObservation
+from ugrt.calib.pipeline import CalibConfig, calibrate_pose_pairs, calibrate_session
+from ugrt.calib.poses_io import read_pose_pairs
+from ugrt.calib.result import read_calibration
+from ugrt.calib.synthetic import camera_poses_around, project, render_view, write_synthetic_session
+from ugrt.calib.targets import make_target
+from ugrt.calib.uncertainty import ellipsoid_mahalanobis2
+from ugrt.datasets.session import BoardSpec, read_session
+from ugrt.robot.errors import DegenerateError, UgrtError
+from ugrt.robot.transforms import T_to_quat_xyzw, inv_T, make_T, pose_error, rot_x, rot_z
+
+KP = np.array([615.0, 612.0, 321.0, 239.0])
+KM = np.array([[KP[0], 0, KP[2]], [0, KP[1], KP[3]], [0, 0, 1]])
+MOUNTS = ("eye-in-hand", "eye-to-hand")
+
+
+def _tangent_error(T_est: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
+    return gtsam.Pose3.Logmap(gtsam.Pose3(T_ref).between(gtsam.Pose3(T_est)))
+
+
+# ---- synthetic corner projections (no images) ------------------------------------------
+
+def _world(mount: str, n: int, seed: int, noise_px: float):
+    rng = np.random.default_rng(seed)
+    t = make_target(BoardSpec())
+    X = make_T(rot_z(1.58) @ rot_x(0.03), [0.03, -0.06, 0.045])
+    W = make_T(rot_x(np.pi) @ rot_z(0.4), [0.45, -0.1, 0.05]) if mount == "eye-in-hand" else make_T(np.eye(3), [-0.13, -0.09, 0.01])
+    if mount == "eye-to-hand":
+        X = make_T(rot_x(np.deg2rad(-150)), [0.6, 0.35, 0.55])
+    obs = []
+    for i, T_bc in enumerate(camera_poses_around(np.array([0.135, 0.09, 0]), n, rng)):
+        T_cb = inv_T(T_bc)
+        F = W @ T_bc @ inv_T(X) if mount == "eye-in-hand" else X @ T_cb @ inv_T(W)
+        uv = project(KM, T_cb, t.corners_board) + rng.normal(0, noise_px, (40, 2))
+        T_pnp = board_pose_pnp(t.corners_board, uv, KM, np.zeros(5)) if noise_px > 0 else T_cb
+        obs.append(StationObservation(i, F, T_pnp, np.arange(40), t.corners_board, uv))
+    return t, X, W, obs
+
+
+@pytest.mark.parametrize("mount", MOUNTS)
+def test_reprojection_and_depth_jacobians_match_numerical(mount):
+    rng = np.random.default_rng(3)
+    t, X, W, obs = _world(mount, 3, 1, 0.0)
+    o = obs[0]
+    v = gtsam.Values()
+    he, tg = (K.T_FLANGE_CAM, K.T_BASE_BOARD) if mount == "eye-in-hand" else (K.T_BASE_CAM, K.T_FLANGE_BOARD)
+    v.insert(he, gtsam.Pose3(X))
+    v.insert(tg, gtsam.Pose3(W))
+    v.insert(K.T_BASE_FLANGE(0), gtsam.Pose3(o.T_base_flange).retract(rng.normal(0, 1e-3, 6)))
+    v.insert(K.INTRINSICS, KP * 1.01)
+    v.insert(K.BOARD_SCALE, 1.003)
+    v.insert(K.DEPTH, np.array([1.01, 0.002]))
+    fk = FactorKeys(he, tg, K.T_BASE_FLANGE(0), K.INTRINSICS, K.BOARD_SCALE)
+    rays = np.c_[rng.uniform(-0.3, 0.3, (9, 2)), np.ones(9)]
+    factors = [
+        (reprojection_factor(mount, fk, o.T_base_flange, KP, o.points_board, o.pixels + 0.5, 0.5, None),
+         [he, tg, K.T_BASE_FLANGE(0), K.INTRINSICS, K.BOARD_SCALE], 0.5),
+        (depth_factor(mount, FactorKeys(he, tg, K.T_BASE_FLANGE(0)), K.DEPTH, o.T_base_flange, rays,
+                      rng.uniform(0.3, 0.5, 9), np.full(9, 1e-3), None, origin_cam=np.array([0.015, 0, 0])),
+         [he, tg, K.T_BASE_FLANGE(0), K.DEPTH], 1.0),
+    ]
+    for f, keys, sigma in factors:
+        A, _ = f.linearize(v).jacobian()
+        num = []
+        for key in keys:
+            if key == K.BOARD_SCALE:
+                def h(x):
+                    vv = gtsam.Values(v)
+                    vv.update(key, float(np.ravel(x)[0]))
+                    return f.unwhitenedError(vv)
+                x0 = v.atDouble(key)
+                num.append(((h(x0 + 1e-7) - h(x0 - 1e-7)) / 2e-7)[:, None])
+                continue
+            x0 = v.atPose3(key) if key in (he, tg, K.T_BASE_FLANGE(0)) else v.atVector(key)
+
+            def h(x, key=key):
+                vv = gtsam.Values(v)
+                vv.update(key, x)
+                return f.unwhitenedError(vv)
+            num.append(numericalDerivative11(h, x0, 1e-6))
+        N = np.hstack(num) / sigma
+        assert A.shape == N.shape
+        assert np.abs(A - N).max() <= 1e-5 * max(1.0, np.abs(N).max())
+
+
+@pytest.mark.parametrize("mount", MOUNTS)
+def test_exact_recovery_on_ideal_projections(mount):
+    t, X, W, obs = _world(mount, 10, 2, 0.0)
+    for m in CLASSICAL_METHODS:
+        r = solve_classical(m, mount, [o.T_base_flange for o in obs], [o.T_cam_board for o in obs])
+        dr, dt = pose_error(r.T_hand_eye, X)
+        assert dr < 1e-6 and dt < 1e-6, m
+        dr, dt = pose_error(r.T_world_target, W)
+        assert dr < 1e-6 and dt < 1e-6, m
+    cg = build_calibration_graph(obs, KP, t, mount, GraphConfig(estimate_noise=False))
+    sol = cg.optimize()
+    assert sol.converged
+    dr, dt = pose_error(sol.pose(cg.hand_eye_key), X)
+    assert dr < 1e-9 and dt < 1e-9
+    assert abs(sol.scalar(K.BOARD_SCALE) - 1.0) < 1e-9
+
+
+def test_graph_beats_classical_and_covariance_is_consistent():
+    """Over seeds with corner noise: graph error smaller than every classical method's, Mahalanobis chi2-like."""
+    d2, err_graph, err_best = [], [], []
+    for seed in range(8):
+        t, X, W, obs = _world("eye-in-hand", 15, 100 + seed, 0.3)
+        cg = build_calibration_graph(obs, KP, t, "eye-in-hand", GraphConfig())
+        sol = cg.optimize()
+        err_graph.append(pose_error(sol.pose(K.T_FLANGE_CAM), X)[1])
+        err_best.append(min(pose_error(c.result.T_hand_eye, X)[1] for c in cg.classical.values() if c.result is not None))
+        d2.append(ellipsoid_mahalanobis2(sol.covariance(K.T_FLANGE_CAM), _tangent_error(sol.pose(K.T_FLANGE_CAM), X)))
+        assert abs(cg.sigma_px - 0.3) < 0.03     # noise re-estimated from the residuals
+    assert np.median(err_graph) < 0.6 * np.median(err_best)
+    assert 2.0 < np.mean(d2) < 12.0              # E[chi2(6)] = 6
+
+
+# ---- rendered sessions ---------------------------------------------------------------
+
+@pytest.fixture(scope="session")
+def eih_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("calib_eih") / "session"
+    world = write_synthetic_session(root, 12, seed=5, mount="eye-in-hand", depth_scale=1.012, depth_offset_m=0.0015)
+    return root, world
+
+
+@pytest.fixture(scope="session")
+def eth_session(tmp_path_factory):
+    root = tmp_path_factory.mktemp("calib_eth") / "session"
+    world = write_synthetic_session(root, 10, seed=6, mount="eye-to-hand", depth=False)
+    return root, world
+
+
+def test_session_eye_in_hand_graph(eih_session):
+    root, world = eih_session
+    run = calibrate_session(read_session(root), "graph")
+    cal = run.calibration
+    dr, dt = pose_error(cal.T_flange_cam, world.T_hand_eye)
+    assert np.rad2deg(dr) < 0.02 and dt < 0.1e-3
+    assert cal.cov_T_flange_cam.shape == (6, 6)
+    assert ellipsoid_mahalanobis2(cal.cov_T_flange_cam, _tangent_error(cal.T_flange_cam, world.T_hand_eye)) < 22.5
+    assert abs(cal.depth_scale - 1.012) < 0.001
+    assert abs(cal.depth_offset_m - 0.0015) < 0.5e-3
+    assert len(cal.stations_used) == 12 and len(cal.per_station) == 12
+    assert all(r["rms_px"] < 0.3 and "depth_rms_m" in r for r in cal.per_station)
+    assert run.timing_s["solve"] < 5.0
+
+
+def test_session_eye_to_hand_board_on_flange(eth_session):
+    root, world = eth_session
+    s = read_session(root)
+    assert s.info.mount == "eye-to-hand"
+    run = calibrate_session(s, "all")
+    cal = run.calibration
+    assert cal.T_flange_cam is None and cal.cov_T_base_cam.shape == (6, 6)
+    dr, dt = pose_error(cal.T_base_cam, world.T_hand_eye)
+    assert np.rad2deg(dr) < 0.02 and dt < 0.1e-3
+    dr, dt = pose_error(np.asarray(cal.extra["T_flange_board"]), world.T_world_target)
+    assert np.rad2deg(dr) < 0.05 and dt < 0.2e-3
+    assert {r.method for r in run.methods} == {"graph", *CLASSICAL_METHODS}
+
+
+def test_degenerate_rotations_about_one_axis_refused(tmp_path):
+    # camera rolls about its optical axis only: all relative rotations share one axis
+    base = camera_poses_around(np.array([0.135, 0.09, 0]), 1, np.random.default_rng(0), cone_deg=1, roll_deg=0)[0]
+    sets = [base @ make_T(rot_z(np.deg2rad(a)), [0.01 * np.cos(a), 0.01 * np.sin(a), 0.0]) for a in np.linspace(-40, 40, 8)]
+    root = tmp_path / "session"
+    write_synthetic_session(root, seed=1, depth=False, station_sets=sets)
+    with pytest.raises(DegenerateError, match="one axis") as e:
+        calibrate_session(read_session(root))
+    assert "add stations rotated about flange" in str(e.value)
+    rep = check_observability([w for w in read_session(root).stations and [s.T_base_flange for s in read_session(root).stations]])
+    assert rep.axis_spread < 0.05 and not rep.ok
+
+
+def test_bad_images_skipped_with_warning_then_refused(eih_session, tmp_path):
+    import shutil
+    src, _ = eih_session
+    root = tmp_path / "session"
+    shutil.copytree(src, root)
+    (root / "calib" / "000_color.png").write_bytes(b"not a png")
+    cv2.imwrite(str(root / "calib" / "001_color.png"), np.full((480, 640, 3), 128, np.uint8))
+    run = calibrate_session(read_session(root), "tsai")
+    assert 0 not in run.calibration.stations_used and 1 not in run.calibration.stations_used
+    assert any("station 0" in w and "not a readable image" in w for w in run.warnings)
+    assert any("station 1" in w and "no board" in w for w in run.warnings)
+    for i in range(2, 7):
+        (root / "calib" / f"{i:03d}_color.png").unlink()
+    with pytest.raises(DegenerateError, match="only 5 of 12 stations"):
+        calibrate_session(read_session(root))
+
+
+# ---- detection and intrinsics ---------------------------------------------------------
+
+def test_detection_charuco_chessboard_and_rejection():
+    rng = np.random.default_rng(0)
+    T_cb = inv_T(camera_poses_around(np.array([0.105, 0.075, 0]), 1, rng)[0])
+    for spec in (BoardSpec("charuco", (7, 5), 0.03, 0.021, "DICT_4X4_50"), BoardSpec("chessboard", (8, 5), 0.03)):
+        t = make_target(spec)
+        img = render_view(t, KM, T_cb, (640, 480), rng=rng)
+        d = detect(t, img, K=KM, dist=np.zeros(5))
+        assert d.accepted and d.n == (spec.squares[0] - 1) * (spec.squares[1] - 1), spec.type
+        e = np.linalg.norm(d.corners_px - project(KM, T_cb, t.corners_board[d.ids]), axis=1)
+        assert np.sqrt(np.mean(e ** 2)) < 0.25 and d.homography_rms_px < 0.3
+    blank = detect(t, np.full((480, 640, 3), 200, np.uint8))
+    assert not blank.accepted and "no chessboard" in blank.reason
+
+
+def test_intrinsics_calibrated_from_board_images(eih_session):
+    root, _ = eih_session
+    s = read_session(root)
+    t = make_target(s.board)
+    dets = [detect(t, s.load_color(st.color), st.id) for st in s.stations]
+    res = calibrate(t, dets, (640, 480))
+    K0 = s.intrinsics.color
+    assert abs(res.intrinsics.fx / K0.fx - 1) < 0.005 and abs(res.intrinsics.cx - K0.cx) < 2.0
+    assert res.rms_px < 0.2 and len(res.per_image_rms_px) == 12
+
+
+# ---- precomputed poses, outputs, CLI ----------------------------------------------------
+
+def test_pose_pairs_json_yaml_csv(tmp_path):
+    import yaml
+    _, X, W, obs = _world("eye-in-hand", 10, 7, 0.0)
+    rows4 = [{"T_base_flange": o.T_base_flange.tolist(), "T_cam_board": o.T_cam_board.tolist()} for o in obs]
+    (tmp_path / "p.json").write_text(json.dumps({"mount": "eye-in-hand", "pairs": rows4}))
+
+    def q7(T):
+        q, t = T_to_quat_xyzw(T)
+        return [*t, *q]
+    (tmp_path / "p.yaml").write_text(yaml.safe_dump([{"T_base_flange": [float(x) for x in q7(o.T_base_flange)],
+                                                     "T_cam_board": [float(x) for x in q7(o.T_cam_board)]} for o in obs]))
+    hdr = ",".join(f"{p}_{c}" for p in ("bf", "cb") for c in ("x", "y", "z", "qx", "qy", "qz", "qw"))
+    (tmp_path / "p.csv").write_text("id," + hdr + "\n" + "\n".join(
+        ",".join(map(str, [o.station_id, *q7(o.T_base_flange), *q7(o.T_cam_board)])) for o in obs))
+    for name in ("p.json", "p.yaml", "p.csv"):
+        pairs, mount = read_pose_pairs(tmp_path / name)
+        assert len(pairs) == 10
+        run = calibrate_pose_pairs(pairs, "graph", mount or "eye-in-hand")
+        dr, dt = pose_error(run.calibration.T_flange_cam, X)
+        assert dr < 1e-7 and dt < 1e-7, name
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(UgrtError, match="bad.csv: field 'header'"):
+        read_pose_pairs(tmp_path / "bad.csv")
+
+
+def test_cli_solve_all_writes_outputs(eih_session, tmp_path):
+    root, world = eih_session
+    out = tmp_path / "calibration.json"
+    ugrt = Path(sys.executable).with_name("ugrt")
+    p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--method", "all", "-o", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    for m in ("graph", *CLASSICAL_METHODS):
+        assert m in p.stdout
+    cal = read_calibration(out)
+    assert cal.method == "graph" and pose_error(cal.T_flange_cam, world.T_hand_eye)[1] < 0.1e-3
+    assert (tmp_path / "calibration.yaml").is_file() and (tmp_path / "calibration_residuals.png").stat().st_size > 1000
+    p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--method", "magic", "-o", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "unknown method" in p.stderr and "Traceback" not in p.stderr

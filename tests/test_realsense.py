@@ -1,0 +1,126 @@
+"""RealSense recordings written through `rs.software_device` and played back through the real SDK."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+rs = pytest.importorskip("pyrealsense2")
+
+from ugrt.datasets.io import FormatError  # noqa: E402
+from ugrt.datasets.session import CameraIntrinsics, StreamIntrinsics  # noqa: E402
+from ugrt.localize.realsense import EndOfRecording, RealSenseCamera, RGBDFrame, CameraError  # noqa: E402
+from ugrt.localize.recording import RecordingWriter, write_recording  # noqa: E402
+from ugrt.robot.transforms import make_T  # noqa: E402
+
+W, H = 848, 480
+COLOR = StreamIntrinsics(W, H, 615.3, 615.1, 421.2, 243.7)
+
+
+def _frames(n, seed=0):
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    out = []
+    for k in range(n):
+        depth = (3500 + 2 * xx + yy + rng.integers(0, 20, (H, W)) + 7 * k).astype(np.uint16)
+        depth[rng.random((H, W)) < 0.05] = 0  # dropouts stay "no data"
+        color = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        out.append((color, depth))
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "burst.db3"
+    frames = _frames(4)
+    with RecordingWriter(path, CameraIntrinsics(COLOR, COLOR), depth_units_m=0.0001, serial="814412070000") as w:
+        for color, depth in frames:
+            w.write(color, depth)
+    return path, frames
+
+
+def test_recording_plays_back_bit_exact_in_metres(recorded):
+    path, frames = recorded
+    with RealSenseCamera(recording=path) as cam:
+        assert cam.is_playback
+        assert cam.serial == "814412070000"
+        assert cam.depth_units_m == 0.0001
+        assert cam.intrinsics.aligned and np.allclose(cam.intrinsics.color.K, COLOR.K)
+        got = cam.grab_burst(len(frames))
+        with pytest.raises(EndOfRecording, match="ended after 4 frames"):
+            cam.grab()
+    assert [f.frame_number for f in got] == [0, 1, 2, 3]
+    for (color, depth), f in zip(frames, got):
+        assert np.array_equal(f.color_bgr, color)       # colour is stored losslessly, BGR order kept
+        assert np.array_equal(f.depth_counts, depth)
+        err = np.abs(f.depth_m - depth.astype(np.float64) * 1e-4)
+        assert err.max() <= 1e-4                        # metres within one depth unit
+        assert np.all(f.depth_m[depth == 0] == 0)
+
+
+def test_unaligned_recording_is_aligned_to_colour(tmp_path):
+    # Depth imager 50 mm to the side with its own (wider) intrinsics, as on a D435i: a board at
+    # 0.4 m (depth columns 300-499) in front of a wall at 0.8 m must land where the colour camera
+    # sees it, at the same depth.
+    depth_intr = StreamIntrinsics(W, H, 425.0, 425.0, 423.5, 239.5)
+    T_color_depth = make_T(np.eye(3), [-0.05, 0.0, 0.0])
+    intr = CameraIntrinsics(COLOR, depth_intr, T_color_depth, aligned=False)
+    depth = np.full((H, W), 8000, np.uint16)
+    depth[:, 300:500] = 4000
+    color = np.zeros((H, W, 3), np.uint8)
+    path = write_recording(tmp_path / "raw.db3", [RGBDFrame(color, depth, 0.0001, 0.0, 0)], intr)
+    with RealSenseCamera(recording=path) as cam:
+        assert cam._align is not None
+        assert np.allclose(cam.raw_T_color_depth, T_color_depth, atol=1e-6)
+        assert np.allclose(cam.intrinsics.depth.K, COLOR.K)   # the stored depth is on the colour grid
+        f = cam.grab()
+    row = f.depth_m[240]
+    near = np.flatnonzero(np.abs(row - 0.4) <= 1e-4)
+    u_c = lambda u_d: COLOR.fx * ((u_d - depth_intr.cx) / depth_intr.fx * 0.4 - 0.05) / 0.4 + COLOR.cx  # noqa: E731
+    assert abs(near.min() - u_c(299.5)) <= 1.5 and abs(near.max() - u_c(499.5)) <= 1.5
+    assert near.size == near.max() - near.min() + 1                  # one solid band at 0.4 m
+    far = row[(row > 0) & (np.abs(row - 0.4) > 1e-4)]
+    assert far.size > 100 and np.abs(far - 0.8).max() <= 1e-4         # the wall stays at 0.8 m
+
+
+def test_millimetre_recording_keeps_its_units(tmp_path):
+    depth = np.full((H, W), 400, np.uint16)
+    path = write_recording(tmp_path / "mm.db3", [RGBDFrame(np.zeros((H, W, 3), np.uint8), depth, 0.001, 0.0, 0)],
+                           CameraIntrinsics(COLOR, COLOR), depth_units_m=0.001)
+    with RealSenseCamera(recording=path) as cam:
+        f = cam.grab()
+    assert f.depth_units_m == 0.001
+    assert np.allclose(f.depth_m, 0.4, atol=1e-3)
+
+
+def test_writer_rejects_wrong_frames_and_leaves_no_file(tmp_path):
+    path = tmp_path / "bad.db3"
+    with pytest.raises(ValueError, match="uint16"):
+        with RecordingWriter(path, CameraIntrinsics(COLOR, COLOR)) as w:
+            w.write(np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32))
+    assert not path.exists() and not list(tmp_path.iterdir())
+    with pytest.raises(FormatError, match=r"\.db3"):
+        RecordingWriter(tmp_path / "x.bag", CameraIntrinsics(COLOR, COLOR))
+
+
+@pytest.mark.parametrize("kind", ["missing", "garbage", "truncated", "suffix"])
+def test_bad_recordings_fail_clearly(tmp_path, recorded, kind):
+    path = tmp_path / "rec.db3"
+    if kind == "garbage":
+        path.write_bytes(b"not a recording at all\n" * 10)
+    elif kind == "truncated":
+        path.write_bytes(recorded[0].read_bytes()[:4096])
+    elif kind == "suffix":
+        path = tmp_path / "rec.mp4"
+        path.write_bytes(b"x")
+    with pytest.raises(FormatError) as e:
+        with RealSenseCamera(recording=path) as cam:
+            cam.grab()
+    assert str(path) in str(e.value)
+    expect = {"missing": "not found", "garbage": "cannot play", "truncated": "cannot play", "suffix": ".db3"}[kind]
+    assert expect in str(e.value)
+
+
+def test_serial_and_recording_are_exclusive(recorded):
+    with pytest.raises(CameraError, match="not both"):
+        RealSenseCamera(serial="123", recording=recorded[0])

@@ -1,0 +1,127 @@
+"""A small synthetic world for the registration tests: a torso CT, a couch, rendered RGBD views.
+
+The camera views are rendered from the analytic surface (not from the CT-extracted mesh) with
+Open3D's RaycastingScene, so the tests do not commit the inverse crime.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ugrt.registration.ct_io import Volume
+from ugrt.robot.transforms import inv_T, look_at, make_T, rot_x, rot_z
+
+A_M, B_M, L_M = 0.15, 0.10, 0.24   # torso half-width, half-depth, length
+
+
+def torso_inside(x, y, z, a=A_M, b=B_M):
+    """Elliptic cylinder along z (LPS: x left, y posterior) with a flat back and an anterior bump."""
+    bump = 0.018 * np.exp(-(((x - 0.05) / 0.04) ** 2 + ((z - 0.04) / 0.05) ** 2))  # breaks the symmetry
+    inside = (x / a) ** 2 + ((y + bump * (y < 0)) / b) ** 2 <= 1.0
+    return inside & (y <= 0.8 * b) & (np.abs(z) <= L_M / 2)
+
+
+def make_ct(spacing=(0.002, 0.002, 0.003), a=A_M, b=B_M, with_couch=True, seed=0):
+    """HU volume (partial-volume edges by 2x2x2 super-sampling) and a label map {1 body, 2 tumor}."""
+    sx, sy, sz = spacing
+    ni, nj, nk = int(2 * (a + 0.03) / sx), int(2 * (b + 0.05) / sy), int((L_M + 0.03) / sz)
+    origin = np.array([-(ni - 1) / 2 * sx, -(nj - 1) / 2 * sy, -(nk - 1) / 2 * sz])
+    k, j, i = np.mgrid[0:nk, 0:nj, 0:ni].astype(float)
+    frac = np.zeros((nk, nj, ni))
+    for dx in (-0.25, 0.25):
+        for dy in (-0.25, 0.25):
+            for dz in (-0.25, 0.25):
+                frac += torso_inside(origin[0] + (i + dx) * sx, origin[1] + (j + dy) * sy,
+                                     origin[2] + (k + dz) * sz, a, b) / 8.0
+    x, y, z = origin[0] + i * sx, origin[1] + j * sy, origin[2] + k * sz
+    hu = -1000.0 + 1000.0 * frac
+    tumour = (x - 0.03) ** 2 + (y + 0.02) ** 2 + (z + 0.01) ** 2 <= 0.012 ** 2
+    hu[tumour] = 60.0
+    if with_couch:
+        couch = (y > 0.8 * b + 0.001) & (y < 0.8 * b + 0.02)
+        hu[couch] = 300.0
+    hu += np.random.default_rng(seed).normal(0, 8.0, hu.shape)
+    lab = np.zeros(hu.shape, np.int16)
+    lab[frac >= 0.5] = 1
+    lab[tumour] = 2
+    geom = dict(spacing_m=np.array(spacing), origin_m=origin, direction=np.eye(3))
+    return Volume(hu.astype(np.float32), **geom), Volume(lab, **geom, names={1: "body", 2: "tumor"})
+
+
+def torso_mesh(a=A_M, b=B_M, n_theta=360, n_z=120):
+    """High-resolution analytic torso + couch mesh (LPS metres, CT frame) for rendering."""
+    import open3d as o3d
+
+    zs = np.linspace(-L_M / 2, L_M / 2, n_z)
+    th = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
+    T, Z = np.meshgrid(th, zs)
+    X, Y = a * np.cos(T), b * np.sin(T)
+    bump = 0.018 * np.exp(-(((X - 0.05) / 0.04) ** 2 + ((Z - 0.04) / 0.05) ** 2))
+    Y = np.where(Y < 0, Y - bump, Y)
+    Y = np.minimum(Y, 0.8 * b)
+    V = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    tri = []
+    for r in range(n_z - 1):
+        for c in range(n_theta):
+            p, q = r * n_theta + c, r * n_theta + (c + 1) % n_theta
+            tri += [[p, q, p + n_theta], [q, q + n_theta, p + n_theta]]
+    n = len(V)
+    V = np.vstack([V, [[0, 0, -L_M / 2], [0, 0, L_M / 2]]])  # end caps: fans to the axis
+    for c in range(n_theta):
+        tri += [[n, (c + 1) % n_theta, c], [n + 1, (n_z - 1) * n_theta + c, (n_z - 1) * n_theta + (c + 1) % n_theta]]
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(np.array(tri)))
+    couch = o3d.geometry.TriangleMesh.create_box(0.6, 0.02, 0.6)
+    couch.translate([-0.3, 0.8 * b + 0.001, -0.3])
+    return m + couch
+
+
+def default_T_base_ct():
+    """Patient supine on a couch in front of the arm: CT anterior (-y) up (+z base), S-I along base y."""
+    R = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]).T  # columns: ct x->base x, ct y->base -z, ct z->base y
+    R = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    return make_T(rot_z(np.radians(8.0)) @ R, [0.45, 0.02, 0.05])
+
+
+T_FLANGE_CAM = make_T(rot_z(np.radians(90.0)) @ rot_x(np.radians(2.0)), [0.035, -0.06, 0.045])
+
+
+def view_flanges(T_base_ct, n_views=4, dist=0.42):
+    """Flange poses looking down at the torso from a ring of viewpoints."""
+    c = T_base_ct[:3, 3] + np.array([0, 0, 0.02])
+    out = []
+    for v in range(n_views):
+        ang = np.radians(-50 + 100 * v / max(n_views - 1, 1))
+        eye = c + dist * np.array([0.55 * np.sin(ang), 0.35 * np.cos(ang) * (1 if v % 2 else -1) * 0.5, np.cos(ang)])
+        T_base_cam = look_at(eye, c, up=(0.0, 1.0, 0.0))
+        out.append(T_base_cam @ inv_T(T_FLANGE_CAM))
+    return out
+
+
+def render_depth(mesh_ct, T_base_ct, T_base_cam, K, w, h, sigma_scale=1.0, rng=None, n_frames=1):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    m = o3d.t.geometry.TriangleMesh.from_legacy(mesh_ct)
+    scene.add_triangles(m)
+    T_ct_cam = inv_T(T_base_ct) @ T_base_cam
+    rays = scene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(inv_T(T_ct_cam)), w, h)
+    t = scene.cast_rays(rays)["t_hit"].numpy()
+    dirs = rays.numpy()[..., 3:]
+    dirs_cam = dirs @ T_ct_cam[:3, :3]
+    z = t * dirs_cam[..., 2]
+    z = np.where(np.isfinite(z), z, 0.0)
+    rng = rng or np.random.default_rng(0)
+    frames = []
+    for _ in range(n_frames):
+        sig = sigma_scale * z ** 2 * 0.08 / (K[0, 0] * 0.05)
+        frames.append(np.where(z > 0, z + rng.normal(0, 1, z.shape) * sig, 0.0).astype(np.float32))
+    return frames
+
+
+def test_world_renders_torso():
+    mesh = torso_mesh()
+    T_bct = default_T_base_ct()
+    K = np.array([[200.0, 0, 106], [0, 200.0, 80], [0, 0, 1]])
+    T_bf = view_flanges(T_bct, 2)[0]
+    d = render_depth(mesh, T_bct, T_bf @ T_FLANGE_CAM, K, 212, 160)[0]
+    assert (d > 0).mean() > 0.3 and 0.2 < np.median(d[d > 0]) < 0.7
