@@ -83,6 +83,7 @@ class CalibrationGraph:
         self.classical: dict[str, ClassicalRun] = {}
         self.sigma_px = float("nan")
         self.depth_sigma_scale = float("nan")
+        self.flange_sigma_scale = 1.0
 
     def insert_pose(self, key: int, T_4x4: np.ndarray) -> None:
         self.values.insert(key, gtsam.Pose3(np.asarray(T_4x4, float)))
@@ -111,8 +112,9 @@ class CalibrationGraph:
 class GraphConfig:
     sigma_px: float = 0.3                 # a-priori corner noise; re-estimated when estimate_noise
     huber_k: float = 3.0                  # in sigmas, per residual row (Scalar reweighting)
-    estimate_noise: bool = True           # solve once, set sigmas from the residuals, solve again
-    refine_flange: bool = False           # per-station flange poses under the repeatability prior
+    estimate_noise: bool = True           # solve, set sigmas from the residuals, repeat; then the real graph
+    noise_iterations: int = 2
+    refine_flange: bool = True            # per-station flange poses under the repeatability prior
     flange_sigma_m: float = 0.025e-3      # RM65 repeatability +-0.05 mm as a 2-sigma bound
     flange_sigma_rad: float = np.deg2rad(0.005)
     refine_intrinsics: bool = False
@@ -134,8 +136,33 @@ def _robust_sigma(r: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r))) if r.size else float("nan")
 
 
+def _default_flange_cov(cfg: GraphConfig) -> np.ndarray:
+    return np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
+
+
+def _flange_variance_factor(cg: CalibrationGraph, observations: list[StationObservation], cfg: GraphConfig,
+                            sol: "GraphSolution", fscale: float) -> float:
+    """sqrt of (sum of whitened squared flange corrections) / (their redundancy), clipped.
+
+    The redundancy of station i's prior is 6 - tr(P_i^-1 Sigma_i) (Sigma_i its posterior): the part
+    of the prior the images check. With no real flange error the factor goes to its floor and the
+    flange poses stay put; with encoder noise it grows to the noise's size.
+    """
+    q, red = 0.0, 0.0
+    for o in observations:
+        k = K.T_BASE_FLANGE(o.station_id)
+        P = (o.flange_cov6 if o.flange_cov6 is not None else _default_flange_cov(cfg)) * fscale ** 2
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(o.T_base_flange).between(sol.values.atPose3(k)))
+        Pinv = np.linalg.inv(P)
+        q += float(xi @ Pinv @ xi)
+        red += 6.0 - float(np.trace(Pinv @ sol.covariance(k)))
+    if red <= 0.5:
+        return 1.0
+    return float(np.clip(np.sqrt(q / red), 0.05, 20.0))
+
+
 def _populate(cg: CalibrationGraph, observations: list[StationObservation], cfg: GraphConfig,
-              sigma_px: float, depth_scale: float) -> None:
+              sigma_px: float, depth_scale: float, flange_scale: float = 1.0) -> None:
     mount, he, tg = cg.mount, cg.hand_eye_key, cg.target_key
     ki = K.INTRINSICS if cfg.refine_intrinsics else None
     ks = K.BOARD_SCALE if cfg.estimate_board_scale else None
@@ -150,7 +177,7 @@ def _populate(cg: CalibrationGraph, observations: list[StationObservation], cfg:
                 mount, fk, K.DEPTH, o.T_base_flange, o.depth.rays_cam, o.depth.depth_m,
                 o.depth.sigma_m * depth_scale, cfg.huber_k, o.depth.origin_cam))
         if kf is not None:
-            cov = np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
+            cov = (o.flange_cov6 if o.flange_cov6 is not None else _default_flange_cov(cfg)) * flange_scale ** 2
             cg.add_pose_prior(kf, o.T_base_flange, cov)
     if ki is not None:
         cg.add_factor(gtsam.PriorFactorVector(ki, cg.k_pinhole, gtsam.noiseModel.Diagonal.Sigmas(
@@ -228,19 +255,24 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
     sigma_px, dscale = cfg.sigma_px, 1.0
     _populate(cg, obs, cfg, sigma_px, dscale)
     _insert_initial(cg, obs, cfg, X0, W0)
-    if cfg.estimate_noise:
+    fscale = 1.0
+    for _ in range(cfg.noise_iterations if cfg.estimate_noise else 0):
+        # variance components: each group's sigma from its own residuals at the current solve
         pre = cg.optimize(cfg.max_iterations)
         r = np.concatenate([v.ravel() for v in residuals_px(cg, pre.values).values()] or [np.zeros(0)])
         if r.size:
             sigma_px = max(_robust_sigma(r), 1e-3)
         d = np.concatenate(list(depth_residuals_sigma(cg, pre.values).values()) or [np.zeros(0)])
         if d.size:
-            dscale = max(_robust_sigma(d), 1e-3)
+            dscale *= max(_robust_sigma(d), 1e-3)
+        if cfg.refine_flange:
+            fscale *= _flange_variance_factor(cg, obs, cfg, pre, fscale)
         classical = cg.classical
         cg = new_graph()
         cg.classical = classical
         cg.init_method = start.result.method
-        _populate(cg, obs, cfg, sigma_px, dscale)
+        _populate(cg, obs, cfg, sigma_px, dscale, fscale)
         _insert_initial(cg, obs, cfg, X0, W0)
+    cg.flange_sigma_scale = fscale
     cg.sigma_px, cg.depth_sigma_scale = sigma_px, dscale
     return cg

@@ -30,6 +30,7 @@ class StationObservation:
     pixels: np.ndarray | None = None     # (N, 2) undistorted pixels (pinhole model)
     pnp_rms_px: float = float("nan")
     depth: DepthSamples | None = None
+    flange_cov6: np.ndarray | None = None   # prior covariance of T_base_flange (body tangent [rot, trans])
 
     @property
     def has_corners(self) -> bool:

@@ -15,6 +15,7 @@ import numpy as np
 from ..datasets.io import FormatError
 from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics
 from ..robot.errors import DegenerateError, NotConvergedError
+from ..robot.kinematics import MODELS, jacobian
 from ..robot.transforms import inv_T, pose_error
 from . import keys as K
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
@@ -40,6 +41,7 @@ class CalibConfig:
     depth_subpixel: float = 0.08          # D435i disparity noise (px), for the a-priori depth sigma
     depth_baseline_m: float = 0.050
     correlation_threshold: float = 0.8
+    encoder_sigma_rad: float = np.deg2rad(0.005)   # a-priori joint noise; the graph rescales it from the data
 
 
 @dataclass
@@ -47,7 +49,7 @@ class MethodRow:
     method: str
     T_hand_eye: np.ndarray | None
     rms_px: float
-    d_rot_deg: float = float("nan")    # difference from the graph solution (no ground truth here)
+    d_rot_deg: float = float("nan")    # difference from the graph solution (no reference exists here)
     d_trans_mm: float = float("nan")
     error: str = ""
 
@@ -103,6 +105,19 @@ def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.n
     return DepthSamples(rays_cam, d, sigma, None if intr.aligned else T_cam_depth[:3, 3].copy())
 
 
+def flange_prior_cov(model, joints_rad: np.ndarray, T_base_flange: np.ndarray, cfg: CalibConfig) -> np.ndarray:
+    """Covariance of the reported flange pose from joint noise: J_body diag(sigma_q^2) J_body^T + repeatability.
+
+    `kinematics.jacobian` rows are [v; w] in the base frame; the graph's tangent is [rot, trans]
+    in the flange (body) frame, hence the reorder and the rotation by R^T.
+    """
+    J = jacobian(model, joints_rad)
+    Rt = T_base_flange[:3, :3].T
+    Jb = np.vstack([Rt @ J[3:], Rt @ J[:3]])
+    floor = np.diag([cfg.graph.flange_sigma_rad ** 2 * 0.04] * 3 + [cfg.graph.flange_sigma_m ** 2] * 3)
+    return Jb @ Jb.T * cfg.encoder_sigma_rad ** 2 + floor
+
+
 def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings: list[str]) -> tuple[list[Detection], dict[int, np.ndarray]]:
     intr = session.intrinsics.color
     dets, images_ok = [], {}
@@ -123,6 +138,7 @@ def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings:
 def build_observations(session: Session, target: Target, dets: list[Detection], intr: StreamIntrinsics,
                        cfg: CalibConfig, warnings: list[str]) -> list[StationObservation]:
     by_id = {s.id: s for s in session.stations}
+    model = MODELS.get(session.info.robot)   # None for an arm ugrt has no model of: isotropic prior
     obs = []
     cam = CameraIntrinsics(intr, session.intrinsics.depth, session.intrinsics.T_color_depth, session.intrinsics.aligned)
     for d in dets:
@@ -136,6 +152,8 @@ def build_observations(session: Session, target: Target, dets: list[Detection], 
         uvp = uvp[:, :2] / uvp[:, 2:3] * [intr.fx, intr.fy] + [intr.cx, intr.cy]
         o = StationObservation(st.id, st.T_base_flange, T_cb, d.ids, P, px,
                                float(np.sqrt(np.mean(np.sum((uvp - px) ** 2, axis=1)))))
+        if st.joints_rad is not None and model is not None:
+            o.flange_cov6 = flange_prior_cov(model, st.joints_rad, st.T_base_flange, cfg)
         if st.depth and cfg.graph.use_depth:
             try:
                 o.depth = depth_samples(session.load_depth_m(st.depth), cam, T_cb, P, cfg, session.info.depth_units_m)
@@ -275,7 +293,8 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
             cal.intrinsics = CameraIntrinsics(StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs),
                                               intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
         cal.extra["sigmas"] = [s.to_json() for s in run.sigmas]
-        cal.extra["noise"] = {"corner_sigma_px": cg.sigma_px, "depth_sigma_scale": cg.depth_sigma_scale}
+        cal.extra["noise"] = {"corner_sigma_px": cg.sigma_px, "depth_sigma_scale": cg.depth_sigma_scale,
+                              "flange_sigma_scale": cg.flange_sigma_scale}
         cal.extra["solver"] = {"init": cg.init_method, "iterations": sol.iterations, "error_initial": sol.error_initial,
                                "error_final": sol.error_final}
     if mount == "eye-in-hand":

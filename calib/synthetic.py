@@ -100,12 +100,16 @@ class SyntheticWorld:
 def write_synthetic_session(root, n_stations: int = 12, seed: int = 0, mount: str = "eye-in-hand",
                             size: tuple[int, int] = (640, 480), depth: bool = True, depth_scale: float = 1.0,
                             depth_offset_m: float = 0.0, board=None, pixel_noise: float = 2.0,
-                            depth_units_m: float = 0.0001, station_sets=None) -> SyntheticWorld:
+                            depth_units_m: float = 0.0001, station_sets=None, print_scale: float = 1.0,
+                            flange_noise: tuple[float, float] = (0.0, 0.0)) -> SyntheticWorld:
     """A small session folder of rendered board views (no phantom body), for tests and development.
 
     The camera reports depth d with true depth = depth_scale * d + depth_offset_m.
     `station_sets` may give the T_board_cam list directly (e.g. a degenerate set).
+    `print_scale` renders the board that much larger than board.json says; `flange_noise`
+    (rad, m) perturbs the reported T_base_flange like encoder noise.
     """
+    import dataclasses
     from pathlib import Path
     from ..datasets.session import (BoardSpec, CameraIntrinsics, SessionInfo, Station, StreamIntrinsics, now_iso,
                                     write_board, write_depth_png, write_intrinsics, write_png, write_session_info,
@@ -116,6 +120,7 @@ def write_synthetic_session(root, n_stations: int = 12, seed: int = 0, mount: st
     rng = np.random.default_rng(seed)
     spec = board or BoardSpec()
     target = make_target(spec)
+    printed = make_target(dataclasses.replace(spec, square_m=spec.square_m * print_scale, marker_m=spec.marker_m * print_scale))
     w, h = size
     f = 0.96 * w
     intr = StreamIntrinsics(w, h, f, f * 1.001, w / 2 - 0.5 + 2.1, h / 2 - 0.5 - 1.3)
@@ -136,17 +141,22 @@ def write_synthetic_session(root, n_stations: int = 12, seed: int = 0, mount: st
         T_cb = inv_T(T_bc)
         F = (W @ T_bc @ inv_T(X)) if mount == "eye-in-hand" else (X @ T_cb @ inv_T(W))
         flanges.append(F)
-        img = render_view(target, K, T_cb, size, noise_px=pixel_noise, rng=rng)
+        img = render_view(printed, K, T_cb, size, noise_px=pixel_noise, rng=rng)
         color = f"calib/{i:03d}_color.png"
         write_png(root / color, img)
         dpath = None
         if depth:
-            z = board_depth(K, T_cb, target, size).astype(float)
+            z = board_depth(K, T_cb, printed, size).astype(float)
             valid = z > 0
             z = z + rng.normal(0, 1, z.shape) * (z ** 2 * 0.08 / (f * 0.05))
             d = np.where(valid, (z - depth_offset_m) / depth_scale, 0.0)
             dpath = f"calib/{i:03d}_depth.png"
             write_depth_png(root / dpath, d, depth_units_m)
-        stations.append(Station(i, None, F, color, dpath))
+        F_rep = F
+        if flange_noise[0] > 0 or flange_noise[1] > 0:
+            xi = np.r_[rng.normal(0, flange_noise[0], 3), rng.normal(0, flange_noise[1], 3)]
+            from scipy.spatial.transform import Rotation
+            F_rep = F @ make_T(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
+        stations.append(Station(i, None, F_rep, color, dpath))
     write_stations(root, stations)
     return SyntheticWorld(mount, X, W, depth_scale, depth_offset_m, flanges)

@@ -226,7 +226,7 @@ def make_body(rng: np.random.Generator, markers_per_region: int = 3) -> BodyMode
     j = lambda scale: 1.0 + scale * rng.uniform(-1.0, 1.0)  # noqa: E731
     deg = np.pi / 180.0
     regions = (Region(1, "flat", 0.0, 0.075), Region(2, "concave", 48 * deg, -0.075),
-               Region(3, "convex", -50 * deg, -0.05), Region(4, "strongly curved", 90 * deg, 0.07))
+               Region(3, "convex", -38 * deg, -0.05), Region(4, "strongly curved", 90 * deg, 0.07))
     bumps = (
         Bump(regions[1].phi_rad, regions[1].z_m, -0.014 * j(0.1), 0.035, 0.030),
         Bump(regions[2].phi_rad, regions[2].z_m, 0.016 * j(0.1), 0.040, 0.035),

@@ -85,6 +85,13 @@ def build_ct(body: BodyModel, rng: np.random.Generator, noise_hu: float = 10.0,
     phi = np.arctan2(X, -Y)
     ux, uy = X / rho, Y / rho  # radial unit vector; d/dphi of it is (-uy, ux)
     phi_t = np.linspace(-np.pi, np.pi, n_table + 1)
+    # phi is the same on every slice: precompute the table cell and weight once (linear interpolation)
+    pos = (phi - phi_t[0]) / (phi_t[1] - phi_t[0])
+    i0 = np.clip(pos.astype(np.intp), 0, n_table - 1)
+    wt = pos - i0
+
+    def lerp(table):
+        return table[i0] * (1.0 - wt) + table[i0 + 1] * wt
     hu = np.empty(grid.shape_zyx, np.int16)
     labels = np.zeros(grid.shape_zyx, np.uint8)
 
@@ -102,9 +109,7 @@ def build_ct(body: BodyModel, rng: np.random.Generator, noise_hu: float = 10.0,
         r_t = body.radius(phi_t, z)
         rphi_t = np.gradient(r_t, phi_t)
         rz_t = (body.radius(phi_t, z + h) - body.radius(phi_t, z - h)) / (2 * h)
-        r = np.interp(phi, phi_t, r_t)
-        r_phi = np.interp(phi, phi_t, rphi_t)
-        r_z = np.interp(phi, phi_t, rz_t)
+        r, r_phi, r_z = lerp(r_t), lerp(rphi_t), lerp(rz_t)
         # grad F = u - (r_phi / rho) du/dphi - r_z e_z   (see BodyModel.side_gradient)
         gx, gy = ux + r_phi * uy / rho, uy - r_phi * ux / rho
         gn = np.sqrt(gx * gx + gy * gy + r_z * r_z)
@@ -149,7 +154,8 @@ def write_nifti(path: Path, arr: np.ndarray, grid: CTGrid) -> Path:
     import SimpleITK as sitk
 
     img = _to_sitk(arr, grid)
-    return atomic_write_with(path, lambda tmp: sitk.WriteImage(img, str(tmp), True))
+    # zlib level 1: the noisy HU volume barely compresses further, and level 6 costs 3x the time
+    return atomic_write_with(path, lambda tmp: sitk.WriteImage(img, str(tmp), True, 1))
 
 
 def read_volume(path: Path) -> tuple[np.ndarray, CTGrid]:

@@ -64,3 +64,47 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
         console.print(f"depth scale {cal.depth_scale:.5f} +- {ds['scale']:.5f}, offset {cal.depth_offset_m * 1e3:.3f} "
                       f"+- {ds['offset_m'] * 1e3:.3f} mm")
     console.print(f"wrote {out} ({he}), {stem.with_suffix('.yaml')}, {stem}_residuals.png")
+
+
+@calib_app.command("plan")
+def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="plan file to write"),
+         n: int = typer.Option(15, "--n", help="stations to propose"),
+         board_xyz: str = typer.Option("0.30,0.0,-0.05", "--board", help="board centre in the base frame, m (x,y,z)"),
+         board_yaw_deg: float = typer.Option(0.0, "--board-yaw", help="board yaw about base z, deg"),
+         session: Optional[Path] = typer.Option(None, "--session", help="take board.json and intrinsics from a session"),
+         calibration: Optional[Path] = typer.Option(None, "--calibration", help="a previous calibration.json for the nominal T_flange_cam"),
+         candidates: int = typer.Option(150, "--candidates", help="candidate views to try"),
+         distance: float = typer.Option(0.35, "--distance", help="camera-board distance, m"),
+         seed: int = typer.Option(0, "--seed")) -> None:
+    """Propose joint configurations (within limits, board in view) that maximise the hand-eye information."""
+    import numpy as np
+
+    from ..calib.planner import PlanConfig, default_T_base_board, plan_stations
+    from ..calib.result import read_calibration
+    from ..calib.targets import make_target
+    from ..datasets.io import atomic_write_json
+    from ..datasets.session import BoardSpec
+    try:
+        xyz = [float(v) for v in board_xyz.split(",")]
+        assert len(xyz) == 3
+    except (ValueError, AssertionError):
+        raise FormatError("--board", None, f"expected x,y,z in metres, got {board_xyz!r}") from None
+    spec, k, size = BoardSpec(), np.array([615.0, 615.0, 319.5, 239.5]), (640, 480)
+    if session is not None:
+        s = read_session(session)
+        spec = s.board or spec
+        if s.intrinsics is not None:
+            c = s.intrinsics.color
+            k, size = np.array([c.fx, c.fy, c.cx, c.cy]), (c.width, c.height)
+    target = make_target(spec)
+    X = None if calibration is None else read_calibration(calibration).T_flange_cam
+    W = default_T_base_board(xyz, np.deg2rad(board_yaw_deg), target.size_m)
+    with console.status("searching reachable views"):
+        p = plan_stations(target, k, size, X, W, config=PlanConfig(n_stations=n, n_candidates=candidates,
+                                                                    distance_m=distance, seed=seed))
+    for note in p.notes:
+        err_console.print(f"[yellow]warning:[/] {note}")
+    atomic_write_json(out, p.to_json())
+    console.print(f"{len(p.stations)} stations from {p.n_reachable} reachable candidates -> {out}")
+    console.print(f"predicted T_flange_cam sigma: rot {np.round(p.sigma_rot_deg, 4)} deg, trans {np.round(p.sigma_trans_mm, 4)} mm "
+                  f"(a random pick: rot {np.round(p.random_sigma_rot_deg, 4)} deg, trans {np.round(p.random_sigma_trans_mm, 4)} mm)")

@@ -13,6 +13,7 @@ even an identity mapping and loses a few percent of the pixels. A live D435i alw
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -161,9 +162,8 @@ class RealSenseCamera:
         self.serial_requested = serial
         self.recording = check_recording_path(Path(recording)) if recording else None
         self.config = config or CameraConfig()
-        self._pipe = None
+        self._source: _PipelineSource | None = None
         self._align = None
-        self._playback = None
         self.intrinsics: CameraIntrinsics | None = None
         self.depth_units_m: float = self.config.depth_units_m
         self.serial: str = ""
@@ -183,51 +183,27 @@ class RealSenseCamera:
         return self.recording is not None
 
     def start(self) -> None:
-        if self._pipe is not None:
+        if self._source is not None:
             return
         rs = _rs()
-        cfg = rs.config()
-        if self.is_playback:
-            cfg.enable_device_from_file(str(self.recording), repeat_playback=False)
-            cfg.enable_stream(rs.stream.depth)
-            cfg.enable_stream(rs.stream.color)
-        else:
-            dev = self._find_device(rs)
-            self._configure_live(rs, dev)
-            c = self.config
-            cfg.enable_device(self.serial)
-            cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
-            cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
-        pipe = rs.pipeline()
-        try:
-            profile = pipe.start(cfg)
-        except RuntimeError as e:
-            if self.is_playback:
-                raise FormatError(self.recording, None, f"cannot play this recording: {_sdk_reason(e)}") from None
-            raise CameraError(f"cannot start camera {self.serial}: {e}") from None
-        self._pipe = pipe
-        dev = profile.get_device()
-        if self.is_playback:
-            self._playback = dev.as_playback()
-            self._playback.set_real_time(False)  # consumer-paced: every recorded frame arrives
+        src = _PipelineSource(rs, self)
+        self._source = src
+        dev = src.device
         self.serial = _info(rs, dev, rs.camera_info.serial_number)
         self.model_name = _info(rs, dev, rs.camera_info.name)
         try:
             self.depth_units_m = tidy_units(dev.first_depth_sensor().get_depth_scale())
         except RuntimeError:
             self.depth_units_m = 0.0  # read from the first frame instead
-        self._read_intrinsics(rs, profile)
+        self._read_intrinsics(rs, src.depth_profile, src.color_profile)
+        src.start()
         if not self.is_playback:
             self._drop(self.config.warmup_frames)
 
     def stop(self) -> None:
-        if self._pipe is not None:
-            try:
-                self._pipe.stop()
-            except RuntimeError:
-                pass
-            self._pipe = None
-            self._playback = None
+        if self._source is not None:
+            self._source.stop()
+            self._source = None
 
     # -- set-up --
     def _find_device(self, rs):
@@ -258,13 +234,7 @@ class RealSenseCamera:
             raise CameraError(f"camera {self.serial} reports depth units {got} m after setting "
                               f"{self.config.depth_units_m} m")
 
-    def _read_intrinsics(self, rs, profile) -> None:
-        try:
-            dprof = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-            cprof = profile.get_stream(rs.stream.color).as_video_stream_profile()
-        except RuntimeError as e:
-            where = self.recording if self.is_playback else f"camera {self.serial}"
-            raise CameraError(f"{where}: needs both a depth and a colour stream ({e})") from None
+    def _read_intrinsics(self, rs, dprof, cprof) -> None:
         d = stream_intrinsics(rs, dprof.get_intrinsics())
         c = stream_intrinsics(rs, cprof.get_intrinsics())
         try:
@@ -281,23 +251,14 @@ class RealSenseCamera:
     # -- frames --
     def _wait(self):
         rs = _rs()
-        if self._pipe is None:
+        if self._source is None:
             raise CameraError("camera not started")
-        if not self.is_playback:
-            ok, fs = self._pipe.try_wait_for_frames(int(self.config.timeout_s * 1000))
-            if not ok:
-                raise CameraError(f"camera {self.serial}: no frames within {self.config.timeout_s} s")
-            return rs, fs
-        # Playback: short waits, so the end of the file is noticed at once (status "stopped").
-        deadline = time.monotonic() + self.config.timeout_s
-        ended = False
-        while True:
-            ok, fs = self._pipe.try_wait_for_frames(50)
-            if ok:
-                return rs, fs
-            if ended or time.monotonic() > deadline:
+        fs = self._source.next(self.config.timeout_s)
+        if fs is None:
+            if self.is_playback:
                 raise EndOfRecording(f"{self.recording}: recording ended after {self.frames_read} frames")
-            ended = self._playback.current_status() == rs.playback_status.stopped
+            raise CameraError(f"camera {self.serial}: no frames within {self.config.timeout_s} s")
+        return rs, fs
 
     def _drop(self, n: int) -> None:
         for _ in range(n):
@@ -334,13 +295,74 @@ class EndOfRecording(CameraError):
     """A recording holds fewer frames than the capture asked for."""
 
 
-def _info(rs, dev, key) -> str:
-    try:
-        return str(dev.get_info(key)) if dev.supports(key) else ""
-    except RuntimeError:
-        return ""
+# ---- the pipeline: live camera or playback ------------------------------------------------
 
+class _PipelineSource:
+    """rs.pipeline on a live D435i or on a recording (rs.config.enable_device_from_file).
 
-def _sdk_reason(e: Exception) -> str:
-    msg = str(e)
-    return msg.split("Reason: ", 1)[-1] if "Reason: " in msg else msg
+    Playback is made consumer-paced (set_real_time(False)) and is paused until the pipeline
+    has started every sensor: otherwise the file starts playing when the first sensor starts
+    and the first frame pair can be lost (seen here about one run in ten), which a burst
+    recording cannot spare.
+    """
+
+    def __init__(self, rs, cam: RealSenseCamera):
+        cfg = rs.config()
+        self._pipe = rs.pipeline()
+        self.playback = None
+        c = cam.config
+        if cam.is_playback:
+            cfg.enable_device_from_file(str(cam.recording), repeat_playback=False)
+            cfg.enable_stream(rs.stream.depth)
+            cfg.enable_stream(rs.stream.color)
+            what = str(cam.recording)
+        else:
+            dev = cam._find_device(rs)
+            cam._configure_live(rs, dev)
+            cfg.enable_device(cam.serial)
+            cfg.enable_stream(rs.stream.depth, c.width, c.height, rs.format.z16, c.fps)
+            cfg.enable_stream(rs.stream.color, c.width, c.height, rs.format.rgb8, c.fps)
+            what = f"camera {cam.serial}"
+        try:
+            profile = cfg.resolve(rs.pipeline_wrapper(self._pipe))
+        except RuntimeError as e:
+            if cam.is_playback:
+                raise FormatError(cam.recording, None, f"cannot play this recording: {_sdk_reason(e)}") from None
+            raise CameraError(f"{what} cannot stream {c.width}x{c.height} depth+colour at {c.fps} fps: {e}") from None
+        self._cfg, self._what = cfg, what
+        self.device = profile.get_device()
+        self.depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        self.color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        if cam.is_playback:
+            self.playback = self.device.as_playback()
+            self.playback.set_real_time(False)   # the file waits for us: no frame is dropped
+            self.playback.pause()
+
+    def start(self) -> None:
+        try:
+            self._pipe.start(self._cfg)
+        except RuntimeError as e:
+            raise CameraError(f"cannot start {self._what}: {e}") from None
+        if self.playback is not None:
+            self.playback.resume()
+
+    def next(self, timeout_s: float):
+        if self.playback is None:
+            ok, fs = self._pipe.try_wait_for_frames(int(timeout_s * 1000))
+            return fs if ok else None
+        # Short waits, so the end of the file (status "stopped") is noticed at once.
+        rs = _rs()
+        deadline = time.monotonic() + timeout_s
+        stopped = 0
+        while True:
+            ok, fs = self._pipe.try_wait_for_frames(50)
+            if ok:
+                return fs
+            if self.playback.current_status() == rs.playback_status.stopped:
+                stopped += 1
+            if stopped >= 2 or time.monotonic() > deadline:
+                return None
+
+    def stop(self) -> None:
+        with contextlib.suppress(RuntimeError):
+            self._pipe.stop()

@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
+
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 from scipy.spatial import cKDTree
 
 from ..robot.errors import NotConvergedError
@@ -33,10 +35,10 @@ class AlignConfig:
     voxel_m: float = 0.005               # FPFH / coarse sampling
     fpfh_radius_m: float = 0.025
     ransac_max_rotation_deg: float = 60.0
-    ransac_iterations: int = 60000
+    ransac_iterations: int = 20000
     multistart_yaw_deg: tuple[float, ...] = (0.0, -30.0, 30.0, -60.0, 60.0)
     icp_schedule_m: tuple[float, ...] = (0.04, 0.015, 0.006, 0.003)
-    icp_iterations: int = 30
+    icp_iterations: int = 20
     huber_m: float = 0.0015              # robust kernel width of the fine ICP
     fine_voxel_m: float = 0.0025
     inlier_m: float = 0.003              # fitness / rmse threshold
@@ -55,7 +57,7 @@ class AlignConfig:
     def paper(cls) -> "AlignConfig":
         """The paper's alignment as a user would reproduce it: unbounded FPFH + RANSAC, then plain ICP."""
         return cls(coarse="fpfh", ransac_max_rotation_deg=180.0, multistart_yaw_deg=(0.0,), point_to_point=True,
-                   icp_schedule_m=(0.02, 0.01, 0.005, 0.003), huber_m=0.0)
+                   icp_schedule_m=(0.02, 0.01, 0.005, 0.003), huber_m=0.0, flip_checks=False)
 
 
 @dataclass
@@ -86,6 +88,20 @@ def _with_normals(points: np.ndarray, radius: float, normals: np.ndarray | None 
         if towards is not None:
             pc.orient_normals_towards_camera_location(np.asarray(towards, float))
     return pc
+
+
+def _ct_clouds(ct: CTModel, cfg: AlignConfig) -> dict:
+    """Down-sampled CT clouds, FPFH and KD-tree, cached on the model (a CT is registered many times)."""
+    key = ("align", cfg.voxel_m, cfg.fpfh_radius_m)
+    cache = ct.cache.get(key)
+    if cache is None:
+        full = to_o3d(ct.points_ct, ct.normals_ct)
+        coarse = full.voxel_down_sample(cfg.voxel_m)
+        cache = {"full": full, "coarse": coarse, "tree": cKDTree(ct.points_ct), "fpfh": None}
+        ct.cache[key] = cache
+    if cfg.coarse == "fpfh" and cache["fpfh"] is None:
+        cache["fpfh"] = _fpfh(cache["coarse"], cfg.fpfh_radius_m)
+    return cache
 
 
 def score(scan_base: np.ndarray, ct_tree: cKDTree, ct_normals: np.ndarray, ct_points: np.ndarray,
@@ -152,15 +168,15 @@ def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nd
         src = to_o3d(scan_base @ T_ct_base0[:3, :3].T + T_ct_base0[:3, 3]).voxel_down_sample(vs)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * vs, max_nn=30))
         src.orient_normals_to_align_with_direction(T_ct_base0[:3, :3] @ up)
-        tgt = to_o3d(ct.points_ct, ct.normals_ct).voxel_down_sample(vs)
+        cc = _ct_clouds(ct, cfg)
         o3d.utility.random.seed(cfg.seed)
         res = reg.registration_ransac_based_on_feature_matching(
-            src, tgt, _fpfh(src, cfg.fpfh_radius_m), _fpfh(tgt, cfg.fpfh_radius_m), True, 1.5 * vs,
+            src, cc["coarse"], _fpfh(src, cfg.fpfh_radius_m), cc["fpfh"], True, 1.5 * vs,
             reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * vs),
              *([reg.CorrespondenceCheckerBasedOnSourceRotation(np.full((3, 1), np.radians(cfg.ransac_max_rotation_deg)))]
           if cfg.ransac_max_rotation_deg < 180 else [])],
-            reg.RANSACConvergenceCriteria(cfg.ransac_iterations, 0.999))
+            reg.RANSACConvergenceCriteria(cfg.ransac_iterations, 0.995))
         if res.fitness > 0:
             cands.append(res.transformation @ T_ct_base0)
     if not cands:
@@ -193,20 +209,28 @@ def align_ct_to_scan(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nda
     up = np.asarray(cfg.up_base, float)
     scan = to_o3d(scan_base).voxel_down_sample(cfg.voxel_m)
     scan_pts = np.asarray(scan.points)
-    tgt = to_o3d(ct.points_ct, ct.normals_ct)
-    tree = cKDTree(ct.points_ct)
+    cc = _ct_clouds(ct, cfg)
+    tgt, tree = cc["full"], cc["tree"]
     cands = coarse_candidates(scan_base, ct, T_base_ct_start, cfg)
     t1 = time.perf_counter()
-    best, best_key = None, None
+    # Every candidate gets the widest ICP stage; the two best go on (cheap pruning of multistarts).
+    sched = cfg.icp_schedule_m[:-2]
+    stage1 = []
     for T in cands:
-        T = icp(scan, tgt, T, cfg.icp_schedule_m[:-1], cfg.icp_iterations, None, cfg.point_to_point)
+        T = icp(scan, cc["coarse"], T, sched[:1], cfg.icp_iterations, None, cfg.point_to_point)
+        fit, rmse = score(scan_pts, tree, ct.normals_ct, ct.points_ct, T, 4 * cfg.inlier_m)
+        stage1.append(((round(fit, 2), -rmse), T))
+    stage1.sort(key=lambda kv: kv[0], reverse=True)
+    best, best_key = None, None
+    for _, T in stage1[:2]:
+        T = icp(scan, cc["coarse"], T, sched[1:], cfg.icp_iterations, None, cfg.point_to_point)
         fit, rmse = score(scan_pts, tree, ct.normals_ct, ct.points_ct, T, 2 * cfg.inlier_m)
         key = (round(fit, 2), -rmse)
         if best_key is None or key > best_key:
             best, best_key = T, key
     t2 = time.perf_counter()
     fine = to_o3d(scan_base).voxel_down_sample(cfg.fine_voxel_m)
-    T_ct_base = icp(fine, tgt, best, cfg.icp_schedule_m[-2:], 2 * cfg.icp_iterations, cfg.huber_m, cfg.point_to_point)
+    T_ct_base = icp(fine, tgt, best, cfg.icp_schedule_m[-2:], cfg.icp_iterations, cfg.huber_m, cfg.point_to_point)
     t3 = time.perf_counter()
     fine_pts = np.asarray(fine.points)
     fitness, rmse = score(fine_pts, tree, ct.normals_ct, ct.points_ct, T_ct_base, cfg.inlier_m)

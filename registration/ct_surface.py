@@ -45,6 +45,7 @@ class CTModel:
     targets: list[CTTarget] = field(default_factory=list)
     body_volume_m3: float = 0.0
     source: dict[str, str] = field(default_factory=dict)
+    cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived clouds/trees
 
     @property
     def centroid_ct(self) -> np.ndarray | None:
@@ -58,6 +59,33 @@ class CTSurfaceConfig:
     opening_mm: float = 3.0        # cuts thin contacts (couch) before picking the largest component
     sample_m: float = 0.002        # voxel size for the surface point sample
     smooth_label_vox: float = 0.7  # Gaussian sigma on a label-only mask before marching cubes
+    couch_coverage: float = 0.8    # a posterior slab this full across the field of view is the couch
+
+
+def _drop_couch_rows(raw: np.ndarray, ref: Volume, coverage_min: float) -> np.ndarray:
+    """Remove the couch: slabs posterior of the body that cover (almost) the whole field of view.
+
+    A couch top touching a flat back merges with the body in the threshold mask and survives an
+    opening; but across its slab it spans the full width and length of the scan, a body never does.
+    """
+    ax_ijk = int(np.argmax(np.abs(ref.direction[1, :])))   # the index axis closest to LPS y
+    ax = 2 - ax_ijk                                        # numpy axis order is k, j, i
+    others = tuple(a for a in range(3) if a != ax)
+    cov = raw.mean(axis=others)
+    rows = np.flatnonzero(cov >= coverage_min)
+    if rows.size == 0:
+        return raw
+    posterior_up = ref.direction[1, ax_ijk] > 0           # index grows posteriorly
+    centre = np.average(np.arange(raw.shape[ax]), weights=np.maximum(raw.sum(axis=others), 1e-9))
+    rows = rows[(rows > centre) if posterior_up else (rows < centre)]
+    if rows.size == 0:
+        return raw
+    cut = rows.min() if posterior_up else rows.max()
+    out = raw.copy()
+    sl = [slice(None)] * 3
+    sl[ax] = slice(cut, None) if posterior_up else slice(0, cut + 1)
+    out[tuple(sl)] = False
+    return out
 
 
 def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) -> np.ndarray:
@@ -73,6 +101,7 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     ref = ct if ct is not None else labels
     if not raw.any():
         raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
+    raw = _drop_couch_rows(raw, ref, cfg.couch_coverage)
     r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
     st = np.ones(tuple(2 * r_vox + 1), bool)
     opened = ndimage.binary_opening(raw, structure=st) if r_vox.any() else raw

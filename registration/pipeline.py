@@ -34,7 +34,8 @@ Progress = Callable[[str], None]
 class RegistrationConfig:
     fusion: str = "weighted"             # "weighted", "median" or "best" (the paper)
     gaussian_sigma_px: float = 0.0       # the paper's Gaussian filter (0: off; fusion already denoises)
-    dbscan: bool = True
+    dbscan: bool = True                  # on the stitched body cloud (cheap: once)
+    dbscan_per_view: bool = False        # the paper filters every view
     dbscan_eps_m: float = 0.008
     view_voxel_m: float = 0.002
     pixel_stride: int = 1
@@ -56,7 +57,7 @@ class RegistrationConfig:
     @classmethod
     def paper(cls) -> "RegistrationConfig":
         """The paper's pipeline: best frame, Gaussian, DBSCAN, voxel, pairwise FPFH+ICP stitching, FPFH+ICP alignment."""
-        return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, view_voxel_m=0.003,
+        return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, dbscan_per_view=True, view_voxel_m=0.003,
                    stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
 
 
@@ -144,7 +145,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
         if cfg.view_voxel_m > 0:
             c = voxel_down(c, cfg.view_voxel_m)
-        if cfg.dbscan and len(c) > 50:
+        if cfg.dbscan_per_view and len(c) > 50:
             c = dbscan_largest(c, cfg.dbscan_eps_m, 8)
         out.append(c)
     return out
@@ -192,17 +193,29 @@ def register_session(session: Session, calibration: Calibration, config: Registr
         if plane is None:
             warnings.append("no couch plane found: kept every point")
     body = _cut(body, np.eye(4), None, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.0)
+    if cfg.dbscan and len(body) > 50:
+        body = dbscan_largest(voxel_down(body, 0.003), cfg.dbscan_eps_m, 8)
     clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
+    if cfg.dbscan:
+        from scipy.spatial import cKDTree
+        tree = cKDTree(body.points)
+        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.005)[0]))
+                  for c, T in zip(clouds, st.T_base_cam)]
     if len(body) < 200:
         raise DegenerateError(f"only {len(body)} body points after filtering: is the body in view?")
 
     timer.stage("coarse")
     starts = _starts(body.points, ct, cfg)
-    best: AlignResult | None = None
-    for S in starts:
-        r = align_ct_to_scan(body.points, ct, S, cfg.align)
-        if best is None or (r.converged, r.fitness, -r.rmse_m) > (best.converged, best.fitness, -best.rmse_m):
-            best = r
+    results = [align_ct_to_scan(body.points, ct, S, cfg.align) for S in starts]
+    ranked = sorted(results, key=lambda r: (r.converged, round(r.fitness, 3), -r.rmse_m), reverse=True)
+    best = ranked[0]
+    for other in ranked[1:]:
+        # A different pose that fits about as well: the surface cannot tell them apart.
+        if other.converged and pose_error(other.T_base_ct, best.T_base_ct)[0] > np.radians(20) \
+                and other.fitness > best.fitness - 0.01 and other.rmse_m < 1.15 * best.rmse_m:
+            best.converged = False
+            best.failure = ("ambiguous: two set-up orientations fit the surface equally well; "
+                            "give the patient's head direction (head_base) or a set-up start")
     al = best
     timing_align = al.timing_s
 
@@ -248,12 +261,13 @@ def _starts(body_base: np.ndarray, ct: CTModel, cfg: RegistrationConfig) -> list
     up = np.asarray(cfg.up_base, float)
     if cfg.head_base is not None:
         return [setup_start(body_base, ct, np.asarray(cfg.head_base, float), up)]
-    # Unknown head direction: the scan's long horizontal axis, both ways.
+    # Unknown head direction (a torso can be about as wide as it is long): four quarter turns.
     c = body_base - body_base.mean(axis=0)
     c_h = c - np.outer(c @ up, up)
     w, V = np.linalg.eigh(c_h.T @ c_h)
-    axis = V[:, -1]
-    return [setup_start(body_base, ct, axis, up), setup_start(body_base, ct, -axis, up)]
+    a = V[:, -1]
+    b = np.cross(up, a)
+    return [setup_start(body_base, ct, h, up) for h in (a, b, -a, -b)]
 
 
 def _icp_covariance(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, dist_m: float) -> np.ndarray:

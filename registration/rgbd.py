@@ -89,15 +89,14 @@ def fuse_burst(depths_m: list[np.ndarray], method: str = "weighted", fx_px: floa
         sig = np.where(valid[k], d435_sigma_z(d, fx_px), 0.0).astype(np.float32)
         return FusedDepth(d, sig, valid[k].astype(np.int32), k)
 
-    data = np.where(valid, stack, np.nan)
     count = valid.sum(axis=0)
     enough = count >= max(1, int(np.ceil(min_valid_fraction * n)))
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(data, axis=0)
-    med = np.where(enough, med, np.nan)
+    # Median of the valid samples without nanmedian (slow): invalid -> +inf, sort, pick the middle.
+    srt = np.sort(np.where(valid, stack, np.inf), axis=0)
+    lo_i = np.clip((count - 1) // 2, 0, n - 1)
+    hi_i = np.clip(count // 2, 0, n - 1)
+    med = 0.5 * (np.take_along_axis(srt, lo_i[None], 0)[0] + np.take_along_axis(srt, hi_i[None], 0)[0])
+    med = np.where(enough & (count > 0), med, np.nan)
     sigma1 = d435_sigma_z(np.nan_to_num(med), fx_px)
     if method == "median":
         fused = med

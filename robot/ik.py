@@ -10,11 +10,18 @@ minimising the weighted joint motion |q - q_current|^2. The spin about the probe
 the optimiser picks it. The probe head (the end of the tool that touches the skin) has no
 capsule, so the tip is excepted.
 
+Starts: the closed-form RM65 IK (`analytic_ik`) gives up to 8 branches for each spin on a grid
+about the probe axis; branches inside the joint margins whose capsules clear the down-sampled
+scene are sorted by joint motion, and the best few start Ipopt (multi-start), so Ipopt always
+begins at a feasible point and only polishes: free spin, the axis cone, exact clearance.
+
 The NLP is built once per (arm, tool, collision model) and solved with parameters: target,
-normal, reference joints and the K scene points nearest each capsule. Points are chosen at the
-start configuration; after a solve, the independent check (numpy FK, full-resolution scene)
-decides, and when a capsule is too close to points the NLP did not see, the points are chosen
-again at the new configuration and the solve repeats (a few rounds at most).
+normal, reference joints and `slots` (point, capsule, required distance) holding the scene
+points nearest the capsules that are close to the scene at the start. After a solve the
+independent check (numpy FK, full-resolution scene distances) decides; when a capsule got too
+close to points the NLP did not see, the slots are chosen again there and the solve repeats.
+A target with no start at all is refused with the reason: out of reach, outside the joint
+margins, or reachable only through the body or couch.
 """
 
 from __future__ import annotations
@@ -25,11 +32,11 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from .collision import CollisionModel, capsule_segments, capsule_segments_sx
-from .kinematics import ArmModel, fk, jacobian
+from .collision import CollisionModel, capsule_segments, capsule_segments_sx, point_segment_distance
+from .analytic_ik import ik_all
+from .kinematics import ArmModel, fk, link_frames
 from .scene import Scene
 from .symbolic import fk_sx
-from .transforms import rotation_angle
 
 FAR_M = 100.0   # padding for unused point slots: a point this far never binds
 
@@ -40,14 +47,14 @@ class IKConfig:
     margin_m: float | None = None      # clearance of links, camera, tool body; None: the collision file's
     allowance_m: float = 0.002         # extra clearance inside the NLP for the down-sampled points
     joint_margin_deg: float = 3.0      # stay this far from every joint stop
-    points_per_capsule: int = 8
-    max_rounds: int = 3                # point re-selection rounds per start
-    n_random_starts: int = 12
-    spin_starts_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0, 45.0, 135.0, 225.0, 315.0)
+    n_spins: int = 24                  # spin grid for the closed-form starts (15 deg)
+    n_starts: int = 3                  # Ipopt runs from the best distinct feasible starts
+    slots: int = 10                    # clearance constraints in the NLP (nearest point-capsule pairs)
+    watch_m: float = 0.06              # capsules within this of their required distance get slots
+    max_rounds: int = 2                # slot re-selection rounds per start
     position_tol_m: float = 0.1e-3     # acceptance by the independent check
     joint_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
-    max_iter: int = 80
-    seed: int = 0
+    max_iter: int = 60
 
 
 @dataclass
@@ -61,8 +68,9 @@ class ProbeIKResult:
     clearance_by_capsule: dict[str, float]
     limit_margin_rad: float            # smallest distance of any joint to its stop
     message: str
-    starts: int = 0
-    solves: int = 0
+    starts: int = 0                    # feasible closed-form starts found
+    solves: int = 0                    # Ipopt runs
+    polished: bool = False             # the answer came out of Ipopt (else: the best verified start)
     time_s: float = 0.0
 
 
@@ -76,6 +84,16 @@ class _Check:
     why: str
 
 
+def probe_frame(n_in: np.ndarray, spins: np.ndarray) -> np.ndarray:
+    """Rotations (S,3,3) with z along n_in, spun by each angle about it."""
+    z = n_in / np.linalg.norm(n_in)
+    x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(spins)[:, None], np.sin(spins)[:, None]
+    return np.stack([c * x + s * y, -s * x + c * y, np.broadcast_to(z, (len(spins), 3))], axis=-1)
+
+
 class ProbeIK:
     """One solver for an arm, a probe tool, a collision model and a scene; `solve` per target."""
 
@@ -83,58 +101,75 @@ class ProbeIK:
                  scene: Scene, config: IKConfig | None = None):
         self.model = model
         self.T_flange_probe = np.asarray(T_flange_probe, dtype=float)
+        self.T_probe_flange = np.linalg.inv(self.T_flange_probe)
         self.collision = collision
         self.scene = scene
         self.config = config or IKConfig()
         c = self.config
         self.margin_m = collision.margin_m if c.margin_m is None else c.margin_m
         self.radii = np.array([cap.radius_m for cap in collision.capsules])
+        self.need_m = self.radii + self.margin_m + c.allowance_m
         jm = np.radians(c.joint_margin_deg)
         self.lbx, self.ubx = model.lower_rad + jm, model.upper_rad - jm
-        self._rng = np.random.default_rng(c.seed)
+        self.w = np.asarray(c.joint_weights, dtype=float)
         self._build()
 
     # ---- the NLP -----------------------------------------------------------------------
 
     def _build(self) -> None:
         c, m = self.config, self.model
-        C, K = len(self.collision.capsules), c.points_per_capsule
+        C, M = len(self.collision.capsules), c.slots
         q = ca.SX.sym("q", m.dof)
         p_t = ca.SX.sym("p_target", 3)
         n_in = ca.SX.sym("n_in", 3)
         q_ref = ca.SX.sym("q_ref", m.dof)
-        pts = ca.SX.sym("points", 3 * C * K)
+        slot = ca.SX.sym("slots", M * (3 + C + 1))
         T = fk_sx(m, q, self.T_flange_probe)
-        w = ca.DM(np.asarray(c.joint_weights, dtype=float))
-        f = ca.sum1(w * (q - q_ref) ** 2)
+        f = ca.sum1(ca.DM(self.w) * (q - q_ref) ** 2)
         g = [T[:3, 3] - p_t, ca.dot(T[:3, 2], n_in)]
         segs = capsule_segments_sx(m, self.collision, q, self.T_flange_probe)
-        for ci, (a, b) in enumerate(segs):
+        A = ca.horzcat(*[a for a, _ in segs])     # (3,C)
+        B = ca.horzcat(*[b for _, b in segs])
+        w = 3 + C + 1
+        for j in range(M):
+            s = slot[j * w: j * w + 3]
+            sel = slot[j * w + 3: j * w + 3 + C]   # one-hot: which capsule this slot constrains
+            need = slot[j * w + 3 + C]
+            a, b = A @ sel, B @ sel
             ab = b - a
-            L2 = float(np.sum((self.collision.capsules[ci].b - self.collision.capsules[ci].a) ** 2))
-            for k in range(K):
-                s = pts[3 * (ci * K + k): 3 * (ci * K + k) + 3]
-                t = ca.fmin(ca.fmax(ca.dot(s - a, ab) / max(L2, 1e-12), 0.0), 1.0) if L2 > 0 else 0.0
-                d = s - (a + t * ab)
-                g.append(ca.sqrt(ca.dot(d, d) + 1e-12))
-        nlp = {"x": q, "p": ca.vertcat(p_t, n_in, q_ref, pts), "f": f, "g": ca.vertcat(*g)}
+            t = ca.fmin(ca.fmax(ca.dot(s - a, ab) / (ca.dot(ab, ab) + 1e-12), 0.0), 1.0)
+            d = s - (a + t * ab)
+            g.append(ca.sqrt(ca.dot(d, d) + 1e-12) - need)
+        nlp = {"x": q, "p": ca.vertcat(p_t, n_in, q_ref, slot), "f": f, "g": ca.vertcat(*g)}
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-                "ipopt.max_iter": c.max_iter, "ipopt.tol": 1e-9, "ipopt.constr_viol_tol": 1e-9,
-                "ipopt.mu_strategy": "adaptive", "ipopt.linear_solver": "mumps"}
+                "ipopt.max_iter": c.max_iter, "ipopt.tol": 1e-6, "ipopt.constr_viol_tol": 1e-9,
+                "ipopt.acceptable_tol": 1e-6, "ipopt.acceptable_iter": 3,
+                "ipopt.mu_init": 1e-7, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6}
         self._solver = ca.nlpsol("probe_ik", "ipopt", nlp, opts)
         cos_tol = np.cos(np.radians(max(c.axis_tol_deg - 0.01, 0.0)))   # a hair inside the check
-        need = self.radii + self.margin_m + c.allowance_m
-        self._lbg = np.concatenate([np.zeros(3), [cos_tol], np.repeat(need, K)])
-        self._ubg = np.concatenate([np.zeros(3), [np.inf], np.full(C * K, np.inf)])
-        self._C, self._K = C, K
+        self._lbg = np.concatenate([np.zeros(3), [cos_tol], np.zeros(M)])
+        self._ubg = np.concatenate([np.zeros(3), [np.inf], np.full(M, np.inf)])
+        self._C, self._M, self._slot_w = C, M, w
 
-    def _points_for(self, q: np.ndarray) -> np.ndarray:
+    def _slots_for(self, q: np.ndarray) -> np.ndarray:
+        """The point-capsule pairs nearest to binding at q, as NLP parameters."""
+        C, M = self._C, self._M
         segs = capsule_segments(self.model, self.collision, q, self.T_flange_probe)
-        P = np.full((self._C, self._K, 3), FAR_M)
-        for ci in range(self._C):
-            near = self.scene.nearest_ik_points(segs[ci, 0], segs[ci, 1], self._K)
-            P[ci, : len(near)] = near
-        return P
+        pairs = []
+        nearest = self.scene.nearest_ik_points_many(segs, 3, float(self.need_m.max() + self.config.watch_m))
+        for ci, near in enumerate(nearest):
+            d = point_segment_distance(near, segs[ci, 0], segs[ci, 1]) - self.need_m[ci]
+            pairs += [(float(dk), ci, pk) for dk, pk in zip(d, near) if dk < self.config.watch_m]
+        pairs.sort(key=lambda x: x[0])
+        out = np.zeros((M, self._slot_w))
+        out[:, :3] = FAR_M
+        out[:, 3] = 1.0
+        for j, (_, ci, pk) in enumerate(pairs[:M]):
+            out[j, :3] = pk
+            out[j, 3:3 + C] = 0.0
+            out[j, 3 + ci] = 1.0
+            out[j, -1] = self.need_m[ci]
+        return out.reshape(-1)
 
     # ---- checking (independent of the NLP) ---------------------------------------------
 
@@ -145,7 +180,7 @@ class ProbeIK:
         ae = float(np.arccos(np.clip(T[:3, 2] @ n_in, -1.0, 1.0)))
         lim = float(np.min(np.minimum(q - self.model.lower_rad, self.model.upper_rad - q)))
         segs = capsule_segments(self.model, self.collision, q, self.T_flange_probe)
-        clr = np.array([self.scene.segment_clearance(s[0], s[1], r) for s, r in zip(segs, self.radii)])
+        clr = self.scene.capsule_clearances(segs, self.radii)
         why = []
         if pe > c.position_tol_m:
             why.append(f"tip {pe * 1e3:.2f} mm from the target")
@@ -161,77 +196,121 @@ class ProbeIK:
 
     # ---- starts ------------------------------------------------------------------------
 
-    def _spin_start(self, q_from: np.ndarray, p: np.ndarray, n_in: np.ndarray, spin: float) -> np.ndarray | None:
-        """A quick damped-least-squares pose IK (no obstacles) for one spin: a warm start."""
-        z = n_in
-        x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        cs, sn = np.cos(spin), np.sin(spin)
-        R = np.stack([cs * x + sn * y, -sn * x + cs * y, z], axis=1)
-        q = q_from.copy()
-        for _ in range(40):
-            T = fk(self.model, q, self.T_flange_probe)
-            dR = R @ T[:3, :3].T
-            ang = float(rotation_angle(dR))
-            wv = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
-            nw = np.linalg.norm(wv)
-            wv = wv * (ang / nw) if nw > 1e-12 else wv * 0.5
-            e = np.concatenate([p - T[:3, 3], wv])
-            if np.linalg.norm(e[:3]) < 1e-5 and ang < 1e-4:
-                break
-            J = jacobian(self.model, q, self.T_flange_probe)
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(6), e)
-            q = np.clip(q + np.clip(dq, -0.5, 0.5), self.lbx, self.ubx)
-        return q
-
-    def _starts(self, q_current: np.ndarray, p: np.ndarray, n_in: np.ndarray, seeds):
+    def starts(self, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, str]:
+        """Feasible closed-form starts (S,6), best first, or none and the reason."""
         c = self.config
-        yield np.clip(q_current, self.lbx, self.ubx)
-        for s in seeds:
-            yield np.clip(np.asarray(s, dtype=float), self.lbx, self.ubx)
-        for spin in c.spin_starts_deg:
-            yield self._spin_start(q_current, p, n_in, np.radians(spin))
-        for _ in range(c.n_random_starts):
-            q0 = self._rng.uniform(self.lbx, self.ubx)
-            yield self._spin_start(q0, p, n_in, self._rng.uniform(0, 2 * np.pi))
+        spins = np.linspace(0.0, 2 * np.pi, c.n_spins, endpoint=False)
+        T = np.zeros((c.n_spins, 4, 4))
+        T[:, :3, :3] = probe_frame(n_in, spins)
+        T[:, :3, 3] = p
+        T[:, 3, 3] = 1.0
+        Q, valid = ik_all(self.model, T @ self.T_probe_flange)
+        Q, valid = Q.reshape(-1, 6), valid.reshape(-1)
+        if not np.any(valid):
+            return np.zeros((0, 6)), "out of reach: no arm configuration puts the probe on this target"
+        # Joint 6 (and any joint with a range beyond +-pi) may take the turn nearest q_ref.
+        for j in range(6):
+            if self.ubx[j] - self.lbx[j] > 2 * np.pi:
+                k = np.round((q_ref[j] - Q[:, j]) / (2 * np.pi))
+                Q[:, j] += 2 * np.pi * k
+        inside = valid & np.all((Q >= self.lbx) & (Q <= self.ubx), axis=1)
+        if not np.any(inside):
+            return np.zeros((0, 6)), ("reachable only outside the joint-limit margins "
+                                      f"({c.joint_margin_deg:g} deg)")
+        Q = Q[inside]
+        Q = Q[np.argsort(np.sum(self.w * (Q - q_ref) ** 2, axis=1))]
+        keep: list[np.ndarray] = []
+        for i0 in range(0, len(Q), 8):       # screen in chunks, best first, until enough starts
+            chunk = Q[i0:i0 + 8]
+            for q in chunk[self.scene.quick_clearance(self.segments_batch(chunk), self.need_m)]:
+                # Distinct starts only: skip near-duplicates of one already taken.
+                if all(np.max(np.abs(q - k)) > np.radians(20) for k in keep):
+                    keep.append(q)
+            if len(keep) >= c.n_starts:
+                break
+        if not keep:
+            return np.zeros((0, 6)), ("reachable only through the body or couch: every configuration "
+                                      f"brings links, camera or tool body within {self.margin_m * 1e3:.0f} mm")
+        keep[0] = self._refine_spin(keep[0], p, n_in, q_ref, 2 * np.pi / c.n_spins)
+        return np.array(keep[: c.n_starts]), ""
+
+    def _refine_spin(self, q0: np.ndarray, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray,
+                     half_width: float) -> np.ndarray:
+        """Closer start for Ipopt: the same branch on a fine spin grid around q0's spin."""
+        T0 = fk(self.model, q0, self.T_flange_probe)
+        x0 = probe_frame(n_in, np.zeros(1))[0][:, 0]
+        spin0 = np.arctan2(T0[:3, 0] @ np.cross(n_in, x0), T0[:3, 0] @ x0)
+        spins = spin0 + np.linspace(-half_width, half_width, 21)
+        T = np.zeros((len(spins), 4, 4))
+        T[:, :3, :3] = probe_frame(n_in, spins)
+        T[:, :3, 3] = p
+        T[:, 3, 3] = 1.0
+        Q, valid = ik_all(self.model, T @ self.T_probe_flange)
+        Q = Q + 2 * np.pi * np.round((q0 - Q) / (2 * np.pi))     # the turn nearest q0, per joint
+        jump = np.max(np.abs(Q - q0), axis=-1) + np.where(valid, 0.0, np.inf)
+        branch = np.argmin(jump, axis=1)                          # per spin: the branch that continues q0
+        Qb = Q[np.arange(len(spins)), branch]
+        ok = (jump[np.arange(len(spins)), branch] < 0.5) & np.all((Qb >= self.lbx) & (Qb <= self.ubx), axis=1)
+        if not np.any(ok):
+            return q0
+        Qb = Qb[ok]
+        order = np.argsort(np.sum(self.w * (Qb - q_ref) ** 2, axis=1))
+        for q in Qb[order[:3]]:
+            if self.scene.quick_clearance(self.segments_batch(q[None]), self.need_m)[0]:
+                return q
+        return q0
+
+    def segments_batch(self, Q: np.ndarray) -> np.ndarray:
+        F = link_frames(self.model, Q)                       # (B,7,4,4)
+        T_probe = F[:, -1] @ self.T_flange_probe
+        out = np.empty((len(Q), self._C, 2, 3))
+        for i, cap in enumerate(self.collision.capsules):
+            T = T_probe if cap.frame == "probe" else F[:, cap.frame]
+            out[:, i, 0] = T[:, :3, :3] @ cap.a + T[:, :3, 3]
+            out[:, i, 1] = T[:, :3, :3] @ cap.b + T[:, :3, 3]
+        return out
 
     # ---- solve -------------------------------------------------------------------------
 
-    def solve(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray,
-              seeds: list[np.ndarray] | tuple = ()) -> ProbeIKResult:
+    def solve(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray) -> ProbeIKResult:
         t0 = time.perf_counter()
         c = self.config
         p = np.asarray(p_target, dtype=float).reshape(3)
         n = np.asarray(normal_out, dtype=float).reshape(3)
         n_in = -n / np.linalg.norm(n)
         q_ref = np.asarray(q_current, dtype=float).reshape(self.model.dof)
-        best: tuple[float, np.ndarray, _Check] | None = None
-        starts = solves = 0
-        for q0 in self._starts(q_ref, p, n_in, seeds):
-            starts += 1
-            x0, q_sel = q0, q0
+        Q0, why = self.starts(p, n_in, q_ref)
+        if len(Q0) == 0:
+            chk = _Check(False, np.inf, np.inf, np.full(self._C, -np.inf), 0.0, why)
+            return self._result(False, q_ref, chk, why, 0, 0, False, t0)
+        solves = 0
+        fallback = None
+        for q0 in Q0:
+            x0 = q0
             for _ in range(c.max_rounds):
-                P = self._points_for(q_sel)
-                sol = self._solver(x0=x0, p=np.concatenate([p, n_in, q_ref, P.reshape(-1)]),
+                sol = self._solver(x0=x0, p=np.concatenate([p, n_in, q_ref, self._slots_for(x0)]),
                                    lbx=self.lbx, ubx=self.ubx, lbg=self._lbg, ubg=self._ubg)
                 solves += 1
                 q = np.asarray(sol["x"]).reshape(-1)
                 chk = self.check(q, p, n_in)
                 if chk.ok:
-                    return self._result(True, q, chk, "ok", starts, solves, t0)
-                score = chk.position_error_m + chk.axis_error_rad * 0.1 + max(0.0, self.margin_m - chk.clearances.min())
-                if best is None or score < best[0]:
-                    best = (score, q, chk)
+                    return self._result(True, q, chk, "ok", len(Q0), solves, True, t0)
                 pose_ok = chk.position_error_m <= c.position_tol_m and chk.axis_error_rad <= np.radians(c.axis_tol_deg)
                 if not pose_ok:
-                    break               # this start went to a poor local solution: next start
-                x0, q_sel = q, q        # the pose is right: look again at the points near it
-        assert best is not None
-        _, q, chk = best
-        return self._result(False, q, chk, chk.why, starts, solves, t0)
+                    break
+                x0 = q               # the pose is right but unseen points bind: new slots here
+            if fallback is None:
+                chk0 = self.check(q0, p, n_in)
+                if chk0.ok:
+                    fallback = (q0, chk0)
+        if fallback is not None:     # Ipopt did not improve on a verified start: keep the start
+            return self._result(True, fallback[0], fallback[1], "ok (closed-form start, not polished)",
+                                len(Q0), solves, False, t0)
+        chk = self.check(Q0[0], p, n_in)
+        return self._result(False, Q0[0], chk, chk.why, len(Q0), solves, False, t0)
 
-    def _result(self, ok: bool, q: np.ndarray, chk: _Check, msg: str, starts: int, solves: int, t0: float):
+    def _result(self, ok: bool, q: np.ndarray, chk: _Check, msg: str, starts: int, solves: int,
+                polished: bool, t0: float) -> ProbeIKResult:
         names = self.collision.names()
         return ProbeIKResult(
             success=ok, q=q, T_base_probe=fk(self.model, q, self.T_flange_probe),
@@ -239,4 +318,4 @@ class ProbeIK:
             min_clearance_m=float(chk.clearances.min()),
             clearance_by_capsule={k: float(v) for k, v in zip(names, chk.clearances)},
             limit_margin_rad=chk.limit_margin_rad, message=msg, starts=starts, solves=solves,
-            time_s=time.perf_counter() - t0)
+            polished=polished, time_s=time.perf_counter() - t0)

@@ -1,10 +1,11 @@
-"""A small numeric inverse kinematics: bounded least squares over `fk`, multi-start.
+"""A small numeric inverse kinematics: damped least squares over `fk`, bounded, multi-start.
 
 Used by the phantom world to place calibration stations and scan views, and as a warm start
 for the casadi IK. The residual is [position error (m); rotation error (rad) * length_m], so one
-radian of orientation weighs like `length_m` metres of position; the analytic geometric
-Jacobian of `kinematics.jacobian` gives the derivative (the rotation residual uses the
-small-angle approximation of the log map, which is exact at the solution).
+radian of orientation weighs like `length_m` metres of position. Each iteration solves the
+Levenberg-Marquardt step with the analytic geometric Jacobian of `kinematics.jacobian` and
+projects onto the joint limits (shrunk by `margin_rad`); a few ms per start. A quick reach test
+on the wrist centre (the RM65 has a spherical wrist) rejects targets no start could reach.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from .kinematics import ArmModel, fk, jacobian
@@ -26,46 +26,63 @@ class IKSolution:
     rotation_error_rad: float
 
 
-def _residual_and_jac(model: ArmModel, T_target: np.ndarray, T_flange_tool: np.ndarray | None, w: float):
-    R_t, p_t = T_target[:3, :3], T_target[:3, 3]
+def wrist_reachable(model: ArmModel, T_base_flange: np.ndarray, slack_m: float = 1e-3) -> bool:
+    """Necessary condition: the wrist centre lies within the shoulder's upper-arm + forearm sphere."""
+    d1 = model.dh[0].d_m
+    upper = model.dh[2].a_prev_m
+    fore = model.dh[3].d_m
+    d6 = model.dh[5].d_m
+    wrist = T_base_flange[:3, 3] - d6 * T_base_flange[:3, 2]
+    return bool(np.linalg.norm(wrist - [0.0, 0.0, d1]) <= upper + fore + slack_m)
 
-    def res(q):
-        T = fk(model, q, T_flange_tool)
-        rot_err = Rotation.from_matrix(R_t @ T[:3, :3].T).as_rotvec()  # target relative to current, base frame
-        return np.concatenate([T[:3, 3] - p_t, -w * rot_err])
 
-    def jac(q):
-        J = jacobian(model, q, T_flange_tool).copy()
-        J[3:] *= w
-        return J
-
-    return res, jac
+def _error(model: ArmModel, q: np.ndarray, T_target: np.ndarray, T_flange_tool, w: float) -> np.ndarray:
+    T = fk(model, q, T_flange_tool)
+    rot = Rotation.from_matrix(T_target[:3, :3] @ T[:3, :3].T).as_rotvec()  # base-frame angular error
+    return np.concatenate([T_target[:3, 3] - T[:3, 3], w * rot])
 
 
 def solve_ik(model: ArmModel, T_base_target: np.ndarray, q_seeds: np.ndarray,
              T_flange_tool: np.ndarray | None = None, margin_rad: float = np.radians(2.0),
              tol_position_m: float = 1e-6, tol_rotation_rad: float = 1e-5, length_m: float = 0.2,
-             prefer: np.ndarray | None = None) -> IKSolution:
-    """Best solution over the seeds (N,6); among successful ones the closest to `prefer`.
-
-    Joint bounds are the model's limits shrunk by `margin_rad`, so solutions stay off the stops.
+             max_iter: int = 60, prefer: np.ndarray | None = None) -> IKSolution:
+    """Best solution over the seeds (N,6): the first successful one, or (with `prefer`) the
+    successful one closest to `prefer`; otherwise the one with the smallest error.
     """
-    T_base_target = np.asarray(T_base_target, dtype=float)
+    T_t = np.asarray(T_base_target, dtype=float)
     lo, hi = model.lower_rad + margin_rad, model.upper_rad - margin_rad
-    res, jac = _residual_and_jac(model, T_base_target, T_flange_tool, length_m)
-    best: IKSolution | None = None
-    best_key = np.inf
-    for q0 in np.atleast_2d(q_seeds):
-        q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
-        sol = least_squares(res, q0, jac=jac, bounds=(lo, hi), method="trf", xtol=1e-12, ftol=1e-12,
-                            gtol=1e-12, max_nfev=200)
-        r = res(sol.x)
-        pe, re = float(np.linalg.norm(r[:3])), float(np.linalg.norm(r[3:]) / length_m)
+    W = np.array([1.0, 1.0, 1.0, length_m, length_m, length_m])
+    best, best_key = None, np.inf
+    T_flange = T_t if T_flange_tool is None else T_t @ np.linalg.inv(T_flange_tool)
+    if not wrist_reachable(model, T_flange):
+        q0 = np.clip(np.atleast_2d(q_seeds)[0], lo, hi)
+        e = _error(model, q0, T_t, T_flange_tool, 1.0)
+        return IKSolution(q0, False, float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:])))
+    for q in np.atleast_2d(q_seeds).astype(float):
+        q = np.clip(q, lo, hi)
+        lam = 1e-3
+        e = _error(model, q, T_t, T_flange_tool, length_m)
+        cost = e @ e
+        for _ in range(max_iter):
+            J = jacobian(model, q, T_flange_tool) * W[:, None]
+            H = J.T @ J
+            step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(6)), J.T @ e)
+            q_new = np.clip(q + step, lo, hi)
+            e_new = _error(model, q_new, T_t, T_flange_tool, length_m)
+            c_new = e_new @ e_new
+            if c_new < cost:
+                q, e, cost, lam = q_new, e_new, c_new, max(lam * 0.3, 1e-9)
+                if np.linalg.norm(e[:3]) < 0.1 * tol_position_m and np.linalg.norm(e[3:]) / length_m < 0.1 * tol_rotation_rad:
+                    break
+            else:
+                lam *= 10.0
+                if lam > 1e8:
+                    break
+        pe, re = float(np.linalg.norm(e[:3])), float(np.linalg.norm(e[3:]) / length_m)
         ok = pe <= tol_position_m and re <= tol_rotation_rad
-        ref = q0 if prefer is None else prefer
-        key = (0.0 if ok else 1e6 + pe + re) + float(np.linalg.norm(sol.x - ref))
+        key = (0.0 if ok else 1e6 + pe + re) + (float(np.linalg.norm(q - prefer)) if prefer is not None else 0.0)
         if key < best_key:
-            best_key, best = key, IKSolution(sol.x, ok, pe, re)
+            best_key, best = key, IKSolution(q.copy(), ok, pe, re)
         if ok and prefer is None:
             break
     assert best is not None

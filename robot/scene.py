@@ -29,6 +29,7 @@ class Scene:
     ik_points_base: np.ndarray         # (M,3) down-sampled for the IK constraints
     triangles: np.ndarray | None = None  # (F,3) vertex indices for a mesh scene
     source: str = ""
+    ik_normals_base: np.ndarray | None = None  # (M,3) outward normals of the IK points, when known
 
     def __post_init__(self):
         self._ik_tree = cKDTree(self.ik_points_base)
@@ -44,27 +45,122 @@ class Scene:
         if len(P) == 0 or not np.all(np.isfinite(P)):
             raise FormatError(source or "scene", None, "the scene has no (finite) points")
         N = None if normals_base is None else np.asarray(normals_base, dtype=float).reshape(-1, 3)
-        return cls(P, N, voxel_downsample(P, ik_voxel_m), None, source)
+        if N is None:
+            return cls(P, None, voxel_downsample(P, ik_voxel_m), None, source)
+        ik_P, ik_N = voxel_downsample(P, ik_voxel_m, N)
+        return cls(P, N, ik_P, None, source, ik_N)
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, triangles: np.ndarray, ik_voxel_m: float = 0.01,
                   source: str = "") -> "Scene":
         V = np.asarray(vertices, dtype=float).reshape(-1, 3)
         F = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        samples = sample_mesh(V, F, spacing_m=ik_voxel_m / 2)
-        return cls(V, None, voxel_downsample(np.vstack([V, samples]), ik_voxel_m), F, source)
+        samples, sample_normals = sample_mesh(V, F, spacing_m=ik_voxel_m / 2)
+        ik_P, ik_N = voxel_downsample(np.vstack([V, samples]), ik_voxel_m,
+                                      np.vstack([vertex_normals(V, F), sample_normals]))
+        return cls(V, None, ik_P, F, source, ik_N)
 
     # ---- queries -----------------------------------------------------------------------
 
     def nearest_ik_points(self, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
         """The k down-sampled points nearest to segment a-b (fewer if the scene is smaller)."""
-        n = max(2, int(np.ceil(np.linalg.norm(b - a) / 0.02)) + 1)
-        samples = a + np.linspace(0, 1, n)[:, None] * (b - a)
+        return self.nearest_ik_points_many(np.array([[a, b]]), k, np.inf)[0]
+
+    def nearest_ik_points_many(self, segments: np.ndarray, k: int, within_m: float) -> list[np.ndarray]:
+        """For each segment (C,2,3): up to k down-sampled points nearest to it, among those within
+        `within_m` of its axis samples (one batched tree query)."""
+        L = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
+        n = np.maximum(2, np.ceil(L / 0.02).astype(int) + 1)
+        X = np.concatenate([s[0] + np.linspace(0, 1, m)[:, None] * (s[1] - s[0]) for s, m in zip(segments, n)])
         kk = min(k, len(self.ik_points_base))
-        _, idx = self._ik_tree.query(samples, k=kk)
-        cand = np.unique(np.asarray(idx).reshape(-1))
-        d = point_segment_distance(self.ik_points_base[cand], a, b)
-        return self.ik_points_base[cand[np.argsort(d)[:kk]]]
+        d, idx = self._ik_tree.query(X, k=kk, distance_upper_bound=within_m)
+        idx = np.asarray(idx).reshape(len(X), -1)
+        out = []
+        for seg, part in zip(segments, np.split(idx, np.cumsum(n)[:-1])):
+            cand = np.unique(part[part < len(self.ik_points_base)])
+            if len(cand) == 0:
+                out.append(np.zeros((0, 3)))
+                continue
+            dd = point_segment_distance(self.ik_points_base[cand], seg[0], seg[1])
+            out.append(self.ik_points_base[cand[np.argsort(dd)[:kk]]])
+        return out
+
+    def quick_clearance(self, segments: np.ndarray, need_m: np.ndarray, step_m: float = 0.01) -> np.ndarray:
+        """Screen configurations: (B,C,2,3) capsule axes -> (B,) True where every capsule axis keeps
+        `need_m[c]` from the down-sampled points.
+
+        No inside test here: the capsule chain is connected and starts outside at the base, so a
+        chain entering the body passes within `step_m` of the surface, which this test catches.
+        """
+        B, C = segments.shape[:2]
+        L = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1)
+        S = max(2, int(np.ceil(L.max() / step_m)) + 1)
+        t = np.linspace(0.0, 1.0, S)[None, None, :, None]
+        X = segments[:, :, None, 0] + t * (segments[:, :, None, 1] - segments[:, :, None, 0])   # (B,C,S,3)
+        d, _ = self._ik_tree.query(X.reshape(-1, 3), distance_upper_bound=float(need_m.max()))
+        return np.all(d.reshape(B, C, S) >= need_m[None, :, None], axis=(1, 2))
+
+    def quick_distances(self, segments: np.ndarray, step_m: float = 0.01, upto_m: float = 0.3) -> np.ndarray:
+        """(B,C,2,3) capsule axes -> (B,C) distance of each axis to the down-sampled points
+        (sampled every `step_m`; values beyond `upto_m` come back as `upto_m`)."""
+        B, C = segments.shape[:2]
+        L = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1)
+        S = max(2, int(np.ceil(L.max() / step_m)) + 1)
+        t = np.linspace(0.0, 1.0, S)[None, None, :, None]
+        X = segments[:, :, None, 0] + t * (segments[:, :, None, 1] - segments[:, :, None, 0])
+        d, _ = self._ik_tree.query(X.reshape(-1, 3), distance_upper_bound=upto_m)
+        return np.minimum(d.reshape(B, C, S).min(axis=2), upto_m)
+
+    def capsule_clearances(self, segments: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+        """Signed clearance of every capsule (C,2,3) with radii (C,): the independent check."""
+        if self.triangles is not None:
+            return self._mesh_clearances(segments, radii_m)
+        return np.array([self._cloud_clearance(s[0], s[1], r) for s, r in zip(segments, radii_m)])
+
+    def _mesh_clearances(self, segments: np.ndarray, radii_m: np.ndarray, coarse_m: float = 0.01,
+                         fine_m: float = 0.0005, watch_m: float = 0.05) -> np.ndarray:
+        """Exact point-to-triangle distances along each capsule axis, coarse then fine.
+
+        The distance to a surface is 1-Lipschitz along the axis, so between coarse samples it can
+        dip at most half a step below them: every window that could hold a minimum within
+        `watch_m` of the capsule radius is searched again at `fine_m`.
+        """
+        L = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
+        n = np.maximum(2, np.ceil(L / coarse_m).astype(int) + 1)
+        ts = [np.linspace(0, 1, k) for k in n]
+        signed = self._signed_distances(np.concatenate([s[0] + t[:, None] * (s[1] - s[0]) for s, t in zip(segments, ts)]))
+        parts = np.split(signed, np.cumsum(n)[:-1])
+        out = np.empty(len(segments))
+        fine_X, fine_owner = [], []
+        for i, (seg, t, d, r) in enumerate(zip(segments, ts, parts, radii_m)):
+            if np.any(d < 0):
+                out[i] = d[d < 0].min() - r      # inside: the deepest sample
+                continue
+            out[i] = d.min() - r
+            step = L[i] / (len(t) - 1)
+            # Windows around coarse local minima that could hold the capsule's true minimum.
+            local = (d <= np.r_[np.inf, d[:-1]]) & (d <= np.r_[d[1:], np.inf])
+            cand = local & (d - step <= d.min()) & (d - 0.5 * step - r < watch_m)
+            for k in np.nonzero(cand)[0]:
+                tf = np.linspace(max(t[k] - 1.0 / (len(t) - 1), 0), min(t[k] + 1.0 / (len(t) - 1), 1),
+                                 max(3, int(np.ceil(2 * step / fine_m)) + 1))
+                fine_X.append(seg[0] + tf[:, None] * (seg[1] - seg[0]))
+                fine_owner.append(np.full(len(tf), i))
+        if fine_X:
+            d_f = self._signed_distances(np.concatenate(fine_X))
+            owner = np.concatenate(fine_owner)
+            for i in np.unique(owner):
+                if out[i] + radii_m[i] >= 0:
+                    out[i] = min(out[i], d_f[owner == i].min() - radii_m[i])
+        return out
+
+    def _signed_distances(self, X: np.ndarray) -> np.ndarray:
+        import open3d as o3d
+        ans = self._scene().compute_closest_points(o3d.core.Tensor(X.astype(np.float32)))
+        closest = ans["points"].numpy().astype(float)
+        normals = ans["primitive_normals"].numpy().astype(float)
+        d = np.linalg.norm(X - closest, axis=1)
+        return np.where(np.einsum("ij,ij->i", X - closest, normals) < -1e-6, -d, d)
 
     def segment_clearance(self, a: np.ndarray, b: np.ndarray, radius_m: float) -> float:
         """Signed clearance (m) of a capsule from the scene surface: negative when touching or inside."""
@@ -112,24 +208,48 @@ class Scene:
         return float(d.min()) - radius_m
 
 
-def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """One point per occupied voxel: the centroid of the points in it."""
+def voxel_downsample(points: np.ndarray, voxel_m: float, normals: np.ndarray | None = None):
+    """One point per occupied voxel: the centroid of the points in it (and their mean normal)."""
     keys = np.floor(points / voxel_m).astype(np.int64)
     _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     out = np.zeros((counts.size, 3))
     np.add.at(out, inv, points)
-    return out / counts[:, None]
+    out /= counts[:, None]
+    if normals is None:
+        return out
+    nrm = np.zeros((counts.size, 3))
+    np.add.at(nrm, inv, normals)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return out, nrm
 
 
-def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> np.ndarray:
-    """Points on every triangle at about `spacing_m` (large triangles, e.g. a couch box, get many)."""
+def _face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     tri = V[F]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])   # length = 2 * area
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted outward vertex normals (faces must be oriented outward)."""
+    fn = _face_normals(V, F)
+    vn = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(vn, F[:, k], fn)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+
+
+def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on every triangle at about `spacing_m` (large triangles, e.g. a couch box, get many),
+    with the face's unit normal."""
+    tri = V[F]
+    fn = _face_normals(V, F)
+    area = 0.5 * np.linalg.norm(fn, axis=1)
+    fn = fn / np.maximum(2 * area[:, None], 1e-15)
     n = np.ceil(area / (spacing_m ** 2)).astype(int)
     big = n > 1
+    centroids = tri[~big].mean(axis=1)
     if not np.any(big):
-        return tri.mean(axis=1)
+        return centroids, fn[~big]
     rng = np.random.default_rng(0)
     idx = np.repeat(np.nonzero(big)[0], n[big])
     u, v = rng.random(len(idx)), rng.random(len(idx))
@@ -137,7 +257,7 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> np.ndarray:
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     t = tri[idx]
     pts = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
-    return np.vstack([pts, tri[~big].mean(axis=1)])
+    return np.vstack([pts, centroids]), np.vstack([fn[idx], fn[~big]])
 
 
 def load_scene(path: Path | str, ik_voxel_m: float = 0.01) -> Scene:

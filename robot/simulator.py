@@ -30,6 +30,9 @@ MRAD = 1000.0                   # rad -> 0.001 rad
 MAX_LINEAR_SPEED_M_S = 0.25     # the RM65 datasheet's tool speed at v = 100 %
 MAX_ACC_FRACTION = 0.2          # share of a move spent accelerating (and again decelerating)
 
+# Elbow up, probe pointing straight down about 0.25 m in front of the base (-x) and 0.16 m up.
+DEFAULT_HOME_RAD = np.radians([0.0, 10.0, 80.0, 0.0, 90.0, 0.0])
+
 
 @dataclass
 class SimFaults:
@@ -118,7 +121,7 @@ class ArmSimulator:
         self.model = model
         self.time_scale = float(time_scale)
         self.faults = faults or SimFaults()
-        self._q = np.array(q0_rad if q0_rad is not None else np.radians([0, 20, 70, 0, 80, 0]), dtype=float)
+        self._q = np.array(q0_rad if q0_rad is not None else DEFAULT_HOME_RAD, dtype=float)
         self._traj: _Trajectory | None = None
         self._lock = threading.RLock()
         self._tools: dict[str, np.ndarray] = {"Arm_Tip": np.eye(4)}
@@ -130,6 +133,7 @@ class ArmSimulator:
         self._running = threading.Event()
         self.log: list[dict] = []          # every request received, in order (tests inspect it)
         self.stops = 0                     # how many set_arm_stop requests arrived
+        self.completed: list[tuple[str, np.ndarray]] = []   # (kind, final joints) of every finished move
 
     # ---- lifecycle ---------------------------------------------------------------------
 
@@ -310,6 +314,8 @@ class ArmSimulator:
                     continue
                 self._q = traj.q_at(now)
                 self._traj = None
+                if done:
+                    self.completed.append((traj.kind, self._q.copy()))
             if traj.conn is not None:
                 traj.conn.send({"state": "current_trajectory_state", "trajectory_state": bool(done),
                                 "device": 0, "trajectory_connect": 0})

@@ -281,3 +281,30 @@ def test_cli_solve_all_writes_outputs(eih_session, tmp_path):
     p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--method", "magic", "-o", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "unknown method" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_refine_flange_and_intrinsics_options(eih_session):
+    root, world = eih_session
+    cfg = CalibConfig()
+    cfg.graph.refine_flange = True
+    cfg.graph.refine_intrinsics = True
+    run = calibrate_session(read_session(root), "graph", config=cfg)
+    keys = {int(k) for k in run.solution.values.keys()}
+    assert K.INTRINSICS in keys and all(K.T_BASE_FLANGE(i) in keys for i in run.calibration.stations_used)
+    dr, dt = pose_error(run.calibration.T_flange_cam, world.T_hand_eye)
+    assert np.rad2deg(dr) < 0.03 and dt < 0.15e-3
+    fx = run.calibration.intrinsics.color.fx
+    assert abs(fx / read_session(root).intrinsics.color.fx - 1) < 0.003
+
+
+def test_planner_proposes_reachable_informative_stations():
+    from ugrt.calib.planner import PlanConfig, plan_stations
+    from ugrt.robot.kinematics import RM65_6F, fk
+    t = make_target(BoardSpec())
+    p = plan_stations(t, KP, (640, 480), config=PlanConfig(n_stations=8, n_candidates=60, seed=1))
+    assert len(p.stations) == 8
+    for s in p.stations:
+        assert RM65_6F.within_limits(s.joints_rad)
+        assert np.allclose(fk(RM65_6F, s.joints_rad), s.T_base_flange, atol=1e-9)
+    assert check_observability([s.T_base_flange for s in p.stations]).ok
+    assert p.logdet_info > p.random_logdet_info

@@ -125,3 +125,52 @@ def test_world_renders_torso():
     T_bf = view_flanges(T_bct, 2)[0]
     d = render_depth(mesh, T_bct, T_bf @ T_FLANGE_CAM, K, 212, 160)[0]
     assert (d > 0).mean() > 0.3 and 0.2 < np.median(d[d > 0]) < 0.7
+
+
+def write_world_session(root, n_views=4, frames=5, seed=0, noise=1.0, ct=None, w=320, h=200, f=180.0,
+                        T_base_ct=None, fk_noise=None):
+    """A treatment session (scan/ + ct/) of the synthetic torso; returns (root, T_base_ct, T_flange_cam)."""
+    from pathlib import Path
+
+    from ugrt.datasets.markups import Markup, write_mrk_json
+    from ugrt.datasets.session import (CameraIntrinsics, ScanFrame, ScanView, SessionInfo, StreamIntrinsics,
+                                       now_iso, write_depth_png, write_intrinsics, write_png, write_session_info,
+                                       write_views)
+    from ugrt.registration.ct_io import write_volume
+
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    units = 0.0001
+    write_session_info(root, SessionInfo(created=now_iso(), depth_units_m=units))
+    si = StreamIntrinsics(w, h, f, f, w / 2 - 0.5, h / 2 - 0.5)
+    write_intrinsics(root, CameraIntrinsics(si, si))
+    T_bct = default_T_base_ct() if T_base_ct is None else T_base_ct
+    mesh = torso_mesh()
+    views = []
+    for v, T_bf in enumerate(view_flanges(T_bct, n_views)):
+        fr = render_depth(mesh, T_bct, T_bf @ T_FLANGE_CAM, si.K, w, h, noise, rng, frames)
+        frames_meta = []
+        for k, d in enumerate(fr):
+            d = np.where(rng.random(d.shape) < 0.02, 0.0, d)  # dropouts
+            write_depth_png(root / f"scan/{v:03d}/depth_{k:02d}.png", d, units)
+            write_png(root / f"scan/{v:03d}/color_{k:02d}.png", np.full((h, w, 3), 180, np.uint8))
+            frames_meta.append(ScanFrame(f"scan/{v:03d}/color_{k:02d}.png", f"scan/{v:03d}/depth_{k:02d}.png", 0.1 * k))
+        T_rep = T_bf if fk_noise is None else fk_noise(T_bf, rng)
+        views.append(ScanView(v, None, T_rep, frames_meta))
+    write_views(root, views)
+    hu, lab = ct if ct is not None else make_ct()
+    write_volume(root / "ct/ct.nii.gz", hu)
+    write_volume(root / "ct/labels.nii.gz", Volume(lab.array, lab.spacing_m, lab.origin_m, lab.direction))
+    (root / "ct/labels.json").write_text('{"1": "body", "2": "tumor"}')
+    write_mrk_json(root / "ct/targets.mrk.json", [Markup("R1-1", np.array([0.0, -B_M, 0.0])),
+                                                  Markup("R2-1", np.array([-0.06, -B_M * np.sqrt(1 - 0.16), 0.05]))])
+    return root, T_bct, T_FLANGE_CAM
+
+
+def world_calibration(cov_scale=1.0):
+    from ugrt.calib.result import Calibration
+    from ugrt.datasets.session import CameraIntrinsics, StreamIntrinsics
+
+    si = StreamIntrinsics(320, 200, 180.0, 180.0, 159.5, 99.5)
+    cov = np.diag([np.radians(0.05) ** 2] * 3 + [0.0003 ** 2] * 3) * cov_scale
+    return Calibration("eye-in-hand", "graph", T_FLANGE_CAM.copy(), cov, None, CameraIntrinsics(si, si))

@@ -1,0 +1,205 @@
+"""Calibration benchmark: every hand-eye method side by side on phantom sessions with ground truth.
+
+Detection runs on the rendered images (never on synthetic corner noise). For each noise profile
+and seed: rotation and translation error of T_flange_cam for the graph and each OpenCV method,
+depth-scale recovery, whether the graph's 95 % ellipsoid holds the truth, and the solve time.
+
+  .venv/bin/python bench/calib.py            full: 20 seeds x {d435i, hard}, coverage over >= 50 runs
+  .venv/bin/python bench/calib.py --quick    a smoke run (or UGRT_BENCH_QUICK=1)
+
+Sessions are cached under /tmp/ugrt-bench-cache/calib/. Times on a shared 2-core machine are noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from ugrt.calib.classical import CLASSICAL_METHODS
+from ugrt.calib.pipeline import CalibConfig, calibrate_session
+from ugrt.datasets.io import atomic_write_json
+from ugrt.datasets.session import read_session
+from ugrt.robot.transforms import pose_error
+
+CACHE = Path("/tmp/ugrt-bench-cache/calib")
+RESULTS = Path(__file__).resolve().parent / "results" / "calib.json"
+CHI2_6_95 = 12.5916
+METHODS = ("graph",) + CLASSICAL_METHODS
+
+
+@dataclass
+class Case:
+    profile: str
+    seed: int
+    n_stations: int
+    session: Path
+    T_flange_cam: np.ndarray
+    depth_scale: float
+    depth_offset_m: float
+
+
+def make_case(profile: str, seed: int, n_stations: int, small: bool = False) -> Case:
+    """A phantom session (cached): its session folder and the hidden values to score against."""
+    from ugrt.datasets.phantom import PhantomConfig, make_phantom
+    from ugrt.datasets.truth import read_truth
+    tag = f"{profile}_s{seed}_n{n_stations}{'_small' if small else ''}"
+    out = CACHE / tag
+    if not (out / "done").exists():
+        kw = dict(seed=seed, n_stations=n_stations, n_views=0, noise=profile, mount="eye-in-hand")
+        res = make_phantom(out, PhantomConfig.small(**kw) if small else PhantomConfig(**kw))
+        (out / "done").write_text(f"{res.session_dir}\n{res.truth_dir}\n")
+    session_dir, truth_dir = (Path(p) for p in (out / "done").read_text().split())
+    t = read_truth(truth_dir)
+    # the phantom writes measured = scale * true + offset; calibration.json gives true = scale * measured + offset
+    return Case(profile, seed, n_stations, session_dir, t.T_flange_cam, 1.0 / t.depth_scale, -t.depth_offset_m / t.depth_scale)
+
+
+SYNTH_PROFILES = {  # fallback world without the phantom body: rendered board views only
+    "d435i": dict(depth_scale=1.0, depth_offset_m=0.0, depth_units_m=0.0001, pixel_noise=2.0),
+    "hard": dict(depth_scale=1.01, depth_offset_m=0.001, depth_units_m=0.001, pixel_noise=4.0,
+                 print_scale=1.004, flange_noise=(np.deg2rad(0.005), 0.03e-3)),
+}
+
+
+def make_synthetic_case(profile: str, seed: int, n_stations: int, small: bool = False) -> Case:
+    from ugrt.calib.synthetic import write_synthetic_session
+    out = CACHE / f"synth_{profile}_s{seed}_n{n_stations}"
+    w = write_synthetic_session(out, n_stations, seed + (7919 if profile == "hard" else 0), "eye-in-hand",
+                                **SYNTH_PROFILES[profile])
+    return Case(profile, seed, n_stations, out, w.T_hand_eye, w.depth_scale, w.depth_offset_m)
+
+
+def warm_cache(n_seeds: int, n_stations: int, n_small: int) -> None:
+    """Generate the sessions only (seed-major, so a partial cache covers both profiles)."""
+    for seed in range(n_seeds):
+        for profile in ("d435i", "hard"):
+            make_case(profile, seed, n_stations)
+            print(f"cached {profile} seed {seed}", file=sys.stderr, flush=True)
+    for i in range(n_small):
+        make_case("d435i" if i % 2 == 0 else "hard", 1000 + i, 8, small=True)
+        print(f"cached small seed {1000 + i}", file=sys.stderr, flush=True)
+
+
+def run_case(case: Case) -> dict:
+    s = read_session(case.session)
+    t0 = time.perf_counter()
+    run = calibrate_session(s, "all", "eye-in-hand", CalibConfig())
+    total = time.perf_counter() - t0
+    row = {"profile": case.profile, "seed": case.seed, "n_stations": case.n_stations,
+           "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"],
+           "detect_s": run.timing_s["detect"], "total_s": total, "methods": {}}
+    for m in run.methods:
+        if m.T_hand_eye is None:
+            row["methods"][m.method] = {"rot_deg": None, "trans_mm": None, "error": m.error}
+            continue
+        dr, dt = pose_error(m.T_hand_eye, case.T_flange_cam)
+        row["methods"][m.method] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": m.rms_px}
+    cal = run.calibration
+    xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
+    row["mahalanobis2"] = float(xi @ np.linalg.solve(cal.cov_T_flange_cam, xi))
+    row["depth_scale"] = cal.depth_scale
+    row["depth_scale_ref"] = case.depth_scale
+    row["depth_scale_err_pct"] = float(100 * abs(cal.depth_scale - case.depth_scale) / case.depth_scale)
+    row["depth_offset_err_mm"] = float(1e3 * abs(cal.depth_offset_m - case.depth_offset_m))
+    row["board_scale"] = cal.extra.get("board_scale")
+    return row
+
+
+def _med(rows, profile, method, key):
+    v = [r["methods"][method][key] for r in rows if r["profile"] == profile and r["methods"].get(method, {}).get(key) is not None]
+    return (float(np.median(v)), float(np.percentile(v, 90)), len(v)) if v else (float("nan"), float("nan"), 0)
+
+
+def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
+    out = {"profiles": {}}
+    for p in sorted({r["profile"] for r in rows}):
+        pr = [r for r in rows if r["profile"] == p]
+        table = {}
+        for m in METHODS:
+            rot, rot90, n = _med(rows, p, m, "rot_deg")
+            tr, tr90, _ = _med(rows, p, m, "trans_mm")
+            table[m] = {"median_rot_deg": rot, "p90_rot_deg": rot90, "median_trans_mm": tr, "p90_trans_mm": tr90, "n": n}
+        best_cv = min((table[m]["median_trans_mm"], m) for m in CLASSICAL_METHODS if table[m]["n"])
+        out["profiles"][p] = {
+            "runs": len(pr), "methods": table, "best_opencv": best_cv[1],
+            "graph_over_best_opencv_trans": table["graph"]["median_trans_mm"] / best_cv[0],
+            "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
+            "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
+            "solve_s_median": float(np.median([r["solve_s"] for r in pr])),
+            "solve_s_max": float(np.max([r["solve_s"] for r in pr])),
+        }
+    d2 = np.array([r["mahalanobis2"] for r in cover_rows])
+    out["coverage"] = {"runs": int(d2.size), "inside_95": float(np.mean(d2 < CHI2_6_95)) if d2.size else float("nan"),
+                       "mean_mahalanobis2": float(d2.mean()) if d2.size else float("nan"),
+                       "profiles": sorted({r["profile"] for r in cover_rows})}
+    return out
+
+
+def print_tables(summary: dict) -> None:
+    for p, s in summary["profiles"].items():
+        print(f"\nT_flange_cam error, profile {p} ({s['runs']} seeds), detection on rendered images")
+        print(f"{'method':<11} {'rot med deg':>12} {'rot p90':>9} {'trans med mm':>13} {'trans p90':>10}")
+        for m, t in s["methods"].items():
+            print(f"{m:<11} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
+        print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
+        print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
+        print(f"graph solve (classical init + noise pre-solve + solve + marginals): median {s['solve_s_median']:.3f} s, "
+              f"max {s['solve_s_max']:.3f} s (shared machine: noisy)")
+    c = summary["coverage"]
+    print(f"\n95 % ellipsoid of T_flange_cam holds the truth in {100 * c['inside_95']:.1f} % of {c['runs']} runs "
+          f"(mean Mahalanobis^2 {c['mean_mahalanobis2']:.2f}, chi2(6) mean is 6)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--coverage-runs", type=int, default=None)
+    ap.add_argument("--stations", type=int, default=25)
+    ap.add_argument("--source", choices=("phantom", "synthetic"), default="phantom",
+                    help="phantom world (default) or bare rendered board views (fallback)")
+    ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    a = ap.parse_args()
+    global make_case
+    if a.source == "synthetic":
+        make_case = make_synthetic_case
+    quick = a.quick or bool(os.environ.get("UGRT_BENCH_QUICK"))
+    n_seeds = a.seeds or (3 if quick else 20)
+    n_cover = a.coverage_runs if a.coverage_runs is not None else (0 if quick else 50)
+    if a.warm_cache:
+        warm_cache(n_seeds, a.stations, max(0, n_cover - 2 * n_seeds))
+        return
+    rows = []
+    for profile in ("d435i", "hard"):
+        for seed in range(n_seeds):
+            t0 = time.perf_counter()
+            r = run_case(make_case(profile, seed, a.stations))
+            rows.append(r)
+            g = r["methods"]["graph"]
+            print(f"{profile:>6} seed {seed:2d}: graph {g['rot_deg']:.4f} deg {g['trans_mm']:.4f} mm, "
+                  f"d2 {r['mahalanobis2']:.1f}, depth scale err {r['depth_scale_err_pct']:.4f} %, "
+                  f"solve {r['solve_s']:.2f} s ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+    # coverage: every run above counts; top up with cheaper (small) sessions of the same physics
+    cover = list(rows)
+    seed = 1000
+    while len(cover) < n_cover:
+        r = run_case(make_case("d435i" if seed % 2 == 0 else "hard", seed, 8, small=True))
+        cover.append(r)
+        seed += 1
+    summary = summarise(rows, cover)
+    atomic_write_json(RESULTS, {"summary": summary, "runs": rows, "coverage_runs": cover[len(rows):],
+                                "quick": quick, "source": a.source,
+                                "note": "timings on a shared 2-core machine are noisy"})
+    print_tables(summary)
+    print(f"\nwrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()

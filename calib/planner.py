@@ -1,0 +1,154 @@
+"""`ugrt calib plan`: propose calibration stations that make the hand-eye solve well-conditioned.
+
+1. candidate camera poses look at the board from a cone of directions, distances and rolls;
+2. each is reached by the arm's numeric IK within joint limits, and kept if the whole board
+   projects inside the image;
+3. the Fisher information of each candidate's reprojection residuals about [hand-eye, target]
+   (the Jacobians of the graph's own factor at the nominal solution) is summed greedily,
+   D-optimally for the hand-eye: each step takes the station that most increases log det of
+   the T_flange_cam information with the board pose marginalised out.
+The predicted sigmas of the plan (and of a random pick of the same size) come from its inverse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..robot.ik_numeric import solve_ik
+from ..robot.kinematics import RM65_6F, ArmModel, fk
+from ..robot.transforms import inv_T, make_T, rot_x, rot_z
+from .factors import reprojection_residual
+from .synthetic import camera_poses_around
+from .targets import Target
+
+
+@dataclass
+class PlanConfig:
+    n_stations: int = 15
+    n_candidates: int = 150
+    distance_m: float = 0.35
+    cone_deg: float = 35.0
+    roll_deg: float = 90.0
+    sigma_px: float = 0.2
+    image_margin_px: float = 15.0
+    seed: int = 0
+
+
+@dataclass
+class PlannedStation:
+    joints_rad: np.ndarray
+    T_base_flange: np.ndarray
+    T_base_cam: np.ndarray
+
+
+@dataclass
+class Plan:
+    stations: list[PlannedStation]
+    sigma_rot_deg: np.ndarray        # predicted, T_flange_cam about camera axes
+    sigma_trans_mm: np.ndarray
+    random_sigma_rot_deg: np.ndarray  # the same number of candidates picked at random
+    random_sigma_trans_mm: np.ndarray
+    n_reachable: int = 0
+    logdet_info: float = float("nan")          # hand-eye information (board marginalised), larger is better
+    random_logdet_info: float = float("nan")
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"schema": "ugrt.calib_plan/1",
+                "stations": [{"id": i, "joints_rad": s.joints_rad.tolist(), "T_base_flange": s.T_base_flange.tolist(),
+                              "T_base_cam": s.T_base_cam.tolist()} for i, s in enumerate(self.stations)],
+                "predicted_sigma_T_flange_cam": {"rot_deg": self.sigma_rot_deg.tolist(), "trans_mm": self.sigma_trans_mm.tolist()},
+                "random_pick_sigma_T_flange_cam": {"rot_deg": self.random_sigma_rot_deg.tolist(),
+                                                   "trans_mm": self.random_sigma_trans_mm.tolist()},
+                "n_reachable_candidates": self.n_reachable, "notes": self.notes}
+
+
+def default_T_flange_cam() -> np.ndarray:
+    """A D435i on a side bracket: optical axis along the flange z, 60 mm off axis."""
+    return make_T(rot_z(np.pi / 2), [0.0, 0.060, 0.030])
+
+
+def default_T_base_board(center_xyz=(0.30, 0.0, -0.05), yaw_rad: float = 0.0,
+                         size_m: tuple[float, float] = (0.27, 0.18)) -> np.ndarray:
+    """Board flat on the couch with its centre at `center_xyz`, print facing up (board z points down)."""
+    R = rot_z(yaw_rad) @ rot_x(np.pi)
+    return make_T(R, np.asarray(center_xyz, float) - R @ [size_m[0] / 2, size_m[1] / 2, 0.0])
+
+
+def _information(X, W, F, target: Target, k, sigma_px) -> np.ndarray:
+    _, dX, dW, *_ = reprojection_residual("eye-in-hand", X, W, F, k, 1.0, target.corners_board,
+                                          np.zeros((target.corners_board.shape[0], 2)))
+    J = np.concatenate([dX.reshape(-1, 6), dW.reshape(-1, 6)], axis=1)
+    return J.T @ J / sigma_px ** 2
+
+
+def _hand_eye_logdet_info(info: np.ndarray) -> float:
+    """log det of the hand-eye block's information with the board pose marginalised (Schur complement)."""
+    S = info[:6, :6] - info[:6, 6:] @ np.linalg.solve(info[6:, 6:], info[6:, :6])
+    return float(np.linalg.slogdet(S)[1])
+
+
+def _sigmas(info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    C = np.linalg.inv(info + 1e-9 * np.eye(12))
+    sd = np.sqrt(np.diag(C)[:6])
+    return np.rad2deg(sd[:3]), sd[3:] * 1e3
+
+
+def plan_stations(target: Target, k_pinhole: np.ndarray, image_size: tuple[int, int],
+                  T_flange_cam: np.ndarray | None = None, T_base_board: np.ndarray | None = None,
+                  model: ArmModel = RM65_6F, config: PlanConfig | None = None) -> Plan:
+    cfg = config or PlanConfig()
+    rng = np.random.default_rng(cfg.seed)
+    X = default_T_flange_cam() if T_flange_cam is None else np.asarray(T_flange_cam, float)
+    W = default_T_base_board(size_m=target.size_m) if T_base_board is None else np.asarray(T_base_board, float)
+    center_board = np.array([target.size_m[0] / 2, target.size_m[1] / 2, 0.0])
+    # view from the print side: the camera sits at negative board z
+    T_board_cams = camera_poses_around(center_board, cfg.n_candidates, rng, normal=(0, 0, -1),
+                                       distance_m=cfg.distance_m, cone_deg=cfg.cone_deg, roll_deg=cfg.roll_deg)
+    w, h = image_size
+    seeds = np.array([[0.0, 0.3, 1.2, 0.0, 1.2, 0.0], [0.0, -0.3, -1.2, 0.0, -1.2, 0.0]])
+    cands, infos = [], []
+    q_prev = None
+    for T_bc in T_board_cams:
+        T_base_cam = W @ T_bc
+        uvz = target.corners_board @ inv_T(T_bc)[:3, :3].T + inv_T(T_bc)[:3, 3]
+        uv = uvz[:, :2] / uvz[:, 2:3] * k_pinhole[:2] + k_pinhole[2:]
+        m = cfg.image_margin_px
+        if np.any(uvz[:, 2] <= 0) or np.any(uv < m) or np.any(uv[:, 0] > w - m) or np.any(uv[:, 1] > h - m):
+            continue
+        F = T_base_cam @ inv_T(X)
+        s = np.vstack(([q_prev] if q_prev is not None else []) + [seeds, model.random_configurations(2, rng, 0.2)])
+        sol = solve_ik(model, F, s)
+        if not sol.success:
+            continue
+        q_prev = sol.q
+        F_q = fk(model, sol.q)
+        cands.append(PlannedStation(sol.q, F_q, F_q @ X))
+        infos.append(_information(X, W, F_q, target, k_pinhole, cfg.sigma_px))
+    n = min(cfg.n_stations, len(cands))
+    plan = Plan([], np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), len(cands))
+    if n < 3:
+        plan.notes.append(f"only {len(cands)} reachable candidates with the board in view: move the board closer to the arm")
+        return plan
+    info = 1e-6 * np.eye(12)
+    chosen: list[int] = []
+    for _ in range(n):
+        best, best_val = -1, -np.inf
+        for i, I in enumerate(infos):
+            if i in chosen:
+                continue
+            val = _hand_eye_logdet_info(info + I)
+            if val > best_val:
+                best, best_val = i, val
+        chosen.append(best)
+        info = info + infos[best]
+    plan.stations = [cands[i] for i in chosen]
+    plan.sigma_rot_deg, plan.sigma_trans_mm = _sigmas(info)
+    pick = rng.choice(len(cands), n, replace=False)
+    info_random = 1e-6 * np.eye(12) + sum(infos[i] for i in pick)
+    plan.random_sigma_rot_deg, plan.random_sigma_trans_mm = _sigmas(info_random)
+    plan.logdet_info = _hand_eye_logdet_info(info)
+    plan.random_logdet_info = _hand_eye_logdet_info(info_random)
+    return plan

@@ -1,0 +1,431 @@
+"""The phantom world: a synthetic session (what the hardware would record) and its ground truth.
+
+    from ugrt.datasets.phantom import PhantomConfig, make_phantom
+    res = make_phantom("out", PhantomConfig(seed=0))       # res.session_dir, res.truth_dir
+
+Frames. `base` is the robot base (z up); the couch runs along base y in front of the arm (+x).
+The patient lies supine, left side towards the arm: CT axes L, P, S map to base -x, -z, -y, and
+`T_base_ct` adds a per-seed set-up error (yaw +-3 deg, roll/pitch +-1.5 deg, +-2 cm in x and y,
++-1 cm in z). The body's axis sits 0.32 m in front of the arm, its anterior surface ~0.18 m below
+the base: camera poses 0.30-0.45 m from the skin over all four regions are reachable (each one
+is checked with the arm's kinematics). The ChArUco board lies on a stand on the couch beyond the
+phantom's superior end (eye-in-hand), or rides on the flange (eye-to-hand, static camera).
+
+The camera sees the analytic skin (a fine mesh, 0.8 mm x 1 mm), never the CT: no inverse crime.
+Seeds make everything byte-identical: independent random streams per component and a
+`created` time derived from the seed.
+
+Profiles (`NoiseProfile.named`): `ideal` (no depth or colour noise, no encoder noise, 0.1 mm
+depth units), `d435i` (the DESIGN.md noise model, dropouts, flying pixels, 0.005 deg encoder
+noise), `hard` (as d435i plus 1 % depth scale bias, 1 mm depth units, 0.02 deg encoder noise,
++0.3 % board print scale, stronger blur and exposure changes, factory intrinsics off by 0.4 %).
+
+Eye-to-hand truth: `T_flange_cam` and `T_base_board` are identity placeholders; the extras
+`T_base_cam` and `T_flange_board` carry the truth.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..robot.kinematics import RM65_6F, fk
+from ..robot.transforms import apply_T, inv_T, make_T, rot_x, rot_y, rot_z
+from .io import FormatError, atomic_write_bytes, atomic_write_json
+from .markups import Markup, write_mrk_json
+from .phantom_body import BodyModel, make_body
+from .phantom_board import BoardPlate
+from .phantom_camera import (ColourNoise, DepthNoise, Scene, Surface, edge_mask, expose, measure_depth,
+                             pixel_rays, shade)
+from .phantom_ct import LABEL_NAMES, build_ct, write_nifti
+from .phantom_stations import (Obstacles, ViewTarget, calib_stations_eye_in_hand, calib_stations_eye_to_hand,
+                               scan_views)
+from .session import (BoardSpec, CameraIntrinsics, ScanFrame, ScanView, SessionInfo, Station, StreamIntrinsics,
+                      write_board, write_depth_png, write_intrinsics, write_png, write_session_info,
+                      write_stations, write_views)
+from .truth import Truth, TruthTarget, write_truth
+
+PROFILES = ("ideal", "d435i", "hard")
+R_BASE_BODY = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])  # L,P,S -> -x,-z,-y
+BODY_CENTRE_BASE = np.array([0.32, 0.0, -0.30])
+SKIN_ALBEDO = (0.62, 0.70, 0.82)   # BGR, a beige phantom
+MARKER_ALBEDO = (0.97, 0.97, 0.97)
+MARKER_RADIUS_M = 0.005
+FPS = 30.0
+
+
+@dataclass(frozen=True)
+class NoiseProfile:
+    name: str
+    depth: DepthNoise
+    depth_units_m: float
+    encoder_sigma_rad: float
+    print_scale: float
+    colour_sigma: float
+    blur_px: float
+    exposure_range: tuple[float, float]
+    intrinsics_error: float  # relative error of the factory focal lengths written to the session
+
+    @classmethod
+    def named(cls, name: str) -> "NoiseProfile":
+        deg = np.pi / 180.0
+        if name == "ideal":
+            return cls(name, DepthNoise(subpixel=0.0, dropouts=False), 0.0001, 0.0, 1.0, 0.0, 0.0, (1.0, 1.0), 0.0)
+        if name == "d435i":
+            return cls(name, DepthNoise(), 0.0001, 0.005 * deg, 1.0, 2.0, 0.7, (0.85, 1.15), 0.0)
+        if name == "hard":
+            return cls(name, DepthNoise(scale=1.01), 0.001, 0.02 * deg, 1.003, 4.0, 1.1, (0.6, 1.3), 0.004)
+        raise FormatError("--noise", None, f"unknown noise profile {name!r}; expected one of {PROFILES}")
+
+
+@dataclass
+class PhantomConfig:
+    seed: int = 0
+    n_stations: int = 25
+    n_views: int = 8
+    frames_per_view: int = 10
+    noise: str = "d435i"
+    mount: str = "eye-in-hand"
+    from_ct: Path | None = None
+    labels: Path | None = None
+    station_depth: bool = True
+    markers_per_region: int = 3
+
+    @classmethod
+    def small(cls, **kw) -> "PhantomConfig":
+        """Same physics, fewer images: for tests that need a session in seconds."""
+        base = dict(n_stations=8, n_views=4, frames_per_view=3)
+        base.update(kw)
+        return cls(**base)
+
+
+@dataclass
+class PhantomResult:
+    session_dir: Path
+    truth_dir: Path
+    truth: Truth
+    timing_s: dict[str, float] = field(default_factory=dict)
+
+
+Progress = Callable[[str, float], None]
+
+
+def _rngs(seed: int, n: int) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
+
+
+def _intrinsics(rng: np.random.Generator) -> StreamIntrinsics:
+    f = 612.0 * (1.0 + rng.uniform(-0.01, 0.01))
+    coeffs = np.array([0.04, -0.06, 0.0004, -0.0003, 0.0]) * (1.0 + rng.uniform(-0.2, 0.2, 5))
+    return StreamIntrinsics(848, 480, f, f * (1.0 + rng.uniform(-0.002, 0.002)), 424.0 + rng.uniform(-3, 3),
+                            240.0 + rng.uniform(-3, 3), "brown_conrady", coeffs)
+
+
+def _small_rotation(rng: np.random.Generator, deg_xyz) -> np.ndarray:
+    a = np.radians(np.asarray(deg_xyz)) * rng.uniform(-1.0, 1.0, 3)
+    return rot_z(a[2]) @ rot_y(a[1]) @ rot_x(a[0])
+
+
+def _created(seed: int) -> str:
+    t = _dt.datetime(2026, 1, 1, tzinfo=_dt.timezone.utc) + _dt.timedelta(minutes=int(seed))
+    return t.isoformat()
+
+
+def write_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> Path:
+    """Binary little-endian PLY (double vertices, int faces): deterministic bytes."""
+    head = (f"ply\nformat binary_little_endian 1.0\ncomment ugrt phantom: skin and couch, base frame, metres\n"
+            f"element vertex {len(vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
+            f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    faces = np.zeros(len(triangles), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    faces["n"] = 3
+    faces["i"] = triangles
+    return atomic_write_bytes(path, head + np.ascontiguousarray(vertices, "<f8").tobytes() + faces.tobytes())
+
+
+@dataclass
+class World:
+    body: BodyModel
+    T_base_body: np.ndarray
+    T_base_ct: np.ndarray
+    scene: Scene
+    skin_index: int
+    markers_base: np.ndarray
+    obstacles: Obstacles
+
+
+def _setup_error(rng: np.random.Generator) -> np.ndarray:
+    """Patient set-up error about the nominal supine pose: a few degrees, a few centimetres."""
+    return make_T(_small_rotation(rng, (1.5, 1.5, 3.0)), rng.uniform(-1, 1, 3) * [0.02, 0.02, 0.01])
+
+
+def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None) -> World:
+    T_base_body = T_setup @ make_T(R_BASE_BODY, BODY_CENTRE_BASE)
+    T_base_ct = T_base_body @ make_T(np.eye(3), -body.c_ct)
+    V, F = body.skin_mesh()
+    Vc, Fc = body.couch_box()
+    surfaces = [Surface("skin", apply_T(T_base_body, V), F, SKIN_ALBEDO),
+                Surface("couch", apply_T(T_base_body, Vc), Fc, (0.16, 0.16, 0.18))]
+    floor_z = -1.10
+    from .phantom_body import box_mesh
+    Vf, Ff = box_mesh([-1.5, -1.5, floor_z - 0.05], [2.0, 1.5, floor_z])
+    surfaces.append(Surface("floor", Vf, Ff, (0.45, 0.45, 0.42)))
+    if board is not None:
+        # a stand under the plate, a little smaller than it, down to the couch top
+        lo = board.outline_board().min(0) + [0.02, 0.02, 0.0]
+        hi = board.outline_board().max(0) - [0.02, 0.02, 0.0]
+        couch_top_z = apply_T(T_base_body, [[0.0, body.back_y_m, 0.0]])[0, 2]
+        depth = max(0.01, (board.T_base_board[2, 3] - couch_top_z) - 0.002)
+        Vs, Fs = box_mesh([lo[0], lo[1], 0.002], [hi[0], hi[1], 0.002 + depth])  # board z points down
+        surfaces.append(Surface("stand", apply_T(board.T_base_board, Vs), Fs, (0.30, 0.30, 0.32)))
+    scene = Scene(surfaces)
+    markers_base = np.array([apply_T(T_base_body, m.p_body[None])[0] for m in body.markers])
+    T_body_base = inv_T(T_base_body)
+    margin = 0.03
+
+    def inside(p_base: np.ndarray) -> np.ndarray:
+        p = apply_T(T_body_base, np.atleast_2d(p_base))
+        phi = np.arctan2(p[:, 0], -p[:, 1])
+        r = body.radius(phi, np.clip(p[:, 2], -body.half_length_m, body.half_length_m))
+        in_body = (np.hypot(p[:, 0], p[:, 1]) < r + margin) & (np.abs(p[:, 2]) < body.half_length_m + margin)
+        below_couch_top = (p[:, 1] > body.back_y_m - margin) & (np.abs(p[:, 0]) < body.couch_half_width_m + margin) & \
+            (np.abs(p[:, 2]) < body.couch_half_length_m + margin)
+        return in_body | below_couch_top
+
+    return World(body, T_base_body, T_base_ct, scene, 0, markers_base, Obstacles(inside))
+
+
+def _board_plate_eye_in_hand(spec: BoardSpec, rng: np.random.Generator, print_scale: float,
+                             T_base_body: np.ndarray, body: BodyModel) -> BoardPlate:
+    """Printed face up, on a stand on the couch 3 cm beyond the phantom's superior end."""
+    w, h = spec.squares[0] * spec.square_m, spec.squares[1] * spec.square_m
+    sup_end = apply_T(T_base_body, [[0.0, 0.0, body.half_length_m]])[0]
+    centre = np.array([0.22 + rng.uniform(-0.02, 0.02), 0.0, -0.20 + rng.uniform(-0.01, 0.01)])
+    centre[1] = sup_end[1] + T_base_body[1, 2] * (h / 2 + 0.03)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]) @ _small_rotation(rng, (4.0, 4.0, 10.0))
+    half = np.array([w / 2, h / 2, 0.0]) * print_scale
+    return BoardPlate(spec, make_T(R, centre - R @ half), print_scale)
+
+
+def _T_flange_cam(rng: np.random.Generator) -> np.ndarray:
+    """D435i on a bracket beside the probe: 75 mm off the flange axis, 45 mm out, looking along flange z."""
+    nominal = make_T(rot_z(np.radians(-90.0)), [0.075, 0.0, 0.045])
+    return nominal @ make_T(_small_rotation(rng, (1.0, 1.0, 1.0)), rng.uniform(-0.002, 0.002, 3))
+
+
+def _render(world: World, plate: BoardPlate | None, T_base_cam: np.ndarray, rays: np.ndarray):
+    hit = world.scene.cast(T_base_cam, rays)
+    albedo = np.full(hit.z_m.shape + (3,), np.nan)
+    # skin markers: white discs around each marker centre
+    skin = hit.material == world.skin_index
+    if skin.any():
+        pts = hit.points_base(skin)
+        d2 = ((pts[:, None, :] - world.markers_base[None]) ** 2).sum(-1).min(1)
+        m = np.zeros_like(skin)
+        m[skin] = d2 < MARKER_RADIUS_M ** 2
+        albedo[m] = MARKER_ALBEDO
+    if plate is not None:
+        z_board, _ = plate.intersect(T_base_cam, rays.rays)
+        on_board = z_board < hit.z_m
+        if on_board.any():
+            hit.z_m = np.where(on_board, z_board, hit.z_m)
+            n_cam = -(inv_T(T_base_cam)[:3, :3] @ plate.T_base_board[:3, 2])  # the printed face's normal
+            hit.normal_cam[on_board] = n_cam
+            hit.cos_incidence[on_board] = np.abs(rays.unit[on_board] @ n_cam)
+            hit.material[on_board] = -2
+            grey = plate.render_albedo(T_base_cam, rays, on_board)
+            albedo[on_board] = grey[on_board][:, None]
+    return hit, albedo
+
+
+def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progress: Progress | None = None) -> PhantomResult:
+    """Write OUT/session (what hardware would record) and OUT/truth (what only evaluation may read)."""
+    import time
+
+    cfg = config or PhantomConfig()
+    if cfg.mount not in ("eye-in-hand", "eye-to-hand"):
+        raise FormatError("--mount", None, f"expected 'eye-in-hand' or 'eye-to-hand', got {cfg.mount!r}")
+    if cfg.n_stations < 3 and cfg.n_stations != 0:
+        raise FormatError("--stations", None, f"need 0 or >= 3 calibration stations, got {cfg.n_stations}")
+    prof = NoiseProfile.named(cfg.noise)
+    report = progress or (lambda step, frac: None)
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    out = Path(out_dir)
+    sdir, tdir = out / "session", out / "truth"
+    (r_body, r_setup, r_cam, r_board, r_stations, r_views, r_noise, r_ct, r_enc, r_colour) = _rngs(cfg.seed, 10)
+
+    report("world", 0.0)
+    if cfg.from_ct is not None:
+        from .phantom_fromct import body_from_ct  # a measured body instead of the analytic one
+        body = body_from_ct(cfg.from_ct, cfg.labels, r_body, cfg.markers_per_region)
+    else:
+        body = make_body(r_body, cfg.markers_per_region)
+    true_intr = _intrinsics(r_cam)
+    T_flange_cam = _T_flange_cam(r_cam)
+    spec = BoardSpec()
+    T_setup = _setup_error(r_setup)
+    world = _build_world(body, T_setup, None)
+    plate = None
+    if cfg.n_stations > 0:
+        if cfg.mount == "eye-in-hand":
+            plate = _board_plate_eye_in_hand(spec, r_board, prof.print_scale, world.T_base_body, body)
+            world = _build_world(body, T_setup, plate)  # the same world plus the board's stand
+        else:
+            plate = BoardPlate(spec, np.eye(4), prof.print_scale)
+    rays = pixel_rays(true_intr)
+    timing["world"] = time.perf_counter() - t0
+
+    # ---- calibration stations ----------------------------------------------------------
+    report("stations", 0.05)
+    extras: dict = {}
+    placements = []
+    T_flange_board = None
+    T_base_cam_static = None
+    if cfg.n_stations > 0:
+        if cfg.mount == "eye-in-hand":
+            placements = calib_stations_eye_in_hand(cfg.n_stations, r_stations, true_intr, plate, T_flange_cam,
+                                                    world.obstacles)
+        else:
+            w, h = plate.size_m
+            R_fb = np.diag([1.0, -1.0, -1.0])
+            T_flange_board = make_T(R_fb, np.array([0.0, 0.0, 0.025]) - R_fb @ (np.array([w / 2, h / 2, 0]) * plate.print_scale))
+            eye = np.array([0.62, -0.42, 0.30]) + r_board.uniform(-0.02, 0.02, 3)
+            T_base_cam_static = look_at(eye, np.array([0.30, -0.10, 0.12]), up=(0.0, 0.0, 1.0))
+            placements = calib_stations_eye_to_hand(cfg.n_stations, r_stations, true_intr, plate, T_base_cam_static,
+                                                    T_flange_board, world.obstacles)
+            extras = {"mount": "eye-to-hand", "T_base_cam": T_base_cam_static, "T_flange_board": T_flange_board}
+    timing["stations_ik"] = time.perf_counter() - t0 - sum(timing.values())
+
+    # ---- scan views (eye-in-hand only) ---------------------------------------------------
+    report("views", 0.1)
+    views = []
+    if cfg.n_views > 0 and cfg.mount == "eye-in-hand":
+        targets = []
+        for reg in body.regions:
+            p = apply_T(world.T_base_body, body.surface_point(reg.phi_rad, reg.z_m)[None])[0]
+            n = world.T_base_body[:3, :3] @ body.normal(reg.phi_rad, reg.z_m)
+            targets.append(ViewTarget(reg.id, p, n))
+
+        def visible(T_base_cam, point):
+            v = point - T_base_cam[:3, 3]
+            ray = (T_base_cam[:3, :3].T @ v)
+            hit = world.scene.cast(T_base_cam, (ray / ray[2])[None, None])
+            return abs(hit.z_m[0, 0] - ray[2]) < 0.003
+
+        views = scan_views(cfg.n_views, r_views, true_intr, targets, T_flange_cam, world.obstacles, visible)
+    timing["views_ik"] = time.perf_counter() - t0 - sum(timing.values())
+
+    # ---- session files ----------------------------------------------------------------
+    written_intr = replace(true_intr, fx=true_intr.fx * (1 + prof.intrinsics_error),
+                          fy=true_intr.fy * (1 - prof.intrinsics_error))
+    info = SessionInfo(created=_created(cfg.seed), robot=RM65_6F.name, camera_serial=f"PHANTOM-{cfg.seed:06d}",
+                       mount=cfg.mount, depth_units_m=prof.depth_units_m,
+                       notes=f"ugrt phantom, seed {cfg.seed}, noise {prof.name}")
+    write_session_info(sdir, info)
+    write_intrinsics(sdir, CameraIntrinsics(written_intr, written_intr, np.eye(4), True))
+
+    def recorded(q):
+        qr = q + r_enc.normal(0.0, prof.encoder_sigma_rad, 6) if prof.encoder_sigma_rad > 0 else q.copy()
+        return qr, fk(RM65_6F, qr)
+
+    stations = []
+    if placements:
+        write_board(sdir, spec)
+        for i, pl in enumerate(placements):
+            report("render stations", 0.15 + 0.35 * i / len(placements))
+            if cfg.mount == "eye-in-hand":
+                T_cam, p_i = pl.T_base_cam, plate
+            else:
+                T_cam = T_base_cam_static
+                p_i = BoardPlate(spec, pl.T_base_flange @ T_flange_board, prof.print_scale, plate._texture)
+                plate._texture = p_i.texture()
+            hit, albedo = _render(world, p_i, T_cam, rays)
+            exp = ColourNoise(prof.colour_sigma, prof.blur_px, r_colour.uniform(*prof.exposure_range))
+            colour = expose(shade(hit, world.scene, albedo), exp, r_colour)
+            c_rel = f"calib/{i:03d}_color.png"
+            write_png(sdir / c_rel, colour)
+            d_rel = None
+            if cfg.station_depth:
+                d_rel = f"calib/{i:03d}_depth.png"
+                write_depth_png(sdir / d_rel, measure_depth(hit, prof.depth, r_noise), prof.depth_units_m)
+            qr, Tr = recorded(pl.q)
+            stations.append(Station(i, qr, Tr, c_rel, d_rel))
+        write_stations(sdir, stations)
+    timing["render_stations"] = time.perf_counter() - t0 - sum(timing.values())
+
+    scan = []
+    t_clock = 0.0
+    for k, (region, pl) in enumerate(views):
+        report("render views", 0.5 + 0.3 * k / max(len(views), 1))
+        hit, albedo = _render(world, plate if cfg.mount == "eye-in-hand" else None, pl.T_base_cam, rays)
+        radiance = shade(hit, world.scene, albedo)
+        static = edge_mask(hit.z_m, prof.depth.edge_jump_m)
+        exp = ColourNoise(prof.colour_sigma, prof.blur_px, r_colour.uniform(*prof.exposure_range))
+        frames = []
+        for j in range(cfg.frames_per_view):
+            c_rel, d_rel = f"scan/{k:03d}/color_{j:02d}.png", f"scan/{k:03d}/depth_{j:02d}.png"
+            write_png(sdir / c_rel, expose(radiance, exp, r_colour))
+            write_depth_png(sdir / d_rel, measure_depth(hit, prof.depth, r_noise, static), prof.depth_units_m)
+            frames.append(ScanFrame(c_rel, d_rel, round(t_clock + j / FPS, 6)))
+        t_clock += 5.0
+        qr, Tr = recorded(pl.q)
+        scan.append(ScanView(k, qr, Tr, frames))
+    if scan:
+        write_views(sdir, scan)
+    timing["render_views"] = time.perf_counter() - t0 - sum(timing.values())
+
+    # ---- CT ------------------------------------------------------------------------------
+    report("CT", 0.8)
+    ct_dir = sdir / "ct"
+    if cfg.from_ct is not None:
+        from .phantom_fromct import copy_ct
+        copy_ct(cfg.from_ct, cfg.labels, ct_dir)
+    else:
+        vol = build_ct(body, r_ct)
+        write_nifti(ct_dir / "ct.nii.gz", vol.hu, vol.grid)
+        write_nifti(ct_dir / "labels.nii.gz", vol.labels, vol.grid)
+        atomic_write_json(ct_dir / "labels.json", {str(k): v for k, v in LABEL_NAMES.items()})
+    markers_ct = [m.p_body + body.c_ct for m in body.markers]
+    write_mrk_json(ct_dir / "targets.mrk.json",
+                   [Markup(m.name, p, f"region {m.region}") for m, p in zip(body.markers, markers_ct)])
+    timing["ct"] = time.perf_counter() - t0 - sum(timing.values())
+
+    # ---- truth -----------------------------------------------------------------------------
+    report("truth", 0.95)
+    R_bb = world.T_base_body[:3, :3]
+    tumour_ct = np.asarray(body.tumour.centre_m) + body.c_ct
+    truth = Truth(
+        T_flange_cam=T_flange_cam if cfg.mount == "eye-in-hand" else np.eye(4),
+        T_base_board=plate.T_base_board if (plate is not None and cfg.mount == "eye-in-hand") else np.eye(4),
+        T_base_ct=world.T_base_ct,
+        tumor_ct_m=tumour_ct, tumor_base_m=apply_T(world.T_base_ct, tumour_ct[None])[0],
+        targets=[TruthTarget(m.name, m.region, p, apply_T(world.T_base_ct, p[None])[0], R_bb @ m.n_body)
+                 for m, p in zip(body.markers, markers_ct)],
+        stations_T_base_flange=[pl.T_base_flange for pl in placements],
+        views_T_base_flange=[pl.T_base_flange for _, pl in views],
+        depth_scale=prof.depth.scale, depth_offset_m=prof.depth.offset_m,
+        noise={"profile": prof.name, "depth_subpixel": prof.depth.subpixel, "f_ir_px": 424.0, "baseline_m": 0.05,
+               "depth_units_m": prof.depth_units_m, "encoder_sigma_rad": prof.encoder_sigma_rad,
+               "board_print_scale": prof.print_scale, "colour_sigma": prof.colour_sigma, "blur_px": prof.blur_px,
+               "dropouts": prof.depth.dropouts},
+        extra={**extras, "seed": cfg.seed, "intrinsics_color": true_intr.to_json(),
+               "stations_joints_rad": [pl.q for pl in placements], "views_joints_rad": [pl.q for _, pl in views],
+               "views_region": [r for r, _ in views], "T_base_body": world.T_base_body,
+               "board_print_scale": prof.print_scale},
+    )
+    write_truth(tdir, truth)
+    V = np.concatenate([world.scene.surfaces[0].vertices_base, world.scene.surfaces[1].vertices_base])
+    F = np.concatenate([world.scene.surfaces[0].triangles,
+                        world.scene.surfaces[1].triangles + len(world.scene.surfaces[0].vertices_base)])
+    write_ply(tdir / "body_base.ply", V, F)
+    timing["truth"] = time.perf_counter() - t0 - sum(timing.values())
+    report("done", 1.0)
+    return PhantomResult(sdir, tdir, truth, timing)
+
+
+__all__ = ["PhantomConfig", "PhantomResult", "NoiseProfile", "make_phantom", "PROFILES", "asdict"]

@@ -1,0 +1,67 @@
+"""`ugrt register SESSION --calibration FILE` and `ugrt ct extract CT`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..robot.errors import NotConvergedError
+from .cli_app import app, console, ct_app
+
+HEADS = {"+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0)}
+
+
+@app.command("register")
+def register(session: Path = typer.Argument(..., help="session folder with scan/ and ct/"),
+             calibration: Path = typer.Option(..., "--calibration", "-c", help="calibration.json"),
+             output: Path = typer.Option(Path("registration.json"), "-o", "--output"),
+             head: Optional[str] = typer.Option(None, "--head", help="patient head direction in the base frame: +x, -x, +y, -y"),
+             no_joint: bool = typer.Option(False, "--no-joint", help="surface ICP only, no joint graph")) -> None:
+    """Register the planning CT to the RGBD scan; writes registration.json (failed runs too, then exit 2)."""
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    from ..calib.result import read_calibration
+    from ..datasets.session import read_session
+    from ..registration.pipeline import RegistrationConfig, register_session
+    from ..registration.result import write_registration
+
+    if head is not None and head not in HEADS:
+        raise typer.BadParameter(f"--head must be one of {sorted(HEADS)}")
+    cal = read_calibration(calibration)
+    s = read_session(session)
+    cfg = RegistrationConfig(raise_on_failure=False, use_joint=not no_joint,
+                             head_base=HEADS[head] if head else None)
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                  transient=True) as bar:
+        task = bar.add_task("registering", total=None)
+        res = register_session(s, cal, cfg, progress=lambda stage: bar.update(task, description=stage))
+    write_registration(output, res.to_record())
+    console.print(f"fitness {res.fitness:.3f}  rmse {res.rmse_m * 1e3:.2f} mm  overlap {res.overlap:.2f}  "
+                  f"time {res.timing_s.get('total', 0):.2f} s  -> {output}")
+    for w in res.warnings:
+        console.print(f"[yellow]warning:[/] {w}")
+    if not res.converged:
+        raise NotConvergedError(f"registration failed: {res.failure} (written to {output} with converged=false)")
+
+
+@ct_app.command("extract")
+def ct_extract(ct: Path = typer.Argument(..., help="CT volume (NIfTI, NRRD, MHA) or DICOM series folder"),
+               labels: Optional[Path] = typer.Option(None, "--labels", "-l", help="label map (.nii.gz, .nrrd, .seg.nrrd)"),
+               targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
+               out: Path = typer.Option(Path("ct_model"), "-o", "--out")) -> None:
+    """Body surface (PLY), tumour and skin targets (JSON) from a planning CT."""
+    from ..registration.ct_surface import extract_ct_model, write_ct_model
+
+    names = None
+    if labels is not None and (labels.parent / "labels.json").exists():
+        from ..datasets.io import read_json
+
+        names = {int(k): str(v) for k, v in read_json(labels.parent / "labels.json").items()}
+    model = extract_ct_model(ct, labels, names, targets=targets)
+    ply, js = write_ct_model(out, model)
+    console.print(f"{len(model.vertices_ct)} vertices, {len(model.targets)} targets -> {ply}, {js}")
+    if model.tumour_centroid_ct is not None:
+        c = model.tumour_centroid_ct * 1e3
+        console.print(f"tumour centroid (LPS mm) {c[0]:.1f} {c[1]:.1f} {c[2]:.1f}")

@@ -1,0 +1,85 @@
+"""`ugrt plan`, `ugrt move`, `ugrt sim-arm`: plan the probe motions, execute them, simulate the arm."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .cli_app import app, console
+
+
+@app.command("plan")
+def plan_cmd(
+    plan_file: Path = typer.Argument(..., help="plan.json (from `ugrt localize`)"),
+    scene: Path = typer.Option(..., "--scene", help="body + couch surface in the robot base frame (PLY mesh or cloud)"),
+    output: Optional[Path] = typer.Option(None, "-o", "--output", help="write here (default: update plan.json)"),
+    margin_m: float = typer.Option(0.020, help="clearance of links, camera and tool body (m)"),
+    standoff_m: float = typer.Option(0.030, help="approach stand-off along the normal (m)"),
+    axis_tol_deg: float = typer.Option(0.5, help="probe axis within this angle of the normal"),
+    collision: Optional[Path] = typer.Option(None, help="capsule file (default: the packaged RM65-6F model)"),
+    mark_refused: bool = typer.Option(False, "--mark-refused",
+                                      help="write refused targets as refused instead of failing"),
+) -> None:
+    """IK, approach and clearance for every target of a plan."""
+    from ..robot.ik import IKConfig
+    from ..robot.plan import read_plan, write_plan
+    from ..robot.planner import PlannerConfig, plan_targets
+    from ..robot.scene import load_scene
+
+    plan = read_plan(plan_file)
+    cfg = PlannerConfig(ik=IKConfig(axis_tol_deg=axis_tol_deg, margin_m=margin_m), standoff_m=standoff_m,
+                        collision_file=collision, on_failure="mark" if mark_refused else "raise")
+    with console.status("planning probe poses"):
+        plan = plan_targets(plan, load_scene(scene), cfg)
+    for t in plan.targets:
+        console.print(f"{t.name:10s} {t.status:8s} {t.message}")
+    out = write_plan(output or plan_file, plan)
+    console.print(f"wrote {out} ({plan.timing_s.get('plan', 0):.2f} s)")
+
+
+@app.command("move")
+def move_cmd(
+    plan_file: Path = typer.Argument(..., help="a planned plan.json"),
+    robot: str = typer.Option(..., "--robot", help="realman://HOST:PORT (the only address contacted)"),
+    execute: bool = typer.Option(False, "--execute", help="really move the arm (default: dry run)"),
+    dwell_s: float = typer.Option(0.0, help="seconds in contact at each target"),
+    skip_refused: bool = typer.Option(False, "--skip-refused", help="move through the planned targets only"),
+) -> None:
+    """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm."""
+    from ..robot.motion import execute_plan
+    from ..robot.plan import read_plan
+    from ..robot.realman import RealmanAddress, RealmanArm
+    from ..robot.safety import SafetyGates
+
+    plan = read_plan(plan_file)
+    RealmanAddress.parse(robot)    # a bad URI fails before anything else
+    gates = SafetyGates(allow_refused_targets=skip_refused)
+    if not execute:
+        execute_plan(plan, None, gates, execute=False, out=console.print, dwell_s=dwell_s)
+        return
+    arm = RealmanArm.connect(robot)
+    try:
+        execute_plan(plan, arm, gates, execute=True, out=console.print, dwell_s=dwell_s)
+    finally:
+        arm.close()
+
+
+@app.command("sim-arm")
+def sim_arm_cmd(
+    host: str = typer.Option("127.0.0.1", help="address to listen on"),
+    port: int = typer.Option(8080, help="TCP port (the controller's default is 8080)"),
+    time_scale: float = typer.Option(1.0, help="< 1 runs motions faster than the real arm"),
+) -> None:
+    """A Realman-protocol RM65-6F controller simulator; Ctrl-C to stop."""
+    from ..robot.simulator import ArmSimulator
+
+    sim = ArmSimulator(host=host, port=port, time_scale=time_scale).start()
+    console.print(f"RM65-6F simulator listening on {sim.uri} (Ctrl-C to stop)")
+    try:
+        sim.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sim.stop()

@@ -1,0 +1,149 @@
+"""The paper's evaluation protocol, on a synthetic session whose ground truth is known.
+
+Repeat positioning: every skin target is localised again from >= 10 different sets of camera
+poses (subsets of the scan views, each registered on its own). Random positioning: 8 random skin
+points of the CT surface inside the scanned area. Errors are per axis of the robot base frame,
+like the paper's Tables 1 and 2; we add the probe-axis error against the true normal and the share
+of true positions inside the reported 95 % ellipsoids. This module, tests and benchmarks are the
+only readers of `truth/`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..calib.result import Calibration
+from ..datasets.session import Session
+from ..datasets.truth import Truth
+from ..robot.transforms import apply_T
+from .metrics import PAPER, ErrorStats, angle_deg, error_stats
+from .pipeline import LocalizeConfig, Localization, localize_session
+from .uncertainty import inside95, propagate_point, radius95
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class EvalConfig:
+    n_repeat: int = 10
+    subset_size: int | None = None   # views per repeat localisation; default about half the views, >= 3
+    n_random: int = 8
+    seed: int = 0
+
+
+@dataclass
+class Evaluation:
+    repeat: dict[str, ErrorStats]
+    random: ErrorStats
+    tumour: ErrorStats
+    rows: list[dict] = field(default_factory=list)
+    random_rows: list[dict] = field(default_factory=list)
+    view_subsets: list[list[int]] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return {"schema": "ugrt.evaluation/1",
+                "repeat_positioning": {k: v.to_json() for k, v in self.repeat.items()},
+                "random_positioning": self.random.to_json(), "tumour": self.tumour.to_json(),
+                "paper": PAPER, "view_subsets": self.view_subsets, "runs": self.rows,
+                "random_points": self.random_rows}
+
+
+def region_of(name: str, truth: Truth) -> int:
+    for t in truth.targets:
+        if t.name == name:
+            return t.region
+    m = re.match(r"R(\d+)", name)
+    return int(m.group(1)) if m else 0
+
+
+def view_subsets(view_ids: list[int], n: int, size: int | None, rng: np.random.Generator) -> list[list[int]]:
+    """n distinct subsets of the views: different camera poses for every repeat."""
+    size = size or max(3, (len(view_ids) + 1) // 2)
+    size = min(size, len(view_ids))
+    out: list[list[int]] = []
+    seen: set[tuple[int, ...]] = set()
+    for _ in range(200 * n):
+        s = tuple(sorted(rng.choice(view_ids, size=size, replace=False).tolist()))
+        if s not in seen:
+            seen.add(s)
+            out.append(list(s))
+        if len(out) == n:
+            break
+    return out
+
+
+def evaluate_session(session: Session, truth: Truth, calibration: Calibration, config: EvalConfig | None = None,
+                     loc_config: LocalizeConfig | None = None, full: Localization | None = None,
+                     progress: Progress | None = None) -> Evaluation:
+    cfg = config or EvalConfig()
+    lc = loc_config or LocalizeConfig()
+    rng = np.random.default_rng(cfg.seed)
+    truth_by_name = {t.name: t for t in truth.targets}
+    if full is None:
+        full = localize_session(session, calibration, lc)
+    ct_model = full.registration.ct_model
+
+    subsets = view_subsets([v.id for v in session.views], cfg.n_repeat, cfg.subset_size, rng)
+    rows: list[dict] = []
+    tumour_pred, tumour_cov = [], []
+    for k, ids in enumerate(subsets):
+        if progress:
+            progress(f"repeat positioning {k + 1}/{len(subsets)}")
+        sub_cfg = LocalizeConfig(**{**lc.__dict__, "view_ids": ids})
+        try:
+            loc = localize_session(session, calibration, sub_cfg, ct_model=ct_model)
+        except Exception as e:  # a failed localisation is a result of the protocol, not a crash
+            rows.append({"run": k, "views": ids, "failed": str(e)})
+            continue
+        if loc.tumor is not None:
+            tumour_pred.append(loc.tumor.base_m)
+            tumour_cov.append(loc.tumor.cov_m2)
+        for t in loc.targets:
+            tt = truth_by_name.get(t.name)
+            if tt is None:
+                continue
+            err = (t.base_m - tt.base_m) * 1000.0
+            rows.append({"run": k, "views": ids, "target": t.name, "region": tt.region,
+                         "pred_base_m": t.base_m, "true_base_m": tt.base_m, "err_mm": err,
+                         "err_t_mm": float(np.linalg.norm(err)), "radius95_mm": 1000.0 * t.radius95_m,
+                         "inside95": inside95(tt.base_m, t.base_m, t.cov_m2), "cov_m2": t.cov_m2,
+                         "axis_err_deg": float(angle_deg(t.normal_base, tt.normal_base)[0])})
+
+    ok = [r for r in rows if "failed" not in r]
+    repeat: dict[str, ErrorStats] = {}
+    for region in sorted({r["region"] for r in ok}):
+        rr = [r for r in ok if r["region"] == region]
+        repeat[str(region)] = _stats(rr)
+    if ok:
+        repeat["overall"] = _stats(ok)
+
+    # Random positioning: CT skin points that today's scan saw, mapped with the full registration.
+    reg = full.registration
+    from scipy.spatial import cKDTree
+    p_base_est = apply_T(reg.T_base_ct, ct_model.points_ct)
+    d, _ = cKDTree(reg.body_cloud_base).query(p_base_est, distance_upper_bound=0.003)
+    seen = np.flatnonzero(np.isfinite(d))
+    pick = rng.choice(seen, size=min(cfg.n_random, len(seen)), replace=False) if len(seen) else np.array([], int)
+    random_rows = []
+    for i in pick:
+        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, ct_model.points_ct[i])
+        p_true = apply_T(truth.T_base_ct, ct_model.points_ct[i][None])[0]
+        random_rows.append({"ct_m": ct_model.points_ct[i], "pred_base_m": p, "true_base_m": p_true,
+                            "err_mm": (p - p_true) * 1000.0, "err_t_mm": float(np.linalg.norm(p - p_true) * 1000.0),
+                            "radius95_mm": 1000.0 * radius95(C), "cov_m2": C})
+    random = error_stats(np.array([r["pred_base_m"] for r in random_rows]).reshape(-1, 3),
+                         np.array([r["true_base_m"] for r in random_rows]).reshape(-1, 3),
+                         np.array([r["cov_m2"] for r in random_rows]).reshape(-1, 3, 3))
+    tum = error_stats(np.array(tumour_pred).reshape(-1, 3), np.tile(truth.tumor_base_m, (len(tumour_pred), 1)),
+                      np.array(tumour_cov).reshape(-1, 3, 3)) if tumour_pred else error_stats(
+        np.zeros((1, 3)) * np.nan, np.zeros((1, 3)))
+    return Evaluation(repeat, random, tum, rows, random_rows, subsets)
+
+
+def _stats(rows: list[dict]) -> ErrorStats:
+    return error_stats(np.array([r["pred_base_m"] for r in rows]), np.array([r["true_base_m"] for r in rows]),
+                       np.array([r["cov_m2"] for r in rows]), np.array([r["axis_err_deg"] for r in rows]))

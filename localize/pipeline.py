@@ -1,0 +1,162 @@
+"""Session + calibration -> tumour and skin targets in the arm's base frame, with honest uncertainty.
+
+    scan + CT          -> joint registration, T_base_ct with its 6x6 covariance   (ugrt.registration)
+    CT points          -> base points with 3x3 covariances, first-order           (uncertainty.py)
+    skin target        -> outward normal (CT surface, checked against the scan)
+    normal             -> perpendicular probe pose, approach, collision-free IK   (ugrt.robot)
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..calib.result import Calibration
+from ..datasets.markups import read_markups
+from ..datasets.session import Session
+from ..registration.ct_surface import CTModel, CTTarget
+from ..registration.normals import estimate_normals
+from ..registration.pipeline import RegistrationConfig, RegistrationResult, register_session
+from ..robot.errors import DegenerateError
+from ..robot.kinematics import default_probe_tool
+from ..robot.transforms import apply_T, inv_T
+from .metrics import angle_deg
+from .uncertainty import propagate_point, radius95
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class LocalizeConfig:
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    gate_radius95_m: float = 0.002        # refuse to plan when a target's 95 % radius exceeds this
+    normal_source: str = "ct"             # "ct": planning-CT surface mapped to base; "scan": today's RGBD surface
+    normal_check_deg: float = 5.0         # warn when CT and scan normals disagree by more
+    target_sigma_ct_m: float = 0.0        # picking uncertainty of a planned CT point (per axis), if known
+    T_flange_probe: np.ndarray = field(default_factory=lambda: default_probe_tool().T_flange_tool)
+    view_ids: list[int] | None = None     # localise from a subset of the scan views
+
+
+@dataclass
+class PointEstimate:
+    """A CT point in the base frame: mean, 3x3 covariance, surface normal (for skin targets)."""
+
+    name: str
+    ct_m: np.ndarray
+    base_m: np.ndarray
+    cov_m2: np.ndarray
+    normal_base: np.ndarray | None = None
+    normal_scan_base: np.ndarray | None = None
+    normal_disagreement_deg: float = float("nan")
+    source: str = "markups"
+
+    @property
+    def radius95_m(self) -> float:
+        return radius95(self.cov_m2)
+
+
+@dataclass
+class Localization:
+    registration: RegistrationResult
+    tumor: PointEstimate | None
+    targets: list[PointEstimate]
+    camera_positions_base: np.ndarray
+    timing_s: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+
+
+def subset_views(session: Session, view_ids: list[int] | None) -> Session:
+    if view_ids is None:
+        return session
+    keep = [v for v in session.views if v.id in set(view_ids)]
+    if len(keep) != len(set(view_ids)):
+        missing = sorted(set(view_ids) - {v.id for v in keep})
+        raise DegenerateError(f"{session.root}: scan views {missing} do not exist")
+    s = copy.copy(session)
+    s.views = keep
+    return s
+
+
+def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
+    """Skin targets: the given markups file, else the CT's own (markups or the skin above the tumour)."""
+    if markups_path is not None:
+        return [CTTarget(m.name, m.lps_m, None, "markups") for m in read_markups(markups_path)]
+    return list(ct.targets)
+
+
+def localize_session(session: Session, calibration: Calibration, config: LocalizeConfig | None = None,
+                     targets_path: Path | str | None = None, progress: Progress | None = None,
+                     ct_model: CTModel | None = None) -> Localization:
+    cfg = config or LocalizeConfig()
+    t0 = time.perf_counter()
+    s = subset_views(session, cfg.view_ids)
+    reg = register_session(s, calibration, cfg.registration, progress=progress, ct_model=ct_model)
+    t_reg = time.perf_counter() - t0
+
+    if progress:
+        progress("targets")
+    t1 = time.perf_counter()
+    T_base_cam = [v.T_base_flange @ reg.T_flange_cam for v in s.views]
+    cams = np.array([T[:3, 3] for T in T_base_cam])
+    cov_ct = None if cfg.target_sigma_ct_m <= 0 else np.eye(3) * cfg.target_sigma_ct_m ** 2
+    warnings = list(reg.warnings)
+
+    tumor = None
+    if reg.ct_model.tumour_centroid_ct is not None:
+        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_ct)
+        tumor = PointEstimate("tumour", reg.ct_model.tumour_centroid_ct, p, C, source="label")
+
+    targets = []
+    cts = ct_targets(reg.ct_model, targets_path)
+    if not cts:
+        raise DegenerateError("no skin targets: give --targets MARKUPS, or a CT with a tumour label")
+    R_bc = reg.T_base_ct[:3, :3]
+    for t in cts:
+        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, t.ct_m, cov_ct)
+        n_ct = _ct_normal(reg.ct_model, t.ct_m)
+        n_ct_base = R_bc @ n_ct
+        n_scan = estimate_normals(reg.body_cloud_base, p[None], method="adaptive",
+                                  viewpoint=cams.mean(axis=0))[0]
+        dis = float(angle_deg(n_ct_base, n_scan)[0])
+        if dis > cfg.normal_check_deg:
+            warnings.append(f"target {t.name}: CT and scan normals differ by {dis:.1f} deg")
+        n = n_ct_base if cfg.normal_source == "ct" else n_scan
+        targets.append(PointEstimate(t.name, np.asarray(t.ct_m, float), p, C, n, n_scan, dis, t.source))
+    timing = {f"registration_{k}": v for k, v in reg.timing_s.items()}
+    timing["registration"] = t_reg
+    timing["targets"] = time.perf_counter() - t1
+    return Localization(reg, tumor, targets, cams, timing, warnings)
+
+
+def _ct_normal(ct: CTModel, p_ct: np.ndarray) -> np.ndarray:
+    """Outward normal of the CT skin at p: a plane fit over the CT surface, oriented like its mesh normals."""
+    n = estimate_normals(ct.points_ct, np.asarray(p_ct, float)[None], method="adaptive", noise_m=0.0003)[0]
+    d = np.linalg.norm(ct.points_ct - p_ct, axis=1)
+    near = ct.normals_ct[np.argsort(d)[:10]].mean(axis=0)
+    return n if n @ near >= 0 else -n
+
+
+def probe_pose(target_base: np.ndarray, normal_base: np.ndarray, standoff_m: float = 0.0) -> np.ndarray:
+    """`T_base_probe` with +z along the inward normal, tip `standoff_m` out along the normal.
+
+    The spin about the axis is arbitrary here; the IK chooses it.
+    """
+    z = -np.asarray(normal_base, float) / np.linalg.norm(normal_base)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    if np.linalg.norm(x) < 1e-6:
+        x = np.cross([1.0, 0.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = np.asarray(target_base, float) - standoff_m * z
+    return T
+
+
+def to_ct(T_base_ct: np.ndarray, points_base: np.ndarray) -> np.ndarray:
+    return apply_T(inv_T(T_base_ct), points_base)

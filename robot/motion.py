@@ -1,0 +1,124 @@
+"""Execute a plan through an `Arm`: a dry run that prints every motion unless `execute=True`.
+
+For each planned target: joint moves through its transit waypoints (the last one, into the
+approach pose 30 mm above the skin, at the approach speed cap), a straight linear descent to
+contact and back at the near-patient cap, then on to the next target; finally back to the start
+configuration. Before anything moves: the safety gates (`check_plan`), the arm's model, and the
+arm standing where the plan starts. Any driver error, any other exception and Ctrl-C stop the
+arm (`Arm.stop`, i.e. `rm_set_arm_stop`) and raise `ArmError` saying which motion was cut short.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .arm import Arm, ArmError
+from .errors import SafetyError, UgrtError
+from .plan import Plan
+from .safety import SafetyGates, check_plan
+
+START_TOLERANCE_RAD = np.radians(1.0)
+
+
+@dataclass
+class MotionStep:
+    kind: str                    # "movej" | "movel" | "dwell"
+    target: str
+    what: str
+    speed_frac: float
+    q_rad: np.ndarray | None = None
+    T_base_probe: np.ndarray | None = None
+    dwell_s: float = 0.0
+
+    def describe(self) -> str:
+        if self.kind == "movej":
+            goal = "q = [" + ", ".join(f"{v:7.2f}" for v in np.degrees(self.q_rad)) + "] deg"
+        elif self.kind == "movel":
+            p = self.T_base_probe[:3, 3] * 1e3
+            goal = f"probe tip to [{p[0]:7.1f}, {p[1]:7.1f}, {p[2]:7.1f}] mm (straight line)"
+        else:
+            return f"dwell  {self.target:10s} {self.what:18s} {self.dwell_s:.1f} s"
+        return f"{self.kind:6s} {self.target:10s} {self.what:18s} {goal}  v = {self.speed_frac * 100:.0f} %"
+
+
+def motion_steps(plan: Plan, gates: SafetyGates | None = None, dwell_s: float = 0.0) -> list[MotionStep]:
+    g = gates or SafetyGates()
+    v_app = g.approach_speed_frac
+    steps: list[MotionStep] = []
+    for t in plan.targets:
+        if not t.planned:
+            continue
+        for k, q in enumerate(t.transit_joints_rad):
+            last = k == len(t.transit_joints_rad) - 1
+            steps.append(MotionStep("movej", t.name, "approach" if last else f"transit {k + 1}",
+                                    v_app if last else g.max_speed_frac, q_rad=np.asarray(q)))
+        steps.append(MotionStep("movel", t.name, "descent to contact", g.near_patient_speed_frac,
+                                T_base_probe=t.T_base_probe))
+        if dwell_s > 0:
+            steps.append(MotionStep("dwell", t.name, "contact", 0.0, dwell_s=dwell_s))
+        steps.append(MotionStep("movel", t.name, "retreat", g.near_patient_speed_frac,
+                                T_base_probe=t.approach_T_base_probe))
+    if steps and plan.start_joints_rad is not None:
+        steps.append(MotionStep("movej", "-", "back to start", v_app, q_rad=plan.start_joints_rad))
+    return steps
+
+
+def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None = None, execute: bool = False,
+                 out: Callable[[str], None] = print, dwell_s: float = 0.0, payload_kg: float = 0.0) -> list[MotionStep]:
+    """Print (dry run) or perform (execute=True) the plan's motions; returns the steps."""
+    g = gates or SafetyGates()
+    for note in check_plan(plan, g):
+        out(f"gate ok: {note}")
+    steps = motion_steps(plan, g, dwell_s)
+    n = len(steps)
+    if not execute:
+        out(f"dry run: {n} motions (nothing moves; pass execute=True / --execute to move the arm)")
+        for i, s in enumerate(steps, 1):
+            out(f"[{i}/{n}] {s.describe()}")
+        return steps
+    if arm is None:
+        raise SafetyError("execute=True needs a connected arm")
+    if getattr(arm, "model_name", plan.robot) != plan.robot:
+        raise SafetyError(f"the plan is for a {plan.robot}, the connected arm is a {arm.model_name}")
+    if plan.start_joints_rad is None:
+        raise SafetyError("the plan has no start_joints_rad: run `ugrt plan` on it first")
+    q_now = arm.state().joints_rad
+    off = float(np.max(np.abs(q_now - plan.start_joints_rad)))
+    if off > START_TOLERANCE_RAD:
+        raise SafetyError(f"the arm is {np.degrees(off):.1f} deg away from the plan's start configuration "
+                          f"{np.degrees(plan.start_joints_rad).round(1).tolist()} deg; its first move was "
+                          "checked from there only. Move it there or re-plan from where it is.")
+    current = "setting the probe tool frame"
+    try:
+        arm.set_tool("probe", plan.T_flange_probe, payload_kg)
+        for i, s in enumerate(steps, 1):
+            current = f"motion {i}/{n} ({s.kind} {s.target} {s.what})"
+            out(f"[{i}/{n}] {s.describe()}")
+            if s.kind == "movej":
+                arm.move_joints(s.q_rad, s.speed_frac, block=True)
+            elif s.kind == "movel":
+                arm.move_linear(s.T_base_probe, s.speed_frac, block=True)
+            else:
+                time.sleep(s.dwell_s)
+    except KeyboardInterrupt:
+        _stop(arm)
+        raise ArmError(f"interrupted (Ctrl-C) during {current}; the arm was stopped") from None
+    except UgrtError as e:
+        _stop(arm)
+        raise ArmError(f"{current} failed: {e}") from None
+    except Exception as e:       # anything unexpected: still stop first
+        _stop(arm)
+        raise ArmError(f"{current} failed unexpectedly ({type(e).__name__}: {e}); the arm was stopped") from None
+    out(f"done: {n} motions")
+    return steps
+
+
+def _stop(arm: Arm) -> None:
+    try:
+        arm.stop()
+    except Exception:
+        pass

@@ -1,0 +1,145 @@
+"""CT readers on real-format files written by SimpleITK (NIfTI, NRRD, MHA, DICOM series, .seg.nrrd)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from ugrt.datasets.io import FormatError
+from ugrt.registration.ct_io import Volume, find_label, read_labels, read_volume, write_volume
+from ugrt.robot.transforms import rot_z
+
+
+def _volume(shape=(6, 8, 10)):
+    rng = np.random.default_rng(3)
+    arr = rng.integers(-1000, 1000, size=shape).astype(np.int16)
+    D = rot_z(np.radians(30.0))
+    return Volume(arr, np.array([0.0008, 0.0009, 0.0025]), np.array([-0.12, 0.05, 0.3]), D)
+
+
+def _check_geometry(v: Volume, ref: Volume, atol=1e-9):
+    assert v.array.shape == ref.array.shape
+    np.testing.assert_allclose(v.array, ref.array)
+    np.testing.assert_allclose(v.spacing_m, ref.spacing_m, atol=atol)
+    np.testing.assert_allclose(v.origin_m, ref.origin_m, atol=atol)
+    np.testing.assert_allclose(v.direction, ref.direction, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["ct.nii.gz", "ct.nrrd", "ct.mha"])
+def test_volume_formats_round_trip_in_lps_metres(tmp_path, name):
+    ref = _volume()
+    write_volume(tmp_path / name, ref)
+    v = read_volume(tmp_path / name)
+    _check_geometry(v, ref, atol=1e-8)
+    # Index -> physical: voxel (i, j, k) = (2, 3, 4) by the ITK formula, in metres.
+    img = sitk.ReadImage(str(tmp_path / name))
+    p_mm = np.array(img.TransformIndexToPhysicalPoint((2, 3, 4)))
+    np.testing.assert_allclose(v.ijk_to_ct(np.array([[2.0, 3.0, 4.0]]))[0], p_mm / 1000.0, atol=1e-9)
+    np.testing.assert_allclose(v.ct_to_ijk(p_mm[None] / 1000.0)[0], [2, 3, 4], atol=1e-6)
+
+
+def test_nifti_is_read_as_lps_not_ras(tmp_path):
+    """NIfTI stores RAS; ITK turns it into LPS: a point left-posterior stays left-posterior."""
+    ref = _volume()
+    ref.direction = np.eye(3)
+    write_volume(tmp_path / "a.nii.gz", ref)
+    raw = tmp_path / "a.nii.gz"
+    import gzip
+    import struct
+    hdr = gzip.open(raw).read(348)
+    # qoffset_x, qoffset_y (RAS) are the negated LPS origin x, y
+    qx, qy, qz = struct.unpack("<3f", hdr[268:280])
+    np.testing.assert_allclose([qx, qy, qz], [-ref.origin_m[0] * 1000, -ref.origin_m[1] * 1000, ref.origin_m[2] * 1000], atol=1e-3)
+    v = read_volume(raw)
+    np.testing.assert_allclose(v.origin_m, ref.origin_m, atol=1e-8)
+
+
+def _write_dicom_series(folder, vol: Volume):
+    folder.mkdir(parents=True, exist_ok=True)
+    img = sitk.GetImageFromArray(vol.array.astype(np.int16))
+    img.SetSpacing((vol.spacing_m * 1000).tolist())
+    img.SetOrigin((vol.origin_m * 1000).tolist())
+    img.SetDirection(vol.direction.ravel().tolist())
+    w = sitk.ImageFileWriter()
+    w.KeepOriginalImageUIDOn()
+    D = vol.direction
+    uid = "1.2.826.0.1.3680043.2.1125.1"
+    for k in range(img.GetDepth()):
+        sl = img[:, :, k]
+        for tag, val in [("0008|0060", "CT"), ("0020|000d", uid + ".1"), ("0020|000e", uid + ".2"),
+                         ("0020|0037", "\\".join(f"{x:.8f}" for x in (*D[:, 0], *D[:, 1]))),
+                         ("0020|0032", "\\".join(f"{x:.6f}" for x in img.TransformIndexToPhysicalPoint((0, 0, k)))),
+                         ("0020|0013", str(k + 1)), ("0018|0050", f"{vol.spacing_m[2] * 1000:.6f}"),
+                         ("0028|1052", "0"), ("0028|1053", "1")]:
+            sl.SetMetaData(tag, val)
+        w.SetFileName(str(folder / f"slice{k:03d}.dcm"))
+        w.Execute(sl)
+
+
+def test_dicom_series_folder(tmp_path):
+    ref = _volume((5, 8, 10))
+    _write_dicom_series(tmp_path / "dicom", ref)
+    v = read_volume(tmp_path / "dicom")
+    _check_geometry(v, ref, atol=2e-6)
+
+
+def test_seg_nrrd_names_and_layers(tmp_path):
+    """A 3D Slicer segmentation: two layers (overlapping segments), names in SegmentN_* keys."""
+    shape = (4, 6, 8)
+    l0 = np.zeros(shape, np.uint8)
+    l0[1:3, 1:5, 1:7] = 1           # body (layer 0, value 1)
+    l1 = np.zeros(shape, np.uint8)
+    l1[2, 2:4, 3:5] = 1             # tumour overlaps the body (layer 1, value 1)
+    img = sitk.Compose([sitk.GetImageFromArray(l0), sitk.GetImageFromArray(l1)])
+    img.SetSpacing((1.0, 1.0, 2.0))
+    img.SetOrigin((10.0, -20.0, 5.0))
+    for i, (name, layer) in enumerate([("Body", 0), ("Tumor", 1)]):
+        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
+        img.SetMetaData(f"Segment{i}_Name", name)
+        img.SetMetaData(f"Segment{i}_LabelValue", "1")
+        img.SetMetaData(f"Segment{i}_Layer", str(layer))
+    sitk.WriteImage(img, str(tmp_path / "labels.seg.nrrd"), True)
+    lab = read_labels(tmp_path / "labels.seg.nrrd")
+    body, tumour = find_label(lab.names, "body"), find_label(lab.names, "tumor")
+    assert body is not None and tumour is not None and body != tumour
+    assert (lab.array == tumour).sum() == l1.sum()
+    assert (lab.array == body).sum() == l0.sum() - l1.sum()
+    np.testing.assert_allclose(lab.origin_m, [0.010, -0.020, 0.005])
+
+    # single-layer seg.nrrd: label values carry the segments
+    one = sitk.GetImageFromArray((l0 + l1).astype(np.uint8))
+    for i, (name, val) in enumerate([("skin", 1), ("GTV", 2)]):
+        one.SetMetaData(f"Segment{i}_ID", f"S{i}")
+        one.SetMetaData(f"Segment{i}_Name", name)
+        one.SetMetaData(f"Segment{i}_LabelValue", str(val))
+        one.SetMetaData(f"Segment{i}_Layer", "0")
+    sitk.WriteImage(one, str(tmp_path / "one.seg.nrrd"), True)
+    lab1 = read_labels(tmp_path / "one.seg.nrrd")
+    assert lab1.names[2] == "GTV" and find_label(lab1.names, "gtv") == 2
+
+
+def test_labels_resampled_onto_ct_grid(tmp_path):
+    ct = _volume((6, 8, 10))
+    ct.direction = np.eye(3)
+    lab = Volume(np.zeros((3, 4, 5), np.int16), ct.spacing_m * 2, ct.origin_m + ct.spacing_m / 2, np.eye(3))
+    lab.array[1, 1:3, 1:4] = 2
+    write_volume(tmp_path / "lab.nrrd", lab)
+    out = read_labels(tmp_path / "lab.nrrd", {2: "tumor"}, reference=ct)
+    assert out.array.shape == ct.array.shape and (out.array == 2).sum() > 0
+    assert out.names == {2: "tumor"}
+
+
+def test_bad_inputs_are_refused_with_the_file_named(tmp_path):
+    with pytest.raises(FormatError, match="not found"):
+        read_volume(tmp_path / "missing.nii.gz")
+    (tmp_path / "junk.nii.gz").write_bytes(b"not a volume")
+    with pytest.raises(FormatError, match="junk.nii.gz"):
+        read_volume(tmp_path / "junk.nii.gz")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FormatError, match="no DICOM series"):
+        read_volume(tmp_path / "empty")
+    z = Volume(np.zeros((3, 3, 3), np.int16), np.ones(3) * 1e-3, np.zeros(3), np.eye(3))
+    write_volume(tmp_path / "zero.nrrd", z)
+    with pytest.raises(FormatError, match="empty"):
+        read_labels(tmp_path / "zero.nrrd")

@@ -1,0 +1,87 @@
+"""CT -> body surface, outward normals, tumour, skin targets; `ugrt ct extract`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_registration_world import A_M, B_M, make_ct
+
+from ugrt.datasets.markups import Markup, write_mrk_json
+from ugrt.registration.ct_io import Volume, write_volume
+from ugrt.registration.ct_surface import extract_ct_model
+
+
+@pytest.fixture(scope="module")
+def ct_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ct")
+    hu, lab = make_ct(spacing=(0.0025, 0.0025, 0.004))
+    write_volume(d / "ct.nrrd", hu)
+    write_volume(d / "labels.nii.gz", Volume(lab.array, lab.spacing_m, lab.origin_m, lab.direction))
+    (d / "labels.json").write_text(json.dumps({"1": "body", "2": "tumor"}))
+    return d
+
+
+def _ellipse_error(p):
+    """Distance-like error of side points (|x| large, flat back excluded) from the analytic ellipse."""
+    sel = (np.abs(p[:, 2]) < 0.08) & (np.abs(p[:, 1]) < 0.05) & (np.abs(p[:, 0]) > 0.1)
+    x_true = A_M * np.sqrt(1 - (p[sel, 1] / B_M) ** 2)
+    return np.abs(np.abs(p[sel, 0]) - x_true)
+
+
+def test_surface_from_hu_is_subvoxel_and_outward(ct_files):
+    m = extract_ct_model(ct_files / "ct.nrrd")
+    err = _ellipse_error(m.points_ct)
+    assert len(err) > 100 and np.median(err) < 0.5e-3       # voxels are 2.5 mm
+    c = m.points_ct.mean(axis=0)
+    assert np.mean(np.einsum("ij,ij->i", m.normals_ct, m.points_ct - c) > 0) > 0.97
+    # the couch (a slab below the flat back) is not part of the body surface
+    assert m.points_ct[:, 1].max() < 0.8 * B_M + 0.004
+    assert m.tumour_centroid_ct is None and m.targets == []
+
+
+def test_tumour_and_skin_point_above_it(ct_files):
+    m = extract_ct_model(ct_files / "ct.nrrd", ct_files / "labels.nii.gz", {1: "body", 2: "tumor"})
+    np.testing.assert_allclose(m.tumour_centroid_ct, [0.03, -0.02, -0.01], atol=1.5e-3)
+    assert np.all(np.abs(m.tumour_extent_m - 0.024) < 0.006)
+    (t,) = m.targets
+    assert t.source == "above-tumour"
+    # straight anterior (-y in LPS) of the tumour, on the skin
+    np.testing.assert_allclose(t.ct_m[[0, 2]], m.tumour_centroid_ct[[0, 2]], atol=1e-6)
+    assert t.ct_m[1] < -0.09 and t.normal_ct[1] < -0.8
+
+
+def test_targets_from_markups_and_fcsv(ct_files, tmp_path):
+    write_mrk_json(tmp_path / "t.mrk.json", [Markup("R1-1", np.array([0.0, -B_M, 0.0]))])
+    m = extract_ct_model(ct_files / "ct.nrrd", targets=tmp_path / "t.mrk.json")
+    assert [t.name for t in m.targets] == ["R1-1"]
+    np.testing.assert_allclose(m.targets[0].ct_m, [0.0, -B_M, 0.0])
+    assert m.targets[0].normal_ct[1] < -0.9
+    # legacy .fcsv in RAS mm
+    (tmp_path / "t.fcsv").write_text("# Markups fiducial file version = 4.11\n# CoordinateSystem = RAS\n"
+                                     "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
+                                     f"1,-10.0,{B_M * 1000:.1f},0,0,0,0,1,1,1,0,F-1,,\n")
+    m2 = extract_ct_model(ct_files / "ct.nrrd", targets=tmp_path / "t.fcsv")
+    np.testing.assert_allclose(m2.targets[0].ct_m, [0.010, -B_M, 0.0], atol=1e-9)
+
+
+def test_label_only_surface(ct_files):
+    m = extract_ct_model(None, ct_files / "labels.nii.gz", {1: "body", 2: "tumor"})
+    assert np.median(_ellipse_error(m.points_ct)) < 1.0e-3
+    assert m.tumour_centroid_ct is not None
+
+
+def test_cli_ct_extract(ct_files, tmp_path):
+    from typer.testing import CliRunner
+
+    from ugrt.localize.cli import app
+
+    r = CliRunner().invoke(app, ["ct", "extract", str(ct_files / "ct.nrrd"), "--labels", str(ct_files / "labels.nii.gz"),
+                                 "-o", str(tmp_path / "out")])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "out" / "ct_model.json").read_text())
+    assert doc["tumor"] is not None and len(doc["targets"]) == 1
+    import open3d as o3d
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "out" / "surface.ply"))
+    assert len(mesh.triangles) > 1000

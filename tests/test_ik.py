@@ -1,0 +1,115 @@
+"""The collision-aware probe IK: verified by the vendor SDK's offline FK; refusals with reasons."""
+
+import numpy as np
+import pytest
+
+from ugrt.robot.collision import load_collision_model
+from ugrt.robot.demo_scene import TorsoOnCouch
+from ugrt.robot.errors import SafetyError
+from ugrt.robot.ik import IKConfig, ProbeIK
+from ugrt.robot.kinematics import RM65_6F, default_probe_tool
+from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor
+from ugrt.robot.planner import PlannerConfig, plan_targets
+from ugrt.robot.scene import Scene
+from ugrt.robot.simulator import DEFAULT_HOME_RAD
+from ugrt.robot.transforms import pose6_to_T
+
+BODY = TorsoOnCouch()
+TOOL = default_probe_tool().T_flange_tool
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return BODY.scene()
+
+
+@pytest.fixture(scope="module")
+def ik(scene):
+    return ProbeIK(RM65_6F, TOOL, load_collision_model(), scene, IKConfig())
+
+
+def _targets(n, seed=11):
+    rng = np.random.default_rng(seed)
+    return BODY.surface(rng.uniform(0.0, 0.6, n), rng.uniform(-0.1, 0.1, n))
+
+
+def test_solutions_meet_every_constraint_checked_by_the_vendor_fk(ik):
+    rm = pytest.importorskip("Robotic_Arm.rm_robot_interface")
+    algo = rm.Algo(rm.rm_robot_arm_model_e.RM_MODEL_RM_65_E, rm.rm_force_type_e.RM_MODEL_RM_SF_E)
+    P, N = _targets(12)
+    for p, n in zip(P, N):
+        r = ik.solve(p, n, DEFAULT_HOME_RAD)
+        assert r.success, r.message
+        T_flange = pose6_to_T(algo.rm_algo_forward_kinematics(list(np.degrees(r.q)), 1))
+        T_probe = T_flange @ TOOL
+        assert np.linalg.norm(T_probe[:3, 3] - p) < 0.1e-3
+        assert np.degrees(np.arccos(np.clip(T_probe[:3, 2] @ -n, -1, 1))) <= 0.5 + 1e-3   # vendor FK is float32
+        assert RM65_6F.within_limits(r.q, np.radians(3.0))
+        assert r.min_clearance_m >= ik.margin_m
+        assert min(r.clearance_by_capsule.values()) == pytest.approx(r.min_clearance_m)
+
+
+def test_least_motion_prefers_the_nearby_branch(ik):
+    p, n = BODY.surface(0.3, 0.0)
+    r1 = ik.solve(p, n, DEFAULT_HOME_RAD)
+    # Solving again from the first answer barely moves: the optimum is where it stands.
+    r2 = ik.solve(p, n, r1.q)
+    assert r2.success and np.max(np.abs(r2.q - r1.q)) < np.radians(2.0)
+
+
+def test_unreachable_target_is_refused_with_the_reason(ik):
+    p = np.array([-0.95, 0.0, 0.0])
+    r = ik.solve(p, np.array([0.0, 0.0, 1.0]), DEFAULT_HOME_RAD)
+    assert not r.success and "out of reach" in r.message
+
+
+def _lid_scene(p, n):
+    """The torso plus a plate 80 mm above the target across its normal: only reachable through it."""
+    V, F = BODY.mesh()
+    c = p + 0.08 * n
+    u = np.cross(n, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    corners = [c + a * 0.25 * u + b * 0.25 * v + h * 0.005 * n for a in (-1, 1) for b in (-1, 1) for h in (-1, 1)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    Fb = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))]) + len(V)
+    Vb = np.array(corners)
+    # orient the plate's faces outward from its centre
+    tri = Vb[Fb - len(V)]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", fn, tri.mean(axis=1) - c) < 0
+    Fb[flip] = Fb[flip][:, [0, 2, 1]]
+    return Scene.from_mesh(np.vstack([V, Vb]), np.vstack([F, Fb]))
+
+
+def _plan(points_normals):
+    targets = [PlanTarget(f"T{i}", p, np.eye(3) * 1e-8, n) for i, (p, n) in enumerate(points_normals)]
+    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.zeros(3), np.eye(3) * 1e-8), targets,
+                RegistrationQuality(0.9, 0.001))
+
+
+def test_target_reachable_only_through_an_obstacle_is_refused():
+    p, n = BODY.surface(0.3, 0.0)
+    lid = _lid_scene(p, n)
+    r = ProbeIK(RM65_6F, TOOL, load_collision_model(), lid).solve(p, n, DEFAULT_HOME_RAD)
+    assert not r.success and "through the body or couch" in r.message
+    with pytest.raises(SafetyError, match="T0: no collision-free perpendicular probe pose: reachable only through"):
+        plan_targets(_plan([(p, n)]), lid, PlannerConfig())
+
+
+def test_planner_marks_or_raises_and_names_each_refused_target(scene):
+    good = BODY.surface(0.2, 0.0)
+    plan = _plan([good, (np.array([-0.95, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))])
+    with pytest.raises(SafetyError, match="target T1: no collision-free perpendicular probe pose: out of reach"):
+        plan_targets(plan, scene, PlannerConfig())
+    plan = plan_targets(_plan([good, (np.array([-0.95, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))]), scene,
+                        PlannerConfig(on_failure="mark"))
+    assert [t.status for t in plan.targets] == ["planned", "refused"]
+    assert any("T1 refused" in w for w in plan.warnings)
+    t = plan.targets[0]
+    # The approach pose is 30 mm straight back along the probe axis, same orientation.
+    d = t.T_base_probe[:3, 3] - t.approach_T_base_probe[:3, 3]
+    assert np.allclose(d, 0.03 * t.T_base_probe[:3, 2], atol=1e-9)
+    assert np.allclose(t.T_base_probe[:3, :3], t.approach_T_base_probe[:3, :3])
+    assert t.descent_min_clearance_m >= 0.02 and t.min_clearance_m >= 0.02
+    assert np.allclose(t.transit_joints_rad[-1], t.approach_joints_rad)

@@ -1,0 +1,142 @@
+"""The registration pipeline end to end on the synthetic world (a session folder with no truth next to it)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+from test_registration_world import T_FLANGE_CAM, make_ct, world_calibration, write_world_session
+
+from ugrt.calib.result import write_calibration
+from ugrt.datasets.session import read_session
+from ugrt.registration.alignment import align_ct_to_scan
+from ugrt.registration.joint import numerical_check
+from ugrt.registration.pipeline import RegistrationConfig, register_session
+from ugrt.registration.result import read_registration, write_registration
+from ugrt.robot.errors import NotConvergedError
+from ugrt.robot.transforms import apply_T, inv_T, make_T, pose_error, rot_x, rot_z
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    d = tmp_path_factory.mktemp("world")
+    root, T_bct, _ = write_world_session(d / "made" / "session", n_views=4, frames=4, seed=1)
+    # The pipeline sees only a copy of the session folder: nothing else is next to it.
+    shutil.copytree(root, d / "copy" / "session")
+    return read_session(d / "copy" / "session"), T_bct
+
+
+@pytest.fixture(scope="module")
+def result(world):
+    s, _ = world
+    return register_session(s, world_calibration())
+
+
+def _tre_mm(T, T_ref, p_ct):
+    return 1e3 * np.linalg.norm(apply_T(T, p_ct[None])[0] - apply_T(T_ref, p_ct[None])[0])
+
+
+def test_registration_accuracy_and_quality(world, result):
+    s, T_bct = world
+    r = result
+    assert r.converged and r.failure == ""
+    tum = r.ct_model.tumour_centroid_ct
+    assert _tre_mm(r.T_base_ct, T_bct, tum) < 0.6
+    for t in r.ct_model.targets:
+        assert _tre_mm(r.T_base_ct, T_bct, t.ct_m) < 0.8
+    assert r.fitness > 0.95 and r.rmse_m < 1e-3 and r.overlap > 0.3
+    # covariance: symmetric positive definite, sub-millimetre, and in the right ballpark of the error
+    C = r.cov_T_base_ct
+    assert np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > 0
+    assert np.sqrt(np.diag(C)[3:]).max() < 1e-3
+    assert set(r.timing_s) >= {"fuse", "stitch", "coarse", "joint", "total"}
+    assert len(r.body_cloud_base) > 1000
+
+
+def test_joint_graph_beats_surface_icp_alone(world, result):
+    _, T_bct = world
+    tum = result.ct_model.tumour_centroid_ct
+    assert _tre_mm(result.T_base_ct, T_bct, tum) <= _tre_mm(result.T_base_ct_icp, T_bct, tum) + 0.05
+
+
+def test_surface_factor_jacobians_match_numerical():
+    rng = np.random.default_rng(0)
+    X = make_T(rot_z(0.3) @ rot_x(-1.2), [0.4, 0.1, 0.05])
+    Y = T_FLANGE_CAM
+    F = make_T(rot_x(2.5), [0.3, -0.1, 0.6])
+    p = rng.normal(0, 0.1, (20, 3)) + [0, 0, 0.4]
+    q = rng.normal(0, 0.1, (20, 3))
+    n = rng.normal(size=(20, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    eX, eY = numerical_check(X, Y, F, p, q, n)
+    assert eX < 1e-5 and eY < 1e-5
+
+
+def test_flipped_start_is_refused_and_unknown_setup_recovered(world, result):
+    s, T_bct = world
+    body = result.body_cloud_base
+    c = T_bct[:3, 3]
+    flip = make_T(np.eye(3), c) @ make_T(rot_z(np.pi), [0, 0, 0]) @ make_T(np.eye(3), -c) @ T_bct
+    a = align_ct_to_scan(body, result.ct_model, flip)
+    ok = a.converged and _tre_mm(a.T_base_ct, T_bct, result.ct_model.tumour_centroid_ct) < 2.0
+    assert not a.converged or ok     # never a silently wrong answer
+    assert not a.converged           # a 180 deg start cannot be trusted: reported as failed
+    with pytest.raises(NotConvergedError):
+        a.raise_if_failed()
+    # the default pipeline has no set-up start at all: it recovered the pose (fixture above)
+    assert pose_error(result.T_base_ct, T_bct)[0] < np.radians(0.5)
+    # and a 40 deg yaw + 60 mm set-up error is recovered from a given start
+    off = make_T(np.eye(3), c) @ make_T(rot_z(np.radians(40)), [0.06, -0.04, 0.02]) @ make_T(np.eye(3), -c) @ T_bct
+    b = align_ct_to_scan(body, result.ct_model, off)
+    assert b.converged and _tre_mm(b.T_base_ct, T_bct, result.ct_model.tumour_centroid_ct) < 1.5
+
+
+def test_wrong_ct_is_refused(world, tmp_path):
+    s, _ = world
+    root = tmp_path / "session"
+    shutil.copytree(s.root, root)
+    from ugrt.registration.ct_io import write_volume
+    hu, _ = make_ct(a=0.125, b=0.085)      # another, slimmer body
+    write_volume(root / "ct" / "ct.nii.gz", hu)
+    (root / "ct" / "labels.nii.gz").unlink()
+    with pytest.raises(NotConvergedError, match="fitness|RMSE|ambiguous|flipped"):
+        register_session(read_session(root), world_calibration())
+
+
+def test_registration_json_round_trip_and_cli(world, result, tmp_path):
+    s, T_bct = world
+    p = write_registration(tmp_path / "registration.json", result.to_record())
+    doc = json.loads(p.read_text())
+    assert doc["schema"] == "ugrt.registration/1"
+    for k in ("T_base_ct", "cov_T_base_ct", "T_flange_cam", "fitness", "rmse_m", "overlap", "converged", "timing_s"):
+        assert k in doc
+    back = read_registration(p)
+    np.testing.assert_allclose(back.T_base_ct, result.T_base_ct)
+    np.testing.assert_allclose(back.cov_T_base_ct, result.cov_T_base_ct)
+    doc["converged"] = "yes"
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    from ugrt.datasets.io import FormatError
+    with pytest.raises(FormatError, match="converged"):
+        read_registration(tmp_path / "bad.json")
+
+    from typer.testing import CliRunner
+
+    from ugrt.localize.cli import app
+    write_calibration(tmp_path / "calibration.json", world_calibration())
+    out = tmp_path / "reg_cli.json"
+    r = CliRunner().invoke(app, ["register", str(s.root), "--calibration", str(tmp_path / "calibration.json"),
+                                 "-o", str(out), "--head", "+y"])
+    assert r.exit_code == 0, r.output
+    rec = read_registration(out)
+    assert rec.converged and pose_error(rec.T_base_ct, T_bct)[1] < 1e-3
+
+
+def test_paper_pipeline_runs_on_the_same_session(world):
+    s, T_bct = world
+    cfg = dataclasses.replace(RegistrationConfig.paper(), raise_on_failure=False, head_base=(0.0, 1.0, 0.0))
+    r = register_session(s, world_calibration(), cfg)
+    assert r.joint is None and np.isfinite(r.fitness)
+    assert pose_error(r.T_base_ct, T_bct)[1] < 0.02
