@@ -93,7 +93,7 @@ def run_case(case: Case) -> dict:
     run = calibrate_session(s, "all", "eye-in-hand", CalibConfig())
     total = time.perf_counter() - t0
     row = {"profile": case.profile, "seed": case.seed, "n_stations": case.n_stations,
-           "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"],
+           "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"], "solve_cpu_s": run.timing_s["solve_cpu"],
            "detect_s": run.timing_s["detect"], "total_s": total, "methods": {}}
     for m in run.methods:
         if m.T_hand_eye is None:
@@ -134,6 +134,8 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
             "solve_s_median": float(np.median([r["solve_s"] for r in pr])),
             "solve_s_max": float(np.max([r["solve_s"] for r in pr])),
+            "solve_cpu_s_median": float(np.median([r["solve_cpu_s"] for r in pr])),
+            "solve_cpu_s_max": float(np.max([r["solve_cpu_s"] for r in pr])),
         }
     d2 = np.array([r["mahalanobis2"] for r in cover_rows])
     out["coverage"] = {"runs": int(d2.size), "inside_95": float(np.mean(d2 < CHI2_6_95)) if d2.size else float("nan"),
@@ -150,8 +152,9 @@ def print_tables(summary: dict) -> None:
             print(f"{m:<11} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
         print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
-        print(f"graph solve (classical init + noise pre-solve + solve + marginals): median {s['solve_s_median']:.3f} s, "
-              f"max {s['solve_s_max']:.3f} s (shared machine: noisy)")
+        print(f"graph solve (classical init + noise pre-solves + solve + marginals), {s['runs']} runs: CPU median "
+              f"{s['solve_cpu_s_median']:.3f} s, max {s['solve_cpu_s_max']:.3f} s; wall median {s['solve_s_median']:.3f} s, "
+              f"max {s['solve_s_max']:.3f} s (shared, loaded 2-core machine: wall time is noisy)")
     c = summary["coverage"]
     print(f"\n95 % ellipsoid of T_flange_cam holds the truth in {100 * c['inside_95']:.1f} % of {c['runs']} runs "
           f"(mean Mahalanobis^2 {c['mean_mahalanobis2']:.2f}, chi2(6) mean is 6)")

@@ -116,12 +116,17 @@ def run_all_classical(mount: str, observations, k_pinhole: np.ndarray,
     Tbf = [o.T_base_flange for o in observations]
     Tcb = [o.T_cam_board for o in observations]
     out = {}
-    for m in methods:
-        try:
-            res = solve_classical(m, mount, Tbf, Tcb)
-            out[m] = ClassicalRun(res, chain_rms_px(mount, res.T_hand_eye, res.T_world_target, observations, k_pinhole))
-        except (cv2.error, DegenerateError, np.linalg.LinAlgError) as e:
-            out[m] = ClassicalRun(None, float("nan"), str(e).strip().splitlines()[-1])
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)   # tiny problems: OpenCV's thread pool only adds contention
+    try:
+        for m in methods:
+            try:
+                res = solve_classical(m, mount, Tbf, Tcb)
+                out[m] = ClassicalRun(res, chain_rms_px(mount, res.T_hand_eye, res.T_world_target, observations, k_pinhole))
+            except (cv2.error, DegenerateError, np.linalg.LinAlgError) as e:
+                out[m] = ClassicalRun(None, float("nan"), str(e).strip().splitlines()[-1])
+    finally:
+        cv2.setNumThreads(threads)
     return out
 
 

@@ -17,7 +17,25 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from ..robot.transforms import inv_T, skew
+from ..robot.transforms import skew
+
+
+def inv_T(T: np.ndarray) -> np.ndarray:
+    """Inverse of one rigid 4x4 (a local copy: the general batched one costs more than the factor)."""
+    out = np.eye(4)
+    Rt = T[:3, :3].T
+    out[:3, :3] = Rt
+    out[:3, 3] = -Rt @ T[:3, 3]
+    return out
+
+
+def _cross(r: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """r x q for one vector r (3,) and many q (N,3); np.cross is slow on small inputs."""
+    out = np.empty_like(q)
+    out[:, 0] = r[1] * q[:, 2] - r[2] * q[:, 1]
+    out[:, 1] = r[2] * q[:, 0] - r[0] * q[:, 2]
+    out[:, 2] = r[0] * q[:, 1] - r[1] * q[:, 0]
+    return out
 
 
 def _rot_block(R: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -54,7 +72,7 @@ def camera_points(mount: str, X: np.ndarray, W: np.ndarray, F: np.ndarray, point
         q_flange = (inv_T(F) @ W)[:3, :3] @ q.T
         q_flange = q_flange.T + (inv_T(F) @ W)[:3, 3]
         p = q @ A[:3, :3].T + A[:3, 3]
-        d_flange = np.einsum("ij,njk->nik", X[:3, :3].T, _inv_block(q_flange))
+        d_flange = X[:3, :3].T @ _inv_block(q_flange)
     else:
         A = inv_T(X) @ F @ W
         q_flange = q @ W[:3, :3].T + W[:3, 3]
@@ -128,8 +146,7 @@ def reprojection_residual(mount: str, X, W, F, k_pinhole, board_scale, points_bo
     c = camera_points(mount, X, W, F, points_board, board_scale)
     uv, Jp, Jk = project_pinhole(c.p_cam, k_pinhole)
     r = (uv - pixels).ravel()
-    return (r, np.einsum("nij,njk->nik", Jp, c.d_hand_eye), np.einsum("nij,njk->nik", Jp, c.d_target),
-            np.einsum("nij,njk->nik", Jp, c.d_flange), Jk, np.einsum("nij,nj->ni", Jp, c.d_scale))
+    return (r, Jp @ c.d_hand_eye, Jp @ c.d_target, Jp @ c.d_flange, Jk, (Jp @ c.d_scale[:, :, None])[:, :, 0])
 
 
 def reprojection_factor(mount: str, keys: FactorKeys, T_base_flange: np.ndarray, k_pinhole: np.ndarray,
@@ -172,25 +189,41 @@ def depth_residual(mount: str, X, W, F, depth_sp, rays_cam, depth_m, weights, or
     p_cam = rays_cam * z[:, None]
     if origin_cam is not None:
         p_cam = p_cam + origin_cam
+    # only the board-z row of each 3x6 block is needed; with r the z-row of the outer rotation,
+    # r^T [q]x = (r x q)^T turns the (N,3,3) products into cross products
     if mount == "eye-in-hand":
         B = inv_T(W) @ F @ X                    # T_board_cam
-        p_b = p_cam @ B[:3, :3].T + B[:3, 3]
-        dW = _inv_block(p_b)
-        dX = _rot_block(B[:3, :3], p_cam)
         q = p_cam @ X[:3, :3].T + X[:3, 3]      # in the flange frame
-        dF = _rot_block((inv_T(W) @ F)[:3, :3], q)
+        R_outer = (inv_T(W) @ F)[:3, :3]
     else:
         B = inv_T(W) @ inv_T(F) @ X
-        p_b = p_cam @ B[:3, :3].T + B[:3, 3]
-        dW = _inv_block(p_b)
-        dX = _rot_block(B[:3, :3], p_cam)
+        R_outer = None
+    p_b = p_cam @ B[:3, :3].T + B[:3, 3]
+    n = p_b.shape[0]
+    dW = np.zeros((n, 6))                       # d(W^-1 y)/dxi_W z-row: [[p_b]x z-row, -e_z]
+    dW[:, 0], dW[:, 1], dW[:, 5] = -p_b[:, 1], p_b[:, 0], -1.0
+    dX = _z_row_rot_block(B[2, :3], p_cam)
+    if mount == "eye-in-hand":
+        dF = _z_row_rot_block(R_outer[2], q)
+    else:
         w = p_cam @ X[:3, :3].T + X[:3, 3]      # in the base frame
         w = w @ inv_T(F)[:3, :3].T + inv_T(F)[:3, 3]
-        dF = np.einsum("ij,njk->nik", W[:3, :3].T, _inv_block(w))
+        rW = W[:3, :3].T[2]                     # z-row of W^-1's rotation
+        dF = np.zeros((n, 6))
+        dF[:, :3] = _cross(rW, w)               # rW^T [w]x = (rW x w)^T
+        dF[:, 3:] = -rW
     ray_b = rays_cam @ B[2, :3]                 # board-z row of B applied to each ray
     dD = np.stack([ray_b * depth_m, ray_b], axis=1)
     wv = weights[:, None]
-    return p_b[:, 2] * weights, dX[:, 2, :] * wv, dW[:, 2, :] * wv, dF[:, 2, :] * wv, dD * wv
+    return p_b[:, 2] * weights, dX * wv, dW * wv, dF * wv, dD * wv
+
+
+def _z_row_rot_block(r: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N,6) z-row of R [-[q]x, I] given r = z-row of R: [-(r x q), r]."""
+    out = np.empty((q.shape[0], 6))
+    out[:, :3] = -_cross(r, q)
+    out[:, 3:] = r
+    return out
 
 
 def depth_factor(mount: str, keys: FactorKeys, depth_key: int, T_base_flange: np.ndarray,

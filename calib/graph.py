@@ -99,8 +99,8 @@ class CalibrationGraph:
     def optimize(self, max_iterations: int = 100) -> GraphSolution:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
-        params.setRelativeErrorTol(1e-10)
-        params.setAbsoluteErrorTol(1e-12)
+        params.setRelativeErrorTol(1e-9)
+        params.setAbsoluteErrorTol(1e-9)
         opt = gtsam.LevenbergMarquardtOptimizer(self.graph, self.values, params)
         e0 = self.graph.error(self.values)
         values = opt.optimize()
@@ -226,9 +226,11 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
     """The reprojection (+ depth) problem, initialised from the best classical method.
 
     `intrinsics` gives the pinhole [fx, fy, cx, cy] of the undistorted pixels in `observations`.
-    With `estimate_noise` the graph is solved once to measure the corner and depth noise from
-    the residuals, and the returned graph carries those sigmas (its values stay the classical
-    start), so covariances from `optimize()` are on the scale of the data.
+    With `estimate_noise` the graph is solved (`noise_iterations` times) to measure the corner,
+    depth and flange noise from the residuals (variance components); the returned graph carries
+    those sigmas, so covariances from `optimize()` are on the scale of the data, and its values
+    are the last of these solves (itself started from the classical method), so `optimize()`
+    converges in a few iterations.
     `board` is accepted for symmetry with the pipeline (corner positions come with the observations).
     """
     cfg = config or GraphConfig()
@@ -272,7 +274,7 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
         cg.classical = classical
         cg.init_method = start.result.method
         _populate(cg, obs, cfg, sigma_px, dscale, fscale)
-        _insert_initial(cg, obs, cfg, X0, W0)
+        _insert_initial(cg, obs, cfg, X0, W0, pre.values)   # warm start: the previous solve
     cg.flange_sigma_scale = fscale
     cg.sigma_px, cg.depth_sigma_scale = sigma_px, dscale
     return cg

@@ -14,7 +14,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..robot.errors import DegenerateError
-from ..robot.transforms import inv_T
 
 
 @dataclass
@@ -48,14 +47,14 @@ def _fmt(v: np.ndarray) -> str:
 def check_observability(T_base_flange: list[np.ndarray], config: ObservabilityConfig | None = None) -> ObservabilityReport:
     cfg = config or ObservabilityConfig()
     n = len(T_base_flange)
-    axes, angles = [], []
-    for i in range(n):
-        for j in range(i + 1, n):
-            rv = Rotation.from_matrix((inv_T(T_base_flange[i]) @ T_base_flange[j])[:3, :3]).as_rotvec()
-            a = float(np.linalg.norm(rv))
-            angles.append(a)
-            if a > np.deg2rad(cfg.min_pair_angle_deg):
-                axes.append(rv / a * np.sin(min(a, np.pi / 2)))
+    i, j = np.triu_indices(n, 1)
+    R = np.asarray(T_base_flange, float)[:, :3, :3]
+    rel = np.einsum("nji,njk->nik", R[i], R[j])   # R_i^T R_j for every pair
+    rv = Rotation.from_matrix(rel).as_rotvec() if len(i) else np.zeros((0, 3))
+    angles = np.linalg.norm(rv, axis=1)
+    keep = angles > np.deg2rad(cfg.min_pair_angle_deg)
+    axes = list(rv[keep] / angles[keep, None] * np.sin(np.minimum(angles[keep], np.pi / 2))[:, None])
+    angles = list(angles)
     angles_deg = np.rad2deg(np.asarray(angles)) if angles else np.zeros(1)
     if axes:
         _, s, Vt = np.linalg.svd(np.asarray(axes), full_matrices=False)

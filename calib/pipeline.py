@@ -68,10 +68,17 @@ class CalibrationRun:
     timing_s: dict[str, float] = field(default_factory=dict)
 
 
+# undistortPoints' default 5 iterations leave a radial error of ~0.05 px at the image edge: enough
+# to bias focal length and board scale; 50 iterations invert the distortion to ~1e-4 px.
+UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+
+
 def undistort_px(pixels: np.ndarray, intr: StreamIntrinsics) -> np.ndarray:
+    """Distorted pixels -> ideal pinhole pixels of the same K."""
     if not np.any(intr.coeffs):
         return np.asarray(pixels, float)
-    return cv2.undistortPoints(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, P=intr.K).reshape(-1, 2)
+    return cv2.undistortPointsIter(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, None, intr.K,
+                                   UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
 def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.ndarray, corners_board: np.ndarray,
@@ -96,7 +103,7 @@ def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.n
     d = depth_m[vs, us].astype(float)
     pix = np.stack([us, vs], axis=1).astype(float)
     if np.any(ds.coeffs):
-        pix = cv2.undistortPoints(pix.reshape(-1, 1, 2), ds.K, ds.coeffs, P=ds.K).reshape(-1, 2)
+        pix = undistort_px(pix, ds)
     rays_d = np.c_[(pix[:, 0] - ds.cx) / ds.fx, (pix[:, 1] - ds.cy) / ds.fy, np.ones(len(d))]
     rays_cam = rays_d @ T_cam_depth[:3, :3].T
     n_cam = T_cam_board[:3, 2]
@@ -214,7 +221,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     k = np.array([intr.fx, intr.fy, intr.cx, intr.cy])
     he_name = "T_flange_cam" if mount == "eye-in-hand" else "T_base_cam"
     tg_name = "T_base_board" if mount == "eye-in-hand" else "T_flange_board"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cg, sol = None, None
     rows: list[MethodRow] = []
     if method in ("graph", "all"):
@@ -232,7 +239,6 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
         from .classical import run_all_classical
         classical = run_all_classical(mount, obs, k, (method,))
         X = W = None
-    t_solve = time.perf_counter() - t0
     for m in CLASSICAL_METHODS:
         if m in classical and (method == "all" or method == m):
             c = classical[m]
@@ -307,7 +313,10 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     cal.extra["observability"] = {"axis_spread": obs_rep.axis_spread, "max_angle_deg": obs_rep.max_angle_deg,
                                   "median_angle_deg": obs_rep.median_angle_deg}
     cal.extra["warnings"] = warnings
+    # the solve time includes classical init, noise estimation, the solve and the marginals
+    t_solve, c_solve = time.perf_counter() - t0, time.process_time() - c0
     run.timing_s["solve"] = t_solve
+    run.timing_s["solve_cpu"] = c_solve
     return run
 
 

@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 
 from ..robot.kinematics import RM65_6F, fk
-from ..robot.transforms import apply_T, inv_T, make_T, rot_x, rot_y, rot_z
+from ..robot.transforms import apply_T, inv_T, look_at, make_T, rot_x, rot_y, rot_z
 from .io import FormatError, atomic_write_bytes, atomic_write_json
 from .markups import Markup, write_mrk_json
 from .phantom_body import BodyModel, make_body
@@ -43,7 +43,7 @@ from .phantom_camera import (ColourNoise, DepthNoise, Scene, Surface, edge_mask,
                              pixel_rays, shade)
 from .phantom_ct import LABEL_NAMES, build_ct, write_nifti
 from .phantom_stations import (Obstacles, ViewTarget, calib_stations_eye_in_hand, calib_stations_eye_to_hand,
-                               scan_views)
+                               project, scan_views)
 from .session import (BoardSpec, CameraIntrinsics, ScanFrame, ScanView, SessionInfo, Station, StreamIntrinsics,
                       write_board, write_depth_png, write_intrinsics, write_png, write_session_info,
                       write_stations, write_views)
@@ -94,6 +94,7 @@ class PhantomConfig:
     labels: Path | None = None
     station_depth: bool = True
     markers_per_region: int = 3
+    write_ct: bool = True  # False: no ct/ folder (a calibration-only session, and faster)
 
     @classmethod
     def small(cls, **kw) -> "PhantomConfig":
@@ -155,6 +156,7 @@ class World:
     skin_index: int
     markers_base: np.ndarray
     obstacles: Obstacles
+    intrinsics: StreamIntrinsics
 
 
 def _setup_error(rng: np.random.Generator) -> np.ndarray:
@@ -162,10 +164,11 @@ def _setup_error(rng: np.random.Generator) -> np.ndarray:
     return make_T(_small_rotation(rng, (1.5, 1.5, 3.0)), rng.uniform(-1, 1, 3) * [0.02, 0.02, 0.01])
 
 
-def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None) -> World:
+def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None,
+                 intrinsics: StreamIntrinsics) -> World:
     T_base_body = T_setup @ make_T(R_BASE_BODY, BODY_CENTRE_BASE)
     T_base_ct = T_base_body @ make_T(np.eye(3), -body.c_ct)
-    V, F = body.skin_mesh()
+    V, F = body.skin_mesh(n_phi=1024, dz_m=0.002)  # chord error < 10 um even on region 4
     Vc, Fc = body.couch_box()
     surfaces = [Surface("skin", apply_T(T_base_body, V), F, SKIN_ALBEDO),
                 Surface("couch", apply_T(T_base_body, Vc), Fc, (0.16, 0.16, 0.18))]
@@ -195,7 +198,7 @@ def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None)
             (np.abs(p[:, 2]) < body.couch_half_length_m + margin)
         return in_body | below_couch_top
 
-    return World(body, T_base_body, T_base_ct, scene, 0, markers_base, Obstacles(inside))
+    return World(body, T_base_body, T_base_ct, scene, 0, markers_base, Obstacles(inside), intrinsics)
 
 
 def _board_plate_eye_in_hand(spec: BoardSpec, rng: np.random.Generator, print_scale: float,
@@ -221,12 +224,24 @@ def _render(world: World, plate: BoardPlate | None, T_base_cam: np.ndarray, rays
     albedo = np.full(hit.z_m.shape + (3,), np.nan)
     # skin markers: white discs around each marker centre
     skin = hit.material == world.skin_index
-    if skin.any():
-        pts = hit.points_base(skin)
-        d2 = ((pts[:, None, :] - world.markers_base[None]) ** 2).sum(-1).min(1)
-        m = np.zeros_like(skin)
-        m[skin] = d2 < MARKER_RADIUS_M ** 2
-        albedo[m] = MARKER_ALBEDO
+    uv, z = project(world.intrinsics, T_base_cam, world.markers_base)
+    H, W = skin.shape
+    for (u, v), zc, c in zip(uv, z, world.markers_base):
+        if zc <= 0.05:
+            continue
+        rad = world.intrinsics.fx * MARKER_RADIUS_M / zc * 1.5 + 3  # a window that holds the whole disc
+        u0, u1 = int(max(0, u - rad)), int(min(W, u + rad + 1))
+        v0, v1 = int(max(0, v - rad)), int(min(H, v + rad + 1))
+        if u0 >= u1 or v0 >= v1:
+            continue
+        win = np.zeros_like(skin)
+        win[v0:v1, u0:u1] = skin[v0:v1, u0:u1]
+        if not win.any():
+            continue
+        d2 = ((hit.points_base(win) - c) ** 2).sum(-1)
+        sel = np.zeros_like(skin)
+        sel[win] = d2 < MARKER_RADIUS_M ** 2
+        albedo[sel] = MARKER_ALBEDO
     if plate is not None:
         z_board, _ = plate.intersect(T_base_cam, rays.rays)
         on_board = z_board < hit.z_m
@@ -269,12 +284,12 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     T_flange_cam = _T_flange_cam(r_cam)
     spec = BoardSpec()
     T_setup = _setup_error(r_setup)
-    world = _build_world(body, T_setup, None)
+    world = _build_world(body, T_setup, None, true_intr)
     plate = None
     if cfg.n_stations > 0:
         if cfg.mount == "eye-in-hand":
             plate = _board_plate_eye_in_hand(spec, r_board, prof.print_scale, world.T_base_body, body)
-            world = _build_world(body, T_setup, plate)  # the same world plus the board's stand
+            world = _build_world(body, T_setup, plate, true_intr)  # the same world plus the board's stand
         else:
             plate = BoardPlate(spec, np.eye(4), prof.print_scale)
     rays = pixel_rays(true_intr)
@@ -382,7 +397,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     # ---- CT ------------------------------------------------------------------------------
     report("CT", 0.8)
     ct_dir = sdir / "ct"
-    if cfg.from_ct is not None:
+    if not cfg.write_ct:
+        pass
+    elif cfg.from_ct is not None:
         from .phantom_fromct import copy_ct
         copy_ct(cfg.from_ct, cfg.labels, ct_dir)
     else:
@@ -391,8 +408,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
         write_nifti(ct_dir / "labels.nii.gz", vol.labels, vol.grid)
         atomic_write_json(ct_dir / "labels.json", {str(k): v for k, v in LABEL_NAMES.items()})
     markers_ct = [m.p_body + body.c_ct for m in body.markers]
-    write_mrk_json(ct_dir / "targets.mrk.json",
-                   [Markup(m.name, p, f"region {m.region}") for m, p in zip(body.markers, markers_ct)])
+    if cfg.write_ct:
+        write_mrk_json(ct_dir / "targets.mrk.json",
+                       [Markup(m.name, p, f"region {m.region}") for m, p in zip(body.markers, markers_ct)])
     timing["ct"] = time.perf_counter() - t0 - sum(timing.values())
 
     # ---- truth -----------------------------------------------------------------------------

@@ -6,7 +6,7 @@ no link origin or link midpoint comes within 3 cm of the skin or the couch, and 
 view is in view (the whole board inside the image with a 15 px margin; the region's centre
 visible and not occluded). Nothing is assumed reachable: a candidate that fails is redrawn.
 
-Calibration stations tilt the view by 5-38 deg from the board normal with evenly spread
+Calibration stations tilt the view by 10-40 deg from the board normal with evenly spread
 azimuths and a roll of up to +-25 deg about the optical axis, so the relative rotations span
 two axes by well over 30 deg (`rotation_spread_deg` checks it).
 """
@@ -108,7 +108,7 @@ def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamInt
             raise DegenerateError(f"phantom: only {len(out)} of {n} calibration stations reachable with the board in view")
         k = len(out)
         az = 2 * np.pi * (k * 0.618034 % 1.0) + rng.uniform(-0.2, 0.2)
-        tilt = np.radians(rng.uniform(5.0, 38.0))
+        tilt = np.radians(10.0 + 30.0 * ((k * 0.381966 + rng.uniform(0, 0.15)) % 1.0))  # stratified 10-40 deg
         eye = centre + rng.uniform(0.33, 0.46) * _tilted(face, tilt, az)
         T_base_cam = look_at(eye, centre + rng.uniform(-0.02, 0.02, 3), up=(0.0, 0.0, 1.0))
         # roll so the board's long side runs along the image's, then up to +-25 deg off it

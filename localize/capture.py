@@ -254,7 +254,7 @@ def capture_calibration(session_dir: Path | str, arm: Arm, camera: RealSenseCame
                 continue
             st = move_and_settle(arm, q_cmd, cfg)
             T = flange_pose(arm, st, cfg, res.warnings, f"station {sid}")
-            frame = camera.grab_burst(1)[0]
+            frame = camera.grab_burst(1, not_before_s=time.time() - cfg.settle_time_s)[0]
             w.write_station(sid, frame, st.joints_rad, T, _extra(q_cmd, st))
             res.captured.append(sid)
             if progress:
@@ -282,7 +282,7 @@ def capture_scan(session_dir: Path | str, arm: Arm, camera: RealSenseCamera, vie
             st = move_and_settle(arm, q_cmd, cfg)
             T = flange_pose(arm, st, cfg, res.warnings, f"view {vid}")
             with w.scan_view(vid, st.joints_rad, T, _extra(q_cmd, st)) as view:
-                camera.flush()
+                camera.flush(not_before_s=time.time() - cfg.settle_time_s)
                 for _ in range(frames_per_view):
                     view.add(camera.grab())
             res.captured.append(vid)

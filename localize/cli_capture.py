@@ -46,9 +46,10 @@ def _connect(robot: str):
 
 
 def _report(res: CaptureResult, what: str) -> None:
-    console.print(f"{what}: captured {len(res.captured)}, already there {len(res.resumed)} -> {res.session_dir}")
+    console.print(f"{what}: captured {len(res.captured)}, already there {len(res.resumed)} -> {res.session_dir}",
+                  soft_wrap=True)
     for w in res.warnings:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
 
 
 @calib_app.command("capture")
@@ -103,6 +104,11 @@ def scan_import(
     frames_per_view: Optional[int] = typer.Option(None, "--frames-per-view", min=1, help="overrides the pose file's counts"),
 ) -> None:
     """Read a RealSense recording into the session format (scan views with their arm poses)."""
-    s = import_recording(recording, session, poses=poses, frames_per_view=frames_per_view)
+    res = import_recording(recording, session, poses=poses, frames_per_view=frames_per_view)
+    s = res.session
     n = sum(len(v.frames) for v in s.views)
-    console.print(f"imported {len(s.views)} views, {n} frames, depth units {s.info.depth_units_m} m -> {session}")
+    console.print(f"imported {len(s.views)} views, {n} frames, depth units {s.info.depth_units_m} m -> {session}",
+                  soft_wrap=True)
+    if res.frames_left:
+        console.print(f"[yellow]warning:[/] {recording} holds more frames than the poses ask for; "
+                      "the rest were not imported (check --frames-per-view)", highlight=False, soft_wrap=True)

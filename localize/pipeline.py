@@ -91,11 +91,12 @@ def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
 
 def localize_session(session: Session, calibration: Calibration, config: LocalizeConfig | None = None,
                      targets_path: Path | str | None = None, progress: Progress | None = None,
-                     ct_model: CTModel | None = None) -> Localization:
+                     ct_model: CTModel | None = None, graph=None) -> Localization:
+    """Localise; `graph` is the calibration's CalibrationGraph for a joint calibration session."""
     cfg = config or LocalizeConfig()
     t0 = time.perf_counter()
     s = subset_views(session, cfg.view_ids)
-    reg = register_session(s, calibration, cfg.registration, progress=progress, ct_model=ct_model)
+    reg = register_session(s, calibration, cfg.registration, progress=progress, ct_model=ct_model, graph=graph)
     t_reg = time.perf_counter() - t0
 
     if progress:

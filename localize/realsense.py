@@ -4,7 +4,8 @@
 high-accuracy preset (live camera only: a recording's options are read-only), aligns depth to
 colour with `rs.align` and returns bursts of `RGBDFrame`s. Opened on a recording (`.db3`, or an
 older `.bag`) it plays the file back frame by frame (`set_real_time(False)`: nothing dropped), so
-capture code is tested through the real SDK without a camera.
+capture code is tested through the real SDK without a camera. Both run through `rs.pipeline`;
+a recording's playback is held paused until every sensor has started (see `_PipelineSource`).
 
 Alignment is skipped only when the depth stream is already on the colour grid (same intrinsics,
 identity extrinsics), as in a recording written from registered frames: `rs.align` resamples
@@ -169,6 +170,7 @@ class RealSenseCamera:
         self.serial: str = ""
         self.model_name: str = ""
         self.frames_read = 0
+        self._not_before_s: float | None = None
 
     # -- life cycle --
     def __enter__(self) -> "RealSenseCamera":
@@ -187,16 +189,20 @@ class RealSenseCamera:
             return
         rs = _rs()
         src = _PipelineSource(rs, self)
-        self._source = src
-        dev = src.device
-        self.serial = _info(rs, dev, rs.camera_info.serial_number)
-        self.model_name = _info(rs, dev, rs.camera_info.name)
         try:
-            self.depth_units_m = tidy_units(dev.first_depth_sensor().get_depth_scale())
-        except RuntimeError:
-            self.depth_units_m = 0.0  # read from the first frame instead
-        self._read_intrinsics(rs, src.depth_profile, src.color_profile)
-        src.start()
+            dev = src.device
+            self.serial = _info(rs, dev, rs.camera_info.serial_number)
+            self.model_name = _info(rs, dev, rs.camera_info.name)
+            try:
+                self.depth_units_m = tidy_units(dev.first_depth_sensor().get_depth_scale())
+            except RuntimeError:
+                self.depth_units_m = 0.0  # read from the first frame instead
+            self._read_intrinsics(rs, src.depth_profile, src.color_profile)
+            src.start()
+        except BaseException:
+            src.stop()
+            raise
+        self._source = src
         if not self.is_playback:
             self._drop(self.config.warmup_frames)
 
@@ -266,6 +272,10 @@ class RealSenseCamera:
 
     def grab(self) -> RGBDFrame:
         rs, fs = self._wait()
+        drops = 0
+        while self._is_stale(rs, fs) and drops < 2 * self.config.fps:
+            rs, fs = self._wait()
+            drops += 1
         if self._align is not None:
             fs = self._align.process(fs)
         depth, color = fs.get_depth_frame(), fs.get_color_frame()
@@ -278,16 +288,28 @@ class RealSenseCamera:
                          depth_units_m=units, timestamp_s=float(fs.get_timestamp()) / 1000.0,
                          frame_number=int(depth.get_frame_number()))
 
-    def flush(self) -> None:
-        """Drop the frames a live camera took while the arm moved (a recording holds none)."""
+    def flush(self, not_before_s: float | None = None) -> None:
+        """Drop the frames a live camera took while the arm moved (a recording holds none).
+
+        With `not_before_s` (host time.time()), frames the camera stamped earlier are dropped
+        too, whatever the pipeline still had queued (D435i stamps in the host-synced
+        global_time domain by default)."""
         if not self.is_playback:
+            self._not_before_s = not_before_s
             self._drop(self.config.flush_frames)
 
-    def grab_burst(self, n: int) -> list[RGBDFrame]:
+    def _is_stale(self, rs, fs) -> bool:
+        if self.is_playback or self._not_before_s is None:
+            return False
+        if fs.get_frame_timestamp_domain() != rs.timestamp_domain.global_time:
+            return False
+        return fs.get_timestamp() / 1000.0 < self._not_before_s
+
+    def grab_burst(self, n: int, not_before_s: float | None = None) -> list[RGBDFrame]:
         """`n` consecutive frames, after a flush."""
         if n < 1:
             raise ValueError("a burst needs at least one frame")
-        self.flush()
+        self.flush(not_before_s)
         return [self.grab() for _ in range(n)]
 
 
@@ -366,3 +388,15 @@ class _PipelineSource:
     def stop(self) -> None:
         with contextlib.suppress(RuntimeError):
             self._pipe.stop()
+
+
+def _info(rs, dev, key) -> str:
+    try:
+        return str(dev.get_info(key)) if dev.supports(key) else ""
+    except RuntimeError:
+        return ""
+
+
+def _sdk_reason(e: Exception) -> str:
+    msg = str(e)
+    return msg.split("Reason: ", 1)[-1] if "Reason: " in msg else msg

@@ -212,8 +212,14 @@ def session_to_recording(session_dir: Path | str, path: Path | str, part: str = 
     return Path(path), poses
 
 
+@dataclass
+class ImportResult:
+    session: Session
+    frames_left: bool   # the recording holds more frames than the poses asked for (not imported)
+
+
 def import_recording(path: Path | str, session_dir: Path | str, poses: Path | str | None = None,
-                     frames_per_view: int | None = None, progress=None) -> Session:
+                     frames_per_view: int | None = None, progress=None) -> ImportResult:
     """Read a scan recording into `session_dir` (scan/views.jsonl and its frames).
 
     The arm poses come from `poses` (default: the recording's sidecar NAME.poses.jsonl). Each
@@ -245,4 +251,9 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
                     view.add(f)
             if progress:
                 progress(pl.id)
-    return read_session(session_dir)
+        try:
+            cam.grab()
+            frames_left = True
+        except EndOfRecording:
+            frames_left = False
+    return ImportResult(read_session(session_dir), frames_left)

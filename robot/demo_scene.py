@@ -16,7 +16,7 @@ from .scene import Scene
 
 @dataclass(frozen=True)
 class TorsoOnCouch:
-    centre_x_m: float = -0.40       # the RM65 faces -x at q = 0
+    centre_x_m: float = 0.40        # in front of the arm's home pose (+x), like the phantom world
     couch_top_z_m: float = -0.20
     half_width_m: float = 0.16
     half_depth_m: float = 0.11
@@ -30,11 +30,12 @@ class TorsoOnCouch:
         return self.couch_top_z_m + self.half_depth_m
 
     def surface(self, phi: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Skin points and outward unit normals; phi = 0 on top, +90 deg towards +x (towards the arm)."""
+        """Skin points and outward unit normals; phi = 0 on top, +90 deg on the side facing the arm."""
         phi, y = np.broadcast_arrays(np.asarray(phi, float), np.asarray(y, float))
         a, b = self.half_width_m, self.half_depth_m
-        p = np.stack([self.centre_x_m + a * np.sin(phi), y, self.axis_z_m + b * np.cos(phi)], -1)
-        n = np.stack([b * np.sin(phi), np.zeros_like(phi), a * np.cos(phi)], -1)
+        s = -np.sign(self.centre_x_m) if self.centre_x_m != 0 else 1.0   # towards the base
+        p = np.stack([self.centre_x_m + s * a * np.sin(phi), y, self.axis_z_m + b * np.cos(phi)], -1)
+        n = np.stack([s * b * np.sin(phi), np.zeros_like(phi), a * np.cos(phi)], -1)
         return p, n / np.linalg.norm(n, axis=-1, keepdims=True)
 
     def mesh(self, n_phi: int = 256, n_y: int = 61) -> tuple[np.ndarray, np.ndarray]:

@@ -63,7 +63,9 @@ def solve_ik(model: ArmModel, T_base_target: np.ndarray, q_seeds: np.ndarray,
         lam = 1e-3
         e = _error(model, q, T_t, T_flange_tool, length_m)
         cost = e @ e
-        for _ in range(max_iter):
+        for it in range(max_iter):
+            if it == 20 and np.linalg.norm(e[:3]) > 5e-3:
+                break  # stuck far away (a joint limit or another branch): the next seed does better
             J = jacobian(model, q, T_flange_tool) * W[:, None]
             H = J.T @ J
             step = np.linalg.solve(H + lam * (np.diag(np.diag(H)) + 1e-9 * np.eye(6)), J.T @ e)

@@ -30,8 +30,9 @@ MRAD = 1000.0                   # rad -> 0.001 rad
 MAX_LINEAR_SPEED_M_S = 0.25     # the RM65 datasheet's tool speed at v = 100 %
 MAX_ACC_FRACTION = 0.2          # share of a move spent accelerating (and again decelerating)
 
-# Elbow up, probe pointing straight down about 0.25 m in front of the base (-x) and 0.16 m up.
-DEFAULT_HOME_RAD = np.radians([0.0, 10.0, 80.0, 0.0, 90.0, 0.0])
+# Elbow up, wrist down: a 160 mm probe points straight down 0.25 m in front of the base (+x, where
+# the couch is in the phantom world) with its tip 0.16 m above the base plane.
+DEFAULT_HOME_RAD = np.radians([0.0, -10.0, -80.0, 0.0, -90.0, 0.0])
 
 
 @dataclass

@@ -17,8 +17,9 @@ from ugrt.datasets.session import (BoardSpec, CameraIntrinsics, ScanFrame, ScanV
                                    write_intrinsics, write_png, write_session_info, write_stations, write_views)
 from ugrt.localize.capture import CaptureConfig, CaptureError, capture_calibration, capture_scan  # noqa: E402
 from ugrt.localize.realsense import RealSenseCamera  # noqa: E402
-from ugrt.localize.recording import import_recording, poses_path_for, session_to_recording  # noqa: E402
+from ugrt.localize.recording import poses_path_for, session_to_recording  # noqa: E402
 from ugrt.robot.kinematics import RM65_6F, fk  # noqa: E402
+from ugrt.robot.errors import UgrtError  # noqa: E402
 from ugrt.robot.realman import RealmanArm  # noqa: E402
 from ugrt.robot.simulator import ArmSimulator  # noqa: E402
 from ugrt.robot.transforms import pose_error  # noqa: E402
@@ -48,7 +49,8 @@ def source(tmp_path_factory):
             depth_m = 0.38 + 0.05 * np.cos((xx - 424) / 300.0) * np.cos((yy - 240) / 200.0) + 0.0004 * rng.standard_normal((H, W))
             depth_m[rng.random((H, W)) < 0.03] = 0.0
             c, d = f"scan/{v:03d}/color_{k:02d}.png", f"scan/{v:03d}/depth_{k:02d}.png"
-            write_png(root / c, rng.integers(0, 256, (H, W, 3), dtype=np.uint8))
+            texture = (xx[..., None] * [0.3, 0.5, 0.7] + yy[..., None] * [0.6, 0.2, 0.4] + 17 * (2 * v + k)) % 256
+            write_png(root / c, (texture + rng.integers(0, 8, (H, W, 3))).astype(np.uint8))
             write_depth_png(root / d, depth_m, UNITS)
             frames.append(ScanFrame(c, d, k / 30))
         views.append(ScanView(v, q, fk(RM65_6F, q), frames))
@@ -162,7 +164,7 @@ def test_arm_fault_keeps_finished_stations(source, calib_recording, arm, sim, tm
             sim.faults.stop_after_s = 0.0
 
     with RealSenseCamera(recording=calib_recording) as cam:
-        with pytest.raises(Exception) as e:
+        with pytest.raises(UgrtError) as e:
             capture_calibration(out, arm, cam, PLAN, config=FAST, progress=after)
     assert "stop" in str(e.value).lower()
     s = read_session(out)
@@ -204,7 +206,7 @@ def _ugrt(monkeypatch, capsys, *args) -> tuple[int, str, str]:
 def test_cli_scan_import(source, scan_recording, monkeypatch, capsys, tmp_path):
     code, out, err = _ugrt(monkeypatch, capsys, "scan", "import", scan_recording, tmp_path / "imp")
     assert code == 0, err
-    assert "imported 4 views, 8 frames" in out
+    assert "imported 4 views, 8 frames" in out and "warning" not in out
     s = read_session(tmp_path / "imp")
     for v, v_src in zip(s.views, source.views):
         assert v.id == v_src.id and np.allclose(v.T_base_flange, v_src.T_base_flange)
@@ -215,6 +217,11 @@ def test_cli_scan_import(source, scan_recording, monkeypatch, capsys, tmp_path):
     code, _, err = _ugrt(monkeypatch, capsys, "scan", "import", scan_recording, tmp_path / "imp")
     assert code == 2 and "already holds scan views" in err
     assert (tmp_path / "imp/scan/views.jsonl").read_text() == before
+    # fewer frames a view than recorded: the rest are reported, not silently lost
+    code, out, err = _ugrt(monkeypatch, capsys, "scan", "import", scan_recording, tmp_path / "imp1",
+                           "--frames-per-view", "1")
+    assert code == 0 and "imported 4 views, 4 frames" in out and "more frames than the poses ask for" in out
+    assert [len(v.frames) for v in read_session(tmp_path / "imp1").views] == [1, 1, 1, 1]
 
 
 @pytest.mark.parametrize("kind", ["missing", "corrupt", "no-poses"])
@@ -249,3 +256,7 @@ def test_cli_scan_and_calib_capture(source, scan_recording, calib_recording, sim
     code, _, err = _ugrt(monkeypatch, capsys, "scan", "capture", tmp_path / "s2", "--robot", "realman://127.0.0.1:1",
                          "--recording", scan_recording)
     assert code == 2 and "could not connect" in err
+    code, _, err = _ugrt(monkeypatch, capsys, "scan", "capture", tmp_path / "s3", "--robot", sim.uri,
+                         "--camera", "000000000001", "--views", source.root / "scan/views.jsonl")
+    assert code == 2 and "no RealSense camera connected" in err    # this machine has no camera
+    assert not (tmp_path / "s3").exists()

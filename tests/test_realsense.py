@@ -124,3 +124,39 @@ def test_bad_recordings_fail_clearly(tmp_path, recorded, kind):
 def test_serial_and_recording_are_exclusive(recorded):
     with pytest.raises(CameraError, match="not both"):
         RealSenseCamera(serial="123", recording=recorded[0])
+
+
+class _FakeDepthSensor:
+    """Stands in for a D435i's stereo module (no camera here): records the options set on it."""
+
+    def __init__(self, honours_units=True):
+        self.calls, self.units, self.honours = [], 0.001, honours_units
+
+    def set_option(self, option, value):
+        self.calls.append((option, value))
+        if option == rs.option.visual_preset:
+            self.units = 0.001            # a preset may bring its own depth units
+        elif option == rs.option.depth_units and self.honours:
+            self.units = value
+
+    def get_depth_scale(self):
+        return self.units
+
+
+class _FakeDevice:
+    def __init__(self, sensor):
+        self.sensor = sensor
+
+    def first_depth_sensor(self):
+        return self.sensor
+
+
+def test_live_camera_sets_high_accuracy_then_depth_units():
+    cam = RealSenseCamera(serial="123")
+    sensor = _FakeDepthSensor()
+    cam._configure_live(rs, _FakeDevice(sensor))
+    assert sensor.calls == [(rs.option.visual_preset, float(int(rs.rs400_visual_preset.high_accuracy))),
+                            (rs.option.depth_units, 0.0001)]
+    assert sensor.get_depth_scale() == 0.0001
+    with pytest.raises(CameraError, match="reports depth units 0.001"):
+        cam._configure_live(rs, _FakeDevice(_FakeDepthSensor(honours_units=False)))

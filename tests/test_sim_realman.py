@@ -100,7 +100,7 @@ def test_tool_frame_and_straight_line_move(sim, arm):
 @pytest.mark.parametrize("fault", ["refuse", "silent", "drop", "delay", "stop_mid_move", "drop_mid_move"])
 def test_every_fault_ends_stopped_with_a_clear_error(sim, arm, fault):
     q0 = arm.state().joints_rad
-    q1 = q0 + np.radians([90.0, 0.0, 0.0, 0.0, 0.0, 0.0])   # about 0.8 s of motion here
+    q1 = q0 + np.radians([90.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     stops_before = sim.stops
     timer = None
     if fault == "refuse":
@@ -126,7 +126,7 @@ def test_every_fault_ends_stopped_with_a_clear_error(sim, arm, fault):
         expect = "following the motion|connection|no reply"
     try:
         with pytest.raises(ArmError, match=expect) as info:
-            arm.move_joints(q1, speed_frac=0.2)
+            arm.move_joints(q1, speed_frac=0.1)     # about 1.6 s: faults strike mid-move
     finally:
         if timer:
             timer.cancel()

@@ -1,0 +1,90 @@
+"""Deep validation of a session folder (real or synthetic), for `ugrt phantom check`.
+
+`read_session` already validates every JSON file and field; this also opens every referenced
+image (size against the intrinsics, depth as 16-bit), checks that the reported flange poses
+agree with the arm's forward kinematics of the reported joints (a mismatch means the joints
+or the poses are in the wrong units or order), and reads the CT, its labels (same grid) and
+the target markups. Every failure is a FormatError naming the file and field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..robot.kinematics import MODELS, fk
+from ..robot.transforms import pose_error
+from .io import FormatError
+from .markups import read_markups
+from .session import read_session
+
+FK_TOLERANCE_M = 1e-3
+FK_TOLERANCE_RAD = np.radians(0.1)
+
+
+def _check_image(path: Path, size: tuple[int, int], depth: bool) -> None:
+    if not path.is_file():
+        raise FormatError(path, None, "image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise FormatError(path, None, "not a readable image")
+    if depth and (img.ndim != 2 or img.dtype != np.uint16):
+        raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
+    if (img.shape[1], img.shape[0]) != size:
+        raise FormatError(path, None, f"image is {img.shape[1]}x{img.shape[0]}, intrinsics say {size[0]}x{size[1]}")
+
+
+def _check_fk(robot: str, joints, T, source: Path, field: str) -> None:
+    model = MODELS.get(robot)
+    if model is None or joints is None:
+        return
+    rot, pos = pose_error(fk(model, joints), T)
+    if pos > FK_TOLERANCE_M or rot > FK_TOLERANCE_RAD:
+        raise FormatError(source, field, f"T_base_flange differs from the forward kinematics of joints_rad by "
+                          f"{pos * 1000:.2f} mm / {np.degrees(rot):.3f} deg (units or joint order wrong?)")
+
+
+def check_session(root: Path | str) -> dict[str, object]:
+    root = Path(root)
+    s = read_session(root)
+    summary: dict[str, object] = {"schema": "ugrt.session/1", "robot": s.info.robot, "mount": s.info.mount,
+                                  "depth_units_m": s.info.depth_units_m}
+    if s.intrinsics is not None:
+        c = s.intrinsics.color
+        size = (c.width, c.height)
+        dsize = size if s.intrinsics.aligned else (s.intrinsics.depth.width, s.intrinsics.depth.height)
+        summary["color"] = f"{c.width}x{c.height} fx {c.fx:.1f}"
+    sp = root / "calib" / "stations.jsonl"
+    for st in s.stations:
+        _check_image(s.path(st.color), size, False)
+        if st.depth:
+            _check_image(s.path(st.depth), dsize, True)
+        _check_fk(s.info.robot, st.joints_rad, st.T_base_flange, sp, f"stations[{st.id}].T_base_flange")
+    summary["stations"] = len(s.stations)
+    vp = root / "scan" / "views.jsonl"
+    n_frames = 0
+    for v in s.views:
+        for f in v.frames:
+            _check_image(s.path(f.color), size, False)
+            _check_image(s.path(f.depth), dsize, True)
+            n_frames += 1
+        _check_fk(s.info.robot, v.joints_rad, v.T_base_flange, vp, f"views[{v.id}].T_base_flange")
+    summary["views"] = len(s.views)
+    summary["frames"] = n_frames
+    if s.ct is not None:
+        from .phantom_ct import read_volume
+
+        arr, grid = read_volume(s.ct.volume)
+        summary["ct"] = f"{arr.shape[2]}x{arr.shape[1]}x{arr.shape[0]} @ " + \
+            "x".join(f"{v * 1000:.2f}" for v in grid.spacing_m) + " mm"
+        if s.ct.labels is not None:
+            lab, lgrid = read_volume(s.ct.labels)
+            if lab.shape != arr.shape or not np.allclose(lgrid.origin_ct_m, grid.origin_ct_m, atol=1e-6) or \
+                    not np.allclose(lgrid.spacing_m, grid.spacing_m, atol=1e-9):
+                raise FormatError(s.ct.labels, None, "label map grid differs from the CT grid")
+            summary["labels"] = ", ".join(f"{k}:{v}" for k, v in sorted((s.ct.labels_names or {}).items()))
+        if s.ct.targets is not None:
+            summary["targets"] = len(read_markups(s.ct.targets))
+    return summary

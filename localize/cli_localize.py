@@ -1,0 +1,137 @@
+"""`ugrt localize`, `ugrt evaluate` and `ugrt demo`."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Optional
+
+import typer
+from rich.table import Table
+
+from .cli_app import app, console
+
+
+@contextmanager
+def _stages(first: str) -> Iterator:
+    """One spinner across every stage of a run; yields a callback that names the current stage."""
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+    with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                  transient=True) as bar:
+        task = bar.add_task(first, total=None)
+        yield lambda stage: bar.update(task, description=stage)
+
+
+def _summary(loc, plan=None) -> Table:
+    from .uncertainty import sigma_mm
+
+    tab = Table(title="Localisation in the robot base frame")
+    for col in ("point", "x (mm)", "y (mm)", "z (mm)", "sigma xyz (mm)", "95 % radius (mm)", "clearance (mm)"):
+        tab.add_column(col, justify="right")
+    pts = ([loc.tumor] if loc.tumor is not None else []) + list(loc.targets)
+    clear = {t.name: t.min_clearance_m for t in plan.targets} if plan is not None else {}
+    for p in pts:
+        c = clear.get(p.name)
+        tab.add_row(p.name, *(f"{v * 1e3:.2f}" for v in p.base_m), " ".join(f"{v:.2f}" for v in sigma_mm(p.cov_m2)),
+                    f"{p.radius95_m * 1e3:.2f}", "-" if c is None else f"{c * 1e3:.1f}")
+    return tab
+
+
+@app.command("localize")
+def localize(session: Path = typer.Argument(..., help="treatment session: scan/ and ct/ (calib/ too for a joint solve)"),
+             calibration: Path = typer.Option(..., "--calibration", "-c", help="calibration.json"),
+             targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
+             output: Path = typer.Option(Path("plan.json"), "-o", "--output"),
+             gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
+             no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`")) -> None:
+    """Tumour and skin targets in the base frame with covariances, probe poses and the IK plan -> plan.json."""
+    import time
+
+    from ..calib.result import read_calibration
+    from ..datasets.session import read_session
+    from ..robot.plan import write_plan
+    from ..robot.safety import SafetyGates
+    from .pipeline import LocalizeConfig, localize_session
+    from .planning import localization_to_plan, plan_localization
+
+    cal = read_calibration(calibration)
+    s = read_session(session)
+    cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
+    gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
+    t0 = time.perf_counter()
+    with _stages("localising") as stage:
+        loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
+        stage("IK plan")
+        if no_ik:
+            plan = localization_to_plan(loc, cfg.T_flange_probe)
+        else:
+            plan = plan_localization(loc, cfg.T_flange_probe, gates)
+    plan.timing_s["total"] = time.perf_counter() - t0
+    if no_ik:
+        # Still refuse to hand on targets whose uncertainty fails the gate.
+        bad = [t.name for t in loc.targets if t.radius95_m > gates.max_target_radius95_m]
+        if bad:
+            from ..robot.errors import SafetyError
+            raise SafetyError(f"targets {bad} exceed the {gate_mm} mm 95 % radius gate; nothing written")
+    write_plan(output, plan)
+    console.print(_summary(loc, None if no_ik else plan))
+    for w in plan.warnings:
+        console.print(f"[yellow]warning:[/] {w}")
+    console.print(f"registration fitness {loc.registration.fitness:.3f}, rmse {loc.registration.rmse_m * 1e3:.2f} mm; "
+                  f"{plan.timing_s['total']:.2f} s -> {output}")
+
+
+@app.command("evaluate")
+def evaluate(session: Path = typer.Argument(..., help="synthetic session folder"),
+             truth: Path = typer.Option(..., "--truth", help="its truth/ folder"),
+             calibration: Optional[Path] = typer.Option(None, "--calibration", "-c",
+                                                        help="calibration.json (default: solve the session's calib/)"),
+             out: Path = typer.Option(Path("."), "-o", "--out", help="folder for evaluation.json, report.md and plots"),
+             seed: int = typer.Option(0, "--seed")) -> None:
+    """The paper's protocol against ground truth: repeat and random positioning, probe axis, 95 % coverage."""
+    from ..calib.pipeline import calibrate_session
+    from ..calib.result import read_calibration
+    from ..datasets.io import atomic_write_json
+    from ..datasets.session import read_session
+    from ..datasets.truth import read_truth
+    from .evaluate import EvalConfig, evaluate_session
+    from .report import markdown_tables, plot_errors, write_report
+
+    s = read_session(session)
+    tr = read_truth(truth)
+    with _stages("evaluating") as stage:
+        if calibration is not None:
+            cal = read_calibration(calibration)
+        else:
+            stage("calibration")
+            cal = calibrate_session(s).calibration
+        ev = evaluate_session(s, tr, cal, EvalConfig(seed=seed), progress=stage)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "evaluation.json", ev.to_json())
+    write_report(out, ev)
+    plot_errors(out, ev)
+    console.print(markdown_tables(ev), markup=False, highlight=False)
+
+
+@app.command("demo")
+def demo(out: Path = typer.Option(Path("demo-out"), "--out", help="folder for the session, truth and every output"),
+         seed: int = typer.Option(0, "--seed"),
+         noise: str = typer.Option("d435i", "--noise", help="ideal, d435i or hard"),
+         no_arm: bool = typer.Option(False, "--no-arm", help="skip driving the simulated arm")) -> None:
+    """Phantom -> calibrate -> scan -> CT -> register -> localise -> plan -> move the simulated arm -> evaluate."""
+    from .demo import run_demo
+    from .report import markdown_tables
+
+    with _stages("demo") as stage:
+        res = run_demo(out, seed=seed, noise=noise, stage=stage, say=console.print, move_arm=not no_arm)
+    console.print(_summary(res.localization))
+    console.print(markdown_tables(res.evaluation), markup=False, highlight=False)
+    tab = Table(title="Timing")
+    tab.add_column("stage")
+    tab.add_column("s", justify="right")
+    for k, v in res.timing_s.items():
+        tab.add_row(k, f"{v:.2f}")
+    console.print(tab)
+    console.print(f"outputs in {out}/: session/, truth/, calibration.json, registration.json, plan.json, "
+                  "evaluation.json, report.md, *.png")

@@ -1,0 +1,48 @@
+"""A localisation becomes a plan: targets with covariances and normals, then the arm's IK and gates."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from ..robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor
+from ..robot.planner import PlannerConfig, plan_targets
+from ..robot.safety import SafetyGates, check_plan
+from .pipeline import Localization
+
+
+def _region(name: str) -> int | None:
+    m = re.match(r"R(\d+)-", name)
+    return int(m.group(1)) if m else None
+
+
+def localization_to_plan(loc: Localization, T_flange_probe: np.ndarray, robot: str = "RM65-6F") -> Plan:
+    reg = loc.registration
+    tumor = Tumor(loc.tumor.base_m, loc.tumor.cov_m2) if loc.tumor is not None else Tumor(
+        np.full(3, np.nan), np.full((3, 3), np.nan))
+    targets = [PlanTarget(t.name, t.base_m, t.cov_m2, t.normal_base, region=_region(t.name),
+                          extra={"ct_m": t.ct_m, "radius95_m": t.radius95_m,
+                                 "normal_scan_base": t.normal_scan_base,
+                                 "normal_disagreement_deg": t.normal_disagreement_deg, "source": t.source})
+               for t in loc.targets]
+    extra = {"T_flange_cam": reg.T_flange_cam, "registration_overlap": reg.overlap,
+             "registration_converged": reg.converged}
+    return Plan(T_flange_probe=np.asarray(T_flange_probe, float), T_base_ct=reg.T_base_ct,
+                cov_T_base_ct=reg.cov_T_base_ct, tumor=tumor, targets=targets,
+                registration=RegistrationQuality(reg.fitness, reg.rmse_m), timing_s=dict(loc.timing_s),
+                warnings=list(loc.warnings), robot=robot, extra=extra)
+
+
+def plan_localization(loc: Localization, T_flange_probe: np.ndarray, gates: SafetyGates,
+                      planner: PlannerConfig | None = None, q_current: np.ndarray | None = None,
+                      robot: str = "RM65-6F") -> Plan:
+    """Plan every target (IK, approach, clearance) and pass the plan through the safety gates.
+
+    The scene for collisions is today's stitched body surface: what the arm can actually hit.
+    Raises SafetyError (nothing is written) when a gate fails.
+    """
+    plan = localization_to_plan(loc, T_flange_probe, robot)
+    plan = plan_targets(plan, loc.registration.body_cloud_base, planner, q_current)
+    check_plan(plan, gates)
+    return plan

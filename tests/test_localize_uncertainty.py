@@ -1,0 +1,55 @@
+"""First-order propagation of T_base_ct's covariance to points, checked by Monte Carlo."""
+
+import gtsam
+import numpy as np
+
+from ugrt.localize.metrics import error_stats
+from ugrt.localize.uncertainty import CHI2_3_95, inside95, propagate_point, radius95
+from ugrt.robot.transforms import make_T, rot_z
+
+
+def _random_cov(rng, rot_sigma_rad, trans_sigma_m):
+    A = rng.normal(size=(6, 6))
+    C = A @ A.T / 6
+    s = np.r_[np.full(3, rot_sigma_rad), np.full(3, trans_sigma_m)]
+    return C * np.outer(s, s)
+
+
+def test_propagation_matches_monte_carlo_within_10_percent():
+    rng = np.random.default_rng(0)
+    T = make_T(rot_z(0.7), [0.4, -0.1, 0.05])
+    cov = _random_cov(rng, np.radians(0.15), 0.0006)
+    p_ct = np.array([0.05, -0.12, 0.09])
+    mean, C = propagate_point(T, cov, p_ct)
+    # Sample the pose as GTSAM defines its covariance: T * Expmap(xi), xi = [omega, v].
+    L = np.linalg.cholesky(cov)
+    pose = gtsam.Pose3(T)
+    xs = []
+    for xi in (L @ rng.normal(size=(6, 20000))).T:
+        xs.append(pose.compose(gtsam.Pose3.Expmap(xi)).transformFrom(p_ct))
+    xs = np.array(xs)
+    C_mc = np.cov(xs.T)
+    assert np.allclose(xs.mean(axis=0), mean, atol=3 * np.sqrt(np.diag(C)).max() / np.sqrt(len(xs)) + 1e-7)
+    # Compare the covariances in their own eigenbasis: every variance within 10 %.
+    w_mc = np.linalg.eigvalsh(C_mc)
+    w = np.linalg.eigvalsh(C)
+    assert np.all(np.abs(w_mc / w - 1) < 0.10), (w, w_mc)
+    assert np.abs(C_mc - C).max() < 0.1 * np.abs(C).max()
+
+
+def test_ellipsoid_coverage_is_95_percent_for_gaussian_errors():
+    rng = np.random.default_rng(1)
+    C = np.diag([1e-6, 4e-7, 2.5e-7])
+    x = rng.multivariate_normal(np.zeros(3), C, size=4000)
+    share = np.mean([inside95(xi, np.zeros(3), C) for xi in x])
+    assert 0.94 < share < 0.96
+    assert np.isclose(radius95(C), np.sqrt(CHI2_3_95 * 1e-6))
+
+
+def test_error_stats_per_axis_and_translation():
+    pred = np.array([[0.001, 0.0, 0.0], [0.0, -0.002, 0.0]])
+    stats = error_stats(pred, np.zeros((2, 3)), np.tile(np.eye(3) * 1e-6, (2, 1, 1)), np.array([1.0, 3.0]))
+    assert np.isclose(stats.mae_x_mm, 0.5) and np.isclose(stats.mae_y_mm, 1.0) and stats.mae_z_mm == 0
+    assert np.isclose(stats.mae_t_mm, 1.5) and np.isclose(stats.max_t_mm, 2.0) and np.isclose(stats.min_t_mm, 1.0)
+    assert np.isclose(stats.axis_err_mean_deg, 2.0)
+    assert stats.coverage95 == 1.0  # 1 and 2 mm errors inside sqrt(7.8) mm radii

@@ -1,0 +1,189 @@
+"""plan.json I/O, safety gates, and `ugrt plan` / `ugrt move` driving the simulator through the SDK."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ugrt.datasets.io import FormatError
+from ugrt.localize.cli import app
+from ugrt.robot.arm import ArmError
+from ugrt.robot.demo_scene import TorsoOnCouch
+from ugrt.robot.errors import SafetyError
+from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk
+from ugrt.robot.motion import execute_plan
+from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor, read_plan, write_plan
+from ugrt.robot.planner import PlannerConfig, plan_targets
+from ugrt.robot.safety import SafetyGates, check_plan, radius95_m
+from ugrt.robot.simulator import ArmSimulator
+
+pytest.importorskip("Robotic_Arm.rm_robot_interface")
+from ugrt.robot.realman import RealmanArm  # noqa: E402
+
+BODY = TorsoOnCouch()
+TOOL = default_probe_tool().T_flange_tool
+SIGMA = 0.3e-3
+
+
+def _plan() -> Plan:
+    targets = []
+    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
+        p, n = BODY.surface(phi, y)
+        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * SIGMA ** 2, n, region=i + 1))
+    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
+                targets, RegistrationQuality(0.92, 0.0008), timing_s={"localize": 1.0})
+
+
+@pytest.fixture(scope="module")
+def planned() -> Plan:
+    return plan_targets(_plan(), BODY.scene(), PlannerConfig())
+
+
+def test_plan_round_trip_keeps_every_field(planned, tmp_path):
+    planned.extra["note"] = "kept"
+    path = write_plan(tmp_path / "plan.json", planned)
+    back = read_plan(path)
+    assert back.extra["note"] == "kept" and back.robot == "RM65-6F"
+    for a, b in zip(planned.targets, back.targets):
+        assert a.name == b.name and a.status == b.status == "planned" and a.region == b.region
+        for f in ("base_m", "cov_m2", "normal_base", "T_base_probe", "approach_T_base_probe", "joints_rad",
+                  "approach_joints_rad"):
+            assert np.allclose(getattr(a, f), getattr(b, f), atol=1e-15)
+        assert a.min_clearance_m == b.min_clearance_m
+    d = json.loads(path.read_text())
+    for key in ("schema", "T_flange_probe", "T_base_ct", "cov_T_base_ct", "tumor", "targets", "registration",
+                "timing_s", "warnings"):
+        assert key in d
+    assert d["schema"] == "ugrt.plan/1"
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d.update(schema="ugrt.plan/0"), "schema"),
+    (lambda d: d["targets"][0].update(normal_base=[0, 0, 3]), r"targets\[0\]\.normal_base"),
+    (lambda d: d["targets"][1].update(cov_m2=[[1, 2, 0], [0, 1, 0], [0, 0, 1]]), r"targets\[1\]\.cov_m2"),
+    (lambda d: d["targets"][0].update(joints_rad=[0, 10, 80, 0, 90, 0]), r"targets\[0\]\.joints_rad"),
+    (lambda d: d.update(T_flange_probe=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 160], [0, 0, 0, 1]]), "T_flange_probe"),
+    (lambda d: d["targets"][1].update(name=d["targets"][0]["name"]), "targets"),
+    (lambda d: d["registration"].pop("rmse_m"), "registration.rmse_m"),
+])
+def test_plan_reader_names_file_and_field(planned, tmp_path, edit, field):
+    path = write_plan(tmp_path / "plan.json", planned)
+    d = json.loads(path.read_text())
+    edit(d)
+    path.write_text(json.dumps(d))
+    with pytest.raises(FormatError, match=f"plan.json: field '{field}"):
+        read_plan(path)
+
+
+def test_safety_gates_refuse_bad_plans(planned, tmp_path):
+    assert len(check_plan(planned)) == 2
+    bad = read_plan(write_plan(tmp_path / "p.json", planned))
+    bad.registration = RegistrationQuality(0.3, 0.004)
+    bad.targets[1].cov_m2 = np.eye(3) * (1.5e-3) ** 2           # r95 = 4.2 mm
+    bad.targets[0].min_clearance_m = 0.012
+    with pytest.raises(SafetyError) as e:
+        check_plan(bad)
+    msg = str(e.value)
+    for part in ("fitness 0.30", "RMSE 4.00 mm", "R2-1: 95 % uncertainty radius 4.19 mm", "R1-1: clearance 12.0 mm"):
+        assert part in msg
+    assert radius95_m(np.eye(3) * 1e-6) == pytest.approx(np.sqrt(7.8147279) * 1e-3)
+    box = SafetyGates(workspace_hi_m=np.array([0.75, 0.75, 0.05]))
+    with pytest.raises(SafetyError, match="outside the workspace box"):
+        check_plan(planned, box)
+
+
+def _tip_reached(sim, plan) -> bool:
+    """Did a finished straight move end with the probe tip on each target (0.1 mm)?"""
+    tips = [fk(RM65_6F, q, plan.T_flange_probe)[:3, 3] for kind, q in sim.completed if kind == "movel"]
+    return all(any(np.linalg.norm(tp - t.base_m) < 0.1e-3 for tp in tips) for t in plan.targets)
+
+
+def test_execute_drives_the_simulator_through_approach_and_contact(planned):
+    with ArmSimulator(time_scale=0.05) as sim:
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            lines = []
+            steps = execute_plan(planned, arm, execute=True, out=lines.append)
+        assert _tip_reached(sim, planned)
+        speeds = [m["v"] for m in sim.log if m["command"] == "movel"]
+        assert speeds and max(speeds) <= 5          # near the patient: capped at 5 %
+        assert np.allclose(sim.joints_rad, planned.start_joints_rad, atol=np.radians(0.01))
+        assert lines[-1] == f"done: {len(steps)} motions"
+        assert sim.tool_name == "probe"
+
+
+@pytest.mark.parametrize("fault", ["stop_mid_move", "refuse_movel", "interrupt"])
+def test_execute_stops_the_arm_on_any_fault(planned, fault):
+    with ArmSimulator(time_scale=0.05) as sim:
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            out = print
+            if fault == "stop_mid_move":
+                sim.faults.stop_after_s = 0.5
+                expect = "motion 1/.*failed: movej: the motion ended short"
+            elif fault == "refuse_movel":
+                sim.faults.refuse.add("movel")
+                expect = r"motion 2/.*\(movel R1-1 descent to contact\) failed: movel .*refused"
+            else:
+                seen = []
+
+                def out(line):     # Ctrl-C while the descent is printed
+                    seen.append(line)
+                    if "descent" in line and line.startswith("[2/"):
+                        raise KeyboardInterrupt
+                expect = "interrupted \\(Ctrl-C\\) during motion 2/"
+            with pytest.raises(ArmError, match=expect):
+                execute_plan(planned, arm, execute=True, out=out)
+        assert sim.stops >= 1 and not sim.moving
+        assert not _tip_reached(sim, planned)
+
+
+def test_execute_refuses_an_arm_away_from_the_start(planned):
+    with ArmSimulator(q0_rad=planned.start_joints_rad + np.radians([5, 0, 0, 0, 0, 0]), time_scale=0.05) as sim:
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            with pytest.raises(SafetyError, match="5.0 deg away from the plan's start"):
+                execute_plan(planned, arm, execute=True, out=lambda s: None)
+        assert not any(m["command"].startswith("move") for m in sim.log)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    import open3d as o3d
+    d = tmp_path_factory.mktemp("cli")
+    V, F = BODY.mesh()
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    o3d.io.write_triangle_mesh(str(d / "scene.ply"), mesh)
+    write_plan(d / "plan.json", _plan())
+    return d
+
+
+def test_cli_plan_then_move_dry_run_then_execute(files):
+    runner = CliRunner()
+    r = runner.invoke(app, ["plan", str(files / "plan.json"), "--scene", str(files / "scene.ply"),
+                            "-o", str(files / "planned.json")])
+    assert r.exit_code == 0, r.output
+    plan = read_plan(files / "planned.json")
+    assert all(t.planned for t in plan.targets)
+    with ArmSimulator(time_scale=0.05) as sim:
+        uri = sim.uri
+        r = runner.invoke(app, ["move", str(files / "planned.json"), "--robot", uri])
+        assert r.exit_code == 0, r.output
+        assert "dry run: 7 motions" in r.output and r.output.count("movel") == 4
+        assert not sim.log                      # a dry run does not even connect
+        r = runner.invoke(app, ["move", str(files / "planned.json"), "--robot", uri, "--execute"])
+        assert r.exit_code == 0, r.output
+        assert _tip_reached(sim, plan)
+
+
+def test_cli_errors_are_one_line_messages(files, capsys):
+    from ugrt.localize.cli import main
+    import sys
+    argv = sys.argv
+    sys.argv = ["ugrt", "move", str(files / "plan.json"), "--robot", "realman://127.0.0.1:1"]
+    try:
+        with pytest.raises(SystemExit) as e:
+            main()
+    finally:
+        sys.argv = argv
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "targets not planned" in err and "Traceback" not in err
