@@ -114,14 +114,15 @@ class GraphConfig:
     huber_k: float = 3.0                  # in sigmas, per residual row (Scalar reweighting)
     estimate_noise: bool = True           # solve, set sigmas from the residuals, repeat; then the real graph
     noise_iterations: int = 2
+    estimate_flange_noise: bool = True    # rescale the flange prior from the corrections (variance component)
     refine_flange: bool = True            # per-station flange poses under the repeatability prior
     flange_sigma_m: float = 0.025e-3      # RM65 repeatability +-0.05 mm as a 2-sigma bound
     flange_sigma_rad: float = np.deg2rad(0.005)
-    refine_intrinsics: bool = False
+    refine_intrinsics: bool = True        # factory intrinsics are never exact (the `hard` phantom: 0.4 % off)
     intrinsics_sigma_px: tuple[float, float, float, float] = (3.0, 3.0, 3.0, 3.0)
     estimate_board_scale: bool = True     # printers scale by a fraction of a percent
     board_scale_sigma: float = 0.01
-    use_depth: bool = True
+    use_depth: bool = False               # depth factors in the graph (else calib/depth_fit.py after it)
     depth_prior_sigma: tuple[float, float] = (0.05, 0.01)   # scale, offset (m): weak, only regularises
     max_iterations: int = 100
     init_method: str = "best"             # or one classical method name
@@ -267,7 +268,7 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
         d = np.concatenate(list(depth_residuals_sigma(cg, pre.values).values()) or [np.zeros(0)])
         if d.size:
             dscale *= max(_robust_sigma(d), 1e-3)
-        if cfg.refine_flange:
+        if cfg.refine_flange and cfg.estimate_flange_noise:
             fscale *= _flange_variance_factor(cg, obs, cfg, pre, fscale)
         classical = cg.classical
         cg = new_graph()

@@ -19,6 +19,7 @@ from ..robot.kinematics import MODELS, jacobian
 from ..robot.transforms import inv_T, pose_error
 from . import keys as K
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
+from .depth_fit import camera_in_board, fit_depth
 from .detection import Detection, DetectionConfig, detect
 from .graph import CalibrationGraph, GraphConfig, GraphSolution, build_calibration_graph, depth_residuals_sigma, residuals_px
 from .intrinsics import IntrinsicsResult, calibrate, from_camera
@@ -37,6 +38,7 @@ class CalibConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     observability: ObservabilityConfig = field(default_factory=ObservabilityConfig)
     calibrate_intrinsics: bool = False    # False: trust camera/intrinsics.json
+    use_depth: bool = True                # estimate depth scale/offset (in the graph when graph.use_depth)
     depth_pixels_per_image: int = 400
     depth_subpixel: float = 0.08          # D435i disparity noise (px), for the a-priori depth sigma
     depth_baseline_m: float = 0.050
@@ -77,7 +79,7 @@ def undistort_px(pixels: np.ndarray, intr: StreamIntrinsics) -> np.ndarray:
     """Distorted pixels -> ideal pinhole pixels of the same K."""
     if not np.any(intr.coeffs):
         return np.asarray(pixels, float)
-    return cv2.undistortPointsIter(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, None, intr.K,
+    return cv2.undistortPoints(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, None, None, intr.K,
                                    UNDISTORT_CRITERIA).reshape(-1, 2)
 
 
@@ -161,7 +163,7 @@ def build_observations(session: Session, target: Target, dets: list[Detection], 
                                float(np.sqrt(np.mean(np.sum((uvp - px) ** 2, axis=1)))))
         if st.joints_rad is not None and model is not None:
             o.flange_cov6 = flange_prior_cov(model, st.joints_rad, st.T_base_flange, cfg)
-        if st.depth and cfg.graph.use_depth:
+        if st.depth and (cfg.use_depth or cfg.graph.use_depth):
             try:
                 o.depth = depth_samples(session.load_depth_m(st.depth), cam, T_cb, P, cfg, session.info.depth_units_m)
                 if o.depth is None:
@@ -294,6 +296,18 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
             cal.depth_scale, cal.depth_offset_m = float(ds[0]), float(ds[1])
             cd = sol.covariance(K.DEPTH)
             cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cd[0, 0])), "offset_m": float(np.sqrt(cd[1, 1]))}
+            cal.extra["depth_method"] = "graph"
+        elif cfg.use_depth:
+            flange = {o.station_id: (sol.pose(K.T_BASE_FLANGE(o.station_id)) if cfg.graph.refine_flange else o.T_base_flange)
+                      for o in obs}
+            fit = fit_depth(obs, {i: camera_in_board(mount, X, W, F) for i, F in flange.items()})
+            if fit is not None:
+                cal.depth_scale, cal.depth_offset_m = fit.scale, fit.offset_m
+                cal.extra["depth_sigma"] = {"scale": float(np.sqrt(fit.cov[0, 0])), "offset_m": float(np.sqrt(fit.cov[1, 1]))}
+                cal.extra["depth_method"] = "fit after the graph (poses fixed)"
+                for row in per_station:
+                    if row["id"] in fit.per_station_rms_m:
+                        row["depth_rms_m"] = fit.per_station_rms_m[row["id"]]
         if cfg.graph.refine_intrinsics:
             kk = sol.vector(K.INTRINSICS)
             cal.intrinsics = CameraIntrinsics(StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs),
@@ -326,6 +340,7 @@ def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand
     from .poses_io import VIRTUAL_K, observations_from_pairs
     cfg = config or CalibConfig()
     cfg.graph.use_depth = False
+    cfg.use_depth = False
     cfg.graph.estimate_board_scale = False   # a pose carries no separate scale information
     cfg.graph.refine_intrinsics = False
     fx, fy, cx, cy = VIRTUAL_K

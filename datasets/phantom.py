@@ -27,6 +27,7 @@ Eye-to-hand truth: `T_flange_cam` and `T_base_board` are identity placeholders; 
 from __future__ import annotations
 
 import datetime as _dt
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -256,6 +257,17 @@ def _render(world: World, plate: BoardPlate | None, T_base_cam: np.ndarray, rays
     return hit, albedo
 
 
+def _write_ct(body: BodyModel, rng: np.random.Generator, ct_dir: Path, cfg: PhantomConfig) -> None:
+    if cfg.from_ct is not None:
+        from .phantom_fromct import copy_ct
+        copy_ct(cfg.from_ct, cfg.labels, ct_dir)
+        return
+    vol = build_ct(body, rng)
+    write_nifti(ct_dir / "ct.nii.gz", vol.hu, vol.grid)
+    write_nifti(ct_dir / "labels.nii.gz", vol.labels, vol.grid)
+    atomic_write_json(ct_dir / "labels.json", {str(k): v for k, v in LABEL_NAMES.items()})
+
+
 def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progress: Progress | None = None) -> PhantomResult:
     """Write OUT/session (what hardware would record) and OUT/truth (what only evaluation may read)."""
     import time
@@ -280,6 +292,10 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
         body = body_from_ct(cfg.from_ct, cfg.labels, r_body, cfg.markers_per_region)
     else:
         body = make_body(r_body, cfg.markers_per_region)
+    # independent work runs on a second thread: the CT (own random stream) and the image writes
+    pool = ThreadPoolExecutor(max_workers=2)
+    writes: list[Future] = []
+    ct_job = pool.submit(_write_ct, body, r_ct, sdir / "ct", cfg) if cfg.write_ct else None
     true_intr = _intrinsics(r_cam)
     T_flange_cam = _T_flange_cam(r_cam)
     spec = BoardSpec()
@@ -363,11 +379,12 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
             exp = ColourNoise(prof.colour_sigma, prof.blur_px, r_colour.uniform(*prof.exposure_range))
             colour = expose(shade(hit, world.scene, albedo), exp, r_colour)
             c_rel = f"calib/{i:03d}_color.png"
-            write_png(sdir / c_rel, colour)
+            writes.append(pool.submit(write_png, sdir / c_rel, colour))
             d_rel = None
             if cfg.station_depth:
                 d_rel = f"calib/{i:03d}_depth.png"
-                write_depth_png(sdir / d_rel, measure_depth(hit, prof.depth, r_noise), prof.depth_units_m)
+                writes.append(pool.submit(write_depth_png, sdir / d_rel, measure_depth(hit, prof.depth, r_noise),
+                                          prof.depth_units_m))
             qr, Tr = recorded(pl.q)
             stations.append(Station(i, qr, Tr, c_rel, d_rel))
         write_stations(sdir, stations)
@@ -384,8 +401,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
         frames = []
         for j in range(cfg.frames_per_view):
             c_rel, d_rel = f"scan/{k:03d}/color_{j:02d}.png", f"scan/{k:03d}/depth_{j:02d}.png"
-            write_png(sdir / c_rel, expose(radiance, exp, r_colour))
-            write_depth_png(sdir / d_rel, measure_depth(hit, prof.depth, r_noise, static), prof.depth_units_m)
+            writes.append(pool.submit(write_png, sdir / c_rel, expose(radiance, exp, r_colour)))
+            writes.append(pool.submit(write_depth_png, sdir / d_rel, measure_depth(hit, prof.depth, r_noise, static),
+                                      prof.depth_units_m))
             frames.append(ScanFrame(c_rel, d_rel, round(t_clock + j / FPS, 6)))
         t_clock += 5.0
         qr, Tr = recorded(pl.q)
@@ -394,24 +412,19 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
         write_views(sdir, scan)
     timing["render_views"] = time.perf_counter() - t0 - sum(timing.values())
 
-    # ---- CT ------------------------------------------------------------------------------
+    # ---- CT (built in the background since the start) ---------------------------------
     report("CT", 0.8)
     ct_dir = sdir / "ct"
-    if not cfg.write_ct:
-        pass
-    elif cfg.from_ct is not None:
-        from .phantom_fromct import copy_ct
-        copy_ct(cfg.from_ct, cfg.labels, ct_dir)
-    else:
-        vol = build_ct(body, r_ct)
-        write_nifti(ct_dir / "ct.nii.gz", vol.hu, vol.grid)
-        write_nifti(ct_dir / "labels.nii.gz", vol.labels, vol.grid)
-        atomic_write_json(ct_dir / "labels.json", {str(k): v for k, v in LABEL_NAMES.items()})
+    if ct_job is not None:
+        ct_job.result()
+    for job in writes:
+        job.result()  # re-raises any write error
+    pool.shutdown()
     markers_ct = [m.p_body + body.c_ct for m in body.markers]
     if cfg.write_ct:
         write_mrk_json(ct_dir / "targets.mrk.json",
                        [Markup(m.name, p, f"region {m.region}") for m, p in zip(body.markers, markers_ct)])
-    timing["ct"] = time.perf_counter() - t0 - sum(timing.values())
+    timing["ct_and_writes_wait"] = time.perf_counter() - t0 - sum(timing.values())
 
     # ---- truth -----------------------------------------------------------------------------
     report("truth", 0.95)

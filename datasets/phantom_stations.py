@@ -101,14 +101,18 @@ def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamInt
     outline = apply_T(board.T_base_board, board.outline_board())
     out: list[Placement] = []
     prev = None
-    tries = 0
+    tries = last_ok = 0
     while len(out) < n:
         tries += 1
         if tries > max_tries:
             raise DegenerateError(f"phantom: only {len(out)} of {n} calibration stations reachable with the board in view")
         k = len(out)
-        az = 2 * np.pi * (k * 0.618034 % 1.0) + rng.uniform(-0.2, 0.2)
-        tilt = np.radians(10.0 + 30.0 * ((k * 0.381966 + rng.uniform(0, 0.15)) % 1.0))  # stratified 10-40 deg
+        fails = tries - 1 - last_ok
+        if fails < 40:  # stratified azimuth and tilt (10-40 deg); where that is unreachable, anything
+            az = 2 * np.pi * (k * 0.618034 % 1.0) + rng.uniform(-0.2, 0.2)
+            tilt = np.radians(10.0 + 30.0 * ((k * 0.381966 + rng.uniform(0, 0.15)) % 1.0))
+        else:
+            az, tilt = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10.0, 40.0))
         eye = centre + rng.uniform(0.33, 0.46) * _tilted(face, tilt, az)
         T_base_cam = look_at(eye, centre + rng.uniform(-0.02, 0.02, 3), up=(0.0, 0.0, 1.0))
         # roll so the board's long side runs along the image's, then up to +-25 deg off it
@@ -121,6 +125,7 @@ def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamInt
         if q is None:
             continue
         prev = q
+        last_ok = tries
         out.append(Placement(q, fk(model, q), fk(model, q) @ T_flange_cam))
     return out
 

@@ -12,6 +12,7 @@ captured again); a different plan, camera or depth unit in the same folder is re
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,21 +98,34 @@ class SessionWriter:
 
     # -- what is there already --
     def _complete_rows(self, rel: str) -> list[dict]:
-        """Rows of a capture file, after dropping partial ones (rewritten atomically)."""
+        """Rows of a capture file without the partial ones (and without a last line cut off
+        mid-write by a kill): the file is rewritten atomically when anything was dropped."""
         p = self.root / rel
         if not p.exists():
             return []
-        rows = read_jsonl(p)
-        keep = [r for r in rows if isinstance(r, dict) and not r.get("partial")]
-        if len(keep) != len(rows):
+        lines = [ln for ln in p.read_text().splitlines() if ln.strip()]
+        try:
+            json.loads(lines[-1]) if lines else None
+        except json.JSONDecodeError:
+            lines = lines[:-1]
+        rows = []
+        for i, ln in enumerate(lines, start=1):
+            try:
+                rows.append(json.loads(ln))
+            except json.JSONDecodeError as e:
+                raise FormatError(p, f"line {i}", f"not valid JSON ({e})") from None
+            if not isinstance(rows[-1], dict) or not isinstance(rows[-1].get("id"), int):
+                raise FormatError(p, f"line {i}", "expected an object with an integer id")
+        keep = [r for r in rows if not r.get("partial")]
+        if len(keep) != len(lines) or len(lines) != len(p.read_text().splitlines()):
             atomic_write_jsonl(p, keep)
         return keep
 
     def existing_station_ids(self) -> set[int]:
-        return {int(r["id"]) for r in self._complete_rows(STATIONS_REL)}
+        return {r["id"] for r in self._complete_rows(STATIONS_REL)}
 
     def existing_scan_ids(self) -> set[int]:
-        return {int(r["id"]) for r in self._complete_rows(VIEWS_REL)}
+        return {r["id"] for r in self._complete_rows(VIEWS_REL)}
 
     # -- writing --
     def write_station(self, sid: int, frame: RGBDFrame, joints_rad, T_base_flange, extra: dict) -> None:
@@ -220,6 +234,18 @@ def _plan_array(configs: Sequence[np.ndarray], what: str) -> np.ndarray:
     return q
 
 
+def _check_limits(arm: Arm, plan: np.ndarray, what: str) -> None:
+    """Refuse the whole plan before the first move, not halfway through it."""
+    model = MODELS.get(getattr(arm, "model_name", ""))
+    if model is None:
+        return
+    ok = np.atleast_1d(model.within_limits(plan))
+    if not np.all(ok):
+        bad = int(np.flatnonzero(~ok)[0])
+        raise CaptureError(f"{what} {bad}: {np.degrees(plan[bad]).round(2).tolist()} deg is outside the "
+                           f"{model.name} joint limits; nothing was moved")
+
+
 def _guard(arm: Arm) -> contextlib.AbstractContextManager:
     @contextlib.contextmanager
     def guard():
@@ -241,6 +267,7 @@ def capture_calibration(session_dir: Path | str, arm: Arm, camera: RealSenseCame
     """Take one RGBD frame at each station; `calib/stations.jsonl` grows a line a station."""
     cfg = config or CaptureConfig()
     plan = _plan_array(stations, "stations")
+    _check_limits(arm, plan, "station")
     camera.start()
     w = SessionWriter.open(session_dir, camera, robot=getattr(arm, "model_name", "RM65-6F"))
     if not (w.root / "calib" / "board.json").exists():
@@ -268,6 +295,7 @@ def capture_scan(session_dir: Path | str, arm: Arm, camera: RealSenseCamera, vie
     """Take a burst of `frames_per_view` RGBD frames at each view; `scan/views.jsonl` a line a view."""
     cfg = config or CaptureConfig()
     plan = _plan_array(views, "views")
+    _check_limits(arm, plan, "view")
     if frames_per_view < 1:
         raise CaptureError("frames_per_view must be at least 1")
     camera.start()

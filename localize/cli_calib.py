@@ -32,7 +32,7 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
         raise FormatError("--intrinsics", None, f"expected 'camera' or 'calibrate', got {intrinsics!r}")
     cfg = CalibConfig(calibrate_intrinsics=intrinsics == "calibrate")
     cfg.graph.refine_flange = refine_flange
-    cfg.graph.use_depth = not no_depth
+    cfg.use_depth = not no_depth
     if session.is_file():
         pairs, file_mount = read_pose_pairs(session)
         run = calibrate_pose_pairs(pairs, method, mount or file_mount or "eye-in-hand", cfg)

@@ -1,4 +1,5 @@
-"""`ugrt calib capture`, `ugrt scan capture`, `ugrt scan import`: sessions from hardware or recordings."""
+"""`ugrt calib capture`, `ugrt scan capture`, `ugrt scan import` / `export`: sessions from hardware
+or recordings, and recordings from sessions."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from ..robot.errors import UgrtError
 from .cli_app import calib_app, console, scan_app
 from .capture import CaptureConfig, CaptureResult, capture_calibration, capture_scan, read_joint_plan
 from .realsense import RealSenseCamera
-from .recording import import_recording, poses_path_for, read_poses
+from .recording import import_recording, poses_path_for, read_poses, session_to_recording
 
 
 def _progress() -> Progress:
@@ -112,3 +113,14 @@ def scan_import(
     if res.frames_left:
         console.print(f"[yellow]warning:[/] {recording} holds more frames than the poses ask for; "
                       "the rest were not imported (check --frames-per-view)", highlight=False, soft_wrap=True)
+
+
+@scan_app.command("export")
+def scan_export(
+    session: Path = typer.Argument(..., help="session folder to read"),
+    recording: Path = typer.Argument(..., help="RealSense recording to write (.db3)"),
+    calib: bool = typer.Option(False, "--calib", help="the calibration stations instead of the scan views"),
+) -> None:
+    """Write a session's scan bursts (or calibration images) as a RealSense recording + NAME.poses.jsonl."""
+    rec, poses = session_to_recording(session, recording, part="calib" if calib else "scan")
+    console.print(f"wrote {rec} and {poses}", soft_wrap=True)

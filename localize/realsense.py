@@ -139,7 +139,12 @@ def color_to_bgr(rs, frame) -> np.ndarray:
         return img[..., :3].copy()
     if fmt == rs.format.rgba8:
         return img[..., 2::-1].copy()
-    raise CameraError(f"colour format {fmt} is not supported (expected rgb8, bgr8, rgba8 or bgra8)")
+    if fmt == rs.format.yuyv:
+        import cv2
+
+        yuyv = np.ascontiguousarray(img).view(np.uint8).reshape(img.shape[0], img.shape[1], 2)
+        return cv2.cvtColor(yuyv, cv2.COLOR_YUV2BGR_YUYV)
+    raise CameraError(f"colour format {fmt} is not supported (expected rgb8, bgr8, rgba8, bgra8 or yuyv)")
 
 
 def check_recording_path(path: Path) -> Path:

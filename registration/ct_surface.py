@@ -56,7 +56,7 @@ class CTModel:
 class CTSurfaceConfig:
     hu_threshold: float = -300.0   # air/tissue (fat is ~ -100 HU)
     iso_hu: float = -500.0         # surface level: midpoint of air (-1000) and soft tissue (~0)
-    opening_mm: float = 3.0        # cuts thin contacts (couch) before picking the largest component
+    opening_mm: float = 0.0        # > 0: an opening cuts thin contacts before the largest component (slow)
     sample_m: float = 0.002        # voxel size for the surface point sample
     smooth_label_vox: float = 0.7  # Gaussian sigma on a label-only mask before marching cubes
     couch_coverage: float = 0.8    # a posterior slab this full across the field of view is the couch
@@ -102,20 +102,47 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     if not raw.any():
         raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
     raw = _drop_couch_rows(raw, ref, cfg.couch_coverage)
-    r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
-    st = np.ones(tuple(2 * r_vox + 1), bool)
-    opened = ndimage.binary_opening(raw, structure=st) if r_vox.any() else raw
-    lab, n = ndimage.label(opened if opened.any() else raw)
+    if cfg.opening_mm > 0:
+        r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
+        st = np.ones(tuple(2 * r_vox + 1), bool)
+        opened = ndimage.binary_opening(raw, structure=st)
+        raw = ndimage.binary_dilation(opened, structure=st) & raw if opened.any() else raw
+    lab, n = ndimage.label(raw)
     if n == 0:
         raise DegenerateError(f"{ref.path}: no body component found")
-    sizes = ndimage.sum_labels(np.ones_like(lab), lab, index=np.arange(1, n + 1))
+    sizes = np.bincount(lab.ravel())[1:]
     main = lab == (1 + int(np.argmax(sizes)))
-    # Undo the opening's erosion of the skin, without re-attaching the couch.
-    main = ndimage.binary_dilation(main, structure=st) & raw if r_vox.any() else main
-    # Fill holes per axial slice, then in 3-D.
-    for k in range(main.shape[0]):
-        main[k] = ndimage.binary_fill_holes(main[k])
-    return ndimage.binary_fill_holes(main)
+    del lab
+    return fill_holes_in_slices(main, ref)
+
+
+def fill_holes_in_slices(mask: np.ndarray, ref: Volume) -> np.ndarray:
+    """Fill every background region that does not reach the edge of its own axial slice.
+
+    Per slice, because air inside the body (bowel, lungs) can reach the first or last slice of a
+    cropped CT and would escape a 3-D fill. One in-plane labelling of the 3-D background does it.
+    """
+    ax = 2 - int(np.argmax(np.abs(ref.direction[2, :])))   # numpy axis closest to LPS z (slices)
+    st = np.zeros((3, 3, 3), bool)
+    idx = [1, 1, 1]
+    for a in range(3):
+        if a != ax:
+            for o in (0, 2):
+                idx2 = list(idx)
+                idx2[a] = o
+                st[tuple(idx2)] = True
+    st[1, 1, 1] = True
+    bg, n = ndimage.label(~mask, structure=st)
+    edge = np.zeros(n + 1, bool)
+    for a in range(3):
+        if a == ax:
+            continue
+        for side in (0, -1):
+            sl = [slice(None)] * 3
+            sl[a] = side
+            edge[np.unique(bg[tuple(sl)])] = True
+    edge[0] = True
+    return mask | ~edge[bg]
 
 
 def _marching(vol: Volume, field_kji: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
@@ -137,13 +164,12 @@ def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg: CTSurfaceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ref = ct if ct is not None else labels
-    support = ndimage.binary_dilation(mask, iterations=2)
     if ct is not None:
         # Voxels inside the mask are lifted above the iso level (no internal surfaces at air in the
         # bowel); tissue outside the mask (the couch) is pushed to air; partial-volume voxels stay.
         hu = ct.array
         field_ = np.where(mask, np.maximum(hu, cfg.iso_hu + 1.0),
-                          np.where(support & (hu <= cfg.hu_threshold), hu, -1000.0)).astype(np.float32)
+                          np.where(hu <= cfg.hu_threshold, hu, -1000.0)).astype(np.float32)
         level = cfg.iso_hu
     else:
         field_ = ndimage.gaussian_filter(mask.astype(np.float32), cfg.smooth_label_vox)
@@ -151,6 +177,8 @@ def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg
     field_ = np.pad(field_, 1, constant_values=field_.min())
     verts, faces = _marching(ref, field_, level)
     verts = verts - ref.direction @ (ref.spacing_m * 1.0)  # undo the one-voxel pad
+    if ct is not None:
+        verts, faces = _near_mask(verts, faces, mask, ref)
     normals = _vertex_normals(verts, faces)
     # Marching-cubes winding depends on the index-to-LPS handedness: fix the sign globally.
     c = verts.mean(axis=0)
@@ -160,10 +188,29 @@ def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg
     return verts, faces, normals
 
 
+def _near_mask(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, ref: Volume) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the faces whose vertices touch the body mask (drops iso-surfaces of pads, couch edges)."""
+    kji = np.round(ref.ct_to_ijk(verts)[:, ::-1]).astype(np.int64)
+    near = np.zeros(len(verts), bool)
+    shape = np.array(mask.shape)
+    for d in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
+        q = np.clip(kji + d, 0, shape - 1)
+        near |= mask[q[:, 0], q[:, 1], q[:, 2]]
+    keep_f = near[faces].all(axis=1)
+    used = np.zeros(len(verts), bool)
+    used[faces[keep_f].ravel()] = True
+    remap = np.cumsum(used) - 1
+    return verts[used], remap[faces[keep_f]]
+
+
 def _sample(verts: np.ndarray, normals: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
-    key = np.floor(verts / voxel_m).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
-    return verts[first], normals[first]
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
+    pc.normals = o3d.utility.Vector3dVector(normals)
+    pc = pc.voxel_down_sample(voxel_m)
+    n = np.asarray(pc.normals)
+    return np.asarray(pc.points), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:

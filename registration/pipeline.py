@@ -38,7 +38,7 @@ class RegistrationConfig:
     dbscan_per_view: bool = False        # the paper filters every view
     dbscan_eps_m: float = 0.008
     view_voxel_m: float = 0.002
-    pixel_stride: int = 1
+    pixel_stride: int = 2                # every 2nd pixel: 0.6 mm at 0.4 m is finer than the voxels anyway
     z_range_m: tuple[float, float] = (0.15, 1.2)
     workspace_lo_base: tuple[float, float, float] | None = None   # optional crop box in the base frame
     workspace_hi_base: tuple[float, float, float] | None = None
@@ -122,16 +122,21 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
     intr = intr_all.color if intr_all.aligned else intr_all.depth
     T_depth_grid = inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+    k = max(1, int(cfg.pixel_stride))
+    if k > 1:  # fuse only the pixels that will be used; pixel u = k u' keeps (u - cx) / fx
+        from dataclasses import replace
+        intr = replace(intr, width=len(range(0, intr.width, k)), height=len(range(0, intr.height, k)),
+                       fx=intr.fx / k, fy=intr.fy / k, cx=intr.cx / k, cy=intr.cy / k)
     out = []
     for v in session.views:
         if timer:
             timer.stage("load")
-        depths = [session.load_depth_m(f.depth) for f in v.frames]
-        color = session.load_color(v.frames[0].color)
+        depths = [session.load_depth_m(f.depth)[::k, ::k] for f in v.frames]
+        color = session.load_color(v.frames[0].color)[::k, ::k]
         if timer:
             timer.stage("fuse")
         try:
-            fused = fuse_burst(depths, cfg.fusion, fx_px=intr.fx)
+            fused = fuse_burst(depths, cfg.fusion, fx_px=intr.fx * k)
         except DegenerateError as e:
             raise DegenerateError(f"scan view {v.id}: {e}") from None
         d = fused.depth_m
@@ -139,8 +144,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             timer.stage("filter")
         if cfg.gaussian_sigma_px > 0:
             d = gaussian_depth(d, cfg.gaussian_sigma_px)
-        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,
-                           stride=cfg.pixel_stride)
+        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m)
         if not np.allclose(T_depth_grid, np.eye(4)):
             c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
         if cfg.view_voxel_m > 0:

@@ -60,6 +60,12 @@ class Scene:
                                       np.vstack([vertex_normals(V, F), sample_normals]))
         return cls(V, None, ik_P, F, source, ik_N)
 
+    def translated(self, d_m: np.ndarray) -> "Scene":
+        """The same scene moved by d (a couch shift), without re-sampling."""
+        d = np.asarray(d_m, dtype=float).reshape(3)
+        return Scene(self.points_base + d, self.normals_base, self.ik_points_base + d, self.triangles,
+                     self.source, self.ik_normals_base)
+
     # ---- queries -----------------------------------------------------------------------
 
     def nearest_ik_points(self, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:

@@ -127,7 +127,8 @@ def test_graph_beats_classical_and_covariance_is_consistent():
     d2, err_graph, err_best = [], [], []
     for seed in range(8):
         t, X, W, obs = _world("eye-in-hand", 15, 100 + seed, 0.3)
-        cg = build_calibration_graph(obs, KP, t, "eye-in-hand", GraphConfig())
+        # the world's flanges and intrinsics are exact: the graph's model without those refinements
+        cg = build_calibration_graph(obs, KP, t, "eye-in-hand", GraphConfig(refine_flange=False, refine_intrinsics=False))
         sol = cg.optimize()
         err_graph.append(pose_error(sol.pose(K.T_FLANGE_CAM), X)[1])
         err_best.append(min(pose_error(c.result.T_hand_eye, X)[1] for c in cg.classical.values() if c.result is not None))
@@ -172,7 +173,9 @@ def test_session_eye_to_hand_board_on_flange(eth_session):
     root, world = eth_session
     s = read_session(root)
     assert s.info.mount == "eye-to-hand"
-    run = calibrate_session(s, "all")
+    cfg = CalibConfig()
+    cfg.graph.refine_intrinsics = False   # the synthetic camera's intrinsics file is exact
+    run = calibrate_session(s, "all", config=cfg)
     cal = run.calibration
     assert cal.T_flange_cam is None and cal.cov_T_base_cam.shape == (6, 6)
     dr, dt = pose_error(cal.T_base_cam, world.T_hand_eye)

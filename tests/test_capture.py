@@ -12,6 +12,7 @@ import pytest
 pytest.importorskip("pyrealsense2")
 pytest.importorskip("Robotic_Arm.rm_robot_interface")
 
+from ugrt.datasets.io import FormatError  # noqa: E402
 from ugrt.datasets.session import (BoardSpec, CameraIntrinsics, ScanFrame, ScanView, SessionInfo, Station,  # noqa: E402
                                    StreamIntrinsics, now_iso, read_session, write_board, write_depth_png,
                                    write_intrinsics, write_png, write_session_info, write_stations, write_views)
@@ -24,7 +25,7 @@ from ugrt.robot.realman import RealmanArm  # noqa: E402
 from ugrt.robot.simulator import ArmSimulator  # noqa: E402
 from ugrt.robot.transforms import pose_error  # noqa: E402
 
-W, H = 848, 480
+W, H = 424, 240   # small frames keep these tests quick; 848x480 runs in test_capture_phantom / test_realsense
 UNITS = 0.0001
 FAST = CaptureConfig(speed_frac=0.5, settle_time_s=0.1, poll_s=0.02)
 Q0 = np.radians([0.0, 20.0, 70.0, 0.0, 80.0, 0.0])
@@ -37,7 +38,7 @@ def source(tmp_path_factory):
     """A small session as a camera would leave it: smooth depth with dropouts, textured colour."""
     root = tmp_path_factory.mktemp("src") / "session"
     rng = np.random.default_rng(3)
-    intr = StreamIntrinsics(W, H, 608.9, 608.4, 426.1, 241.3)
+    intr = StreamIntrinsics(W, H, 304.5, 304.2, 213.1, 120.6)
     write_session_info(root, SessionInfo(created=now_iso(), camera_serial="043322071234", depth_units_m=UNITS))
     write_intrinsics(root, CameraIntrinsics(intr, intr))
     write_board(root, BoardSpec())
@@ -46,10 +47,10 @@ def source(tmp_path_factory):
     for v, q in enumerate(PLAN):
         frames = []
         for k in range(FRAMES):
-            depth_m = 0.38 + 0.05 * np.cos((xx - 424) / 300.0) * np.cos((yy - 240) / 200.0) + 0.0004 * rng.standard_normal((H, W))
+            depth_m = 0.38 + 0.05 * np.cos((xx - 212) / 150.0) * np.cos((yy - 120) / 100.0) + 0.0004 * rng.standard_normal((H, W))
             depth_m[rng.random((H, W)) < 0.03] = 0.0
             c, d = f"scan/{v:03d}/color_{k:02d}.png", f"scan/{v:03d}/depth_{k:02d}.png"
-            texture = (xx[..., None] * [0.3, 0.5, 0.7] + yy[..., None] * [0.6, 0.2, 0.4] + 17 * (2 * v + k)) % 256
+            texture = (xx[..., None] * [0.6, 1.0, 1.4] + yy[..., None] * [1.2, 0.4, 0.8] + 17 * (2 * v + k)) % 256
             write_png(root / c, (texture + rng.integers(0, 8, (H, W, 3))).astype(np.uint8))
             write_depth_png(root / d, depth_m, UNITS)
             frames.append(ScanFrame(c, d, k / 30))
@@ -188,6 +189,31 @@ def test_rerun_with_another_plan_is_refused(scan_recording, arm, tmp_path):
     assert (out / "scan/views.jsonl").read_text() == before
 
 
+def test_plan_outside_joint_limits_is_refused_before_any_move(scan_recording, arm, sim, tmp_path):
+    plan = PLAN.copy()
+    plan[2, 1] = np.radians(140.0)   # joint 2 is limited to +-130 deg
+    with RealSenseCamera(recording=scan_recording) as cam:
+        with pytest.raises(CaptureError, match="view 2: .* outside the RM65-6F joint limits"):
+            capture_scan(tmp_path / "s", arm, cam, plan, frames_per_view=1, config=FAST)
+    assert not any(m.get("command") == "movej" for m in sim.log)
+    assert not (tmp_path / "s").exists()
+
+
+def test_line_cut_by_a_kill_is_dropped_on_resume(scan_recording, arm, tmp_path):
+    out = tmp_path / "s"
+    with RealSenseCamera(recording=scan_recording) as cam:
+        capture_scan(out, arm, cam, PLAN[:1], frames_per_view=1, config=FAST)
+    views = out / "scan/views.jsonl"
+    complete = views.read_text()
+    views.write_text(complete + complete[: len(complete) // 2])   # killed while appending view 1
+    with pytest.raises(FormatError, match="not valid JSON"):
+        read_session(out)
+    with RealSenseCamera(recording=scan_recording) as cam:
+        res = capture_scan(out, arm, cam, PLAN[:2], frames_per_view=1, config=FAST)
+    assert res.resumed == [0] and res.captured == [1]
+    assert [v.id for v in read_session(out).views] == [0, 1]
+
+
 # ---- the command line -------------------------------------------------------------------
 
 def _ugrt(monkeypatch, capsys, *args) -> tuple[int, str, str]:
@@ -217,6 +243,15 @@ def test_cli_scan_import(source, scan_recording, monkeypatch, capsys, tmp_path):
     code, _, err = _ugrt(monkeypatch, capsys, "scan", "import", scan_recording, tmp_path / "imp")
     assert code == 2 and "already holds scan views" in err
     assert (tmp_path / "imp/scan/views.jsonl").read_text() == before
+    # export the imported session again: the same frames and poses come back
+    code, out, err = _ugrt(monkeypatch, capsys, "scan", "export", tmp_path / "imp", tmp_path / "again.db3")
+    assert code == 0, err
+    assert poses_path_for(tmp_path / "again.db3").read_text() == poses_path_for(scan_recording).read_text()
+    code, out, err = _ugrt(monkeypatch, capsys, "scan", "import", tmp_path / "again.db3", tmp_path / "imp2")
+    assert code == 0, err
+    again = read_session(tmp_path / "imp2")
+    for v in again.views:
+        _assert_view_matches_source(again, source, v.id)
     # fewer frames a view than recorded: the rest are reported, not silently lost
     code, out, err = _ugrt(monkeypatch, capsys, "scan", "import", scan_recording, tmp_path / "imp1",
                            "--frames-per-view", "1")
@@ -253,6 +288,12 @@ def test_cli_scan_and_calib_capture(source, scan_recording, calib_recording, sim
     assert code == 0, err
     s = read_session(tmp_path / "s")
     assert len(s.stations) == 4 and len(s.views) == 4
+    # a recording too short for the plan: a clear error, and what was taken is kept
+    code, _, err = _ugrt(monkeypatch, capsys, "scan", "capture", tmp_path / "short", "--robot", sim.uri,
+                         "--recording", scan_recording, "--frames", "3", "--speed", "1.0")
+    assert code == 2 and "recording ended after 8 frames" in err and "Traceback" not in err
+    short = read_session(tmp_path / "short")
+    assert [len(v.frames) for v in short.views] == [3, 3, 2]   # the last one marked partial
     code, _, err = _ugrt(monkeypatch, capsys, "scan", "capture", tmp_path / "s2", "--robot", "realman://127.0.0.1:1",
                          "--recording", scan_recording)
     assert code == 2 and "could not connect" in err
@@ -260,3 +301,24 @@ def test_cli_scan_and_calib_capture(source, scan_recording, calib_recording, sim
                          "--camera", "000000000001", "--views", source.root / "scan/views.jsonl")
     assert code == 2 and "no RealSense camera connected" in err    # this machine has no camera
     assert not (tmp_path / "s3").exists()
+
+
+def test_joint_plans_from_files(tmp_path):
+    from ugrt.localize.capture import read_joint_plan
+
+    # `ugrt calib plan` writes {"stations": [{"joints_rad": ...}, ...]}
+    plan_json = tmp_path / "calib_plan.json"
+    plan_json.write_text(json.dumps({"schema": "ugrt.calib_plan/1",
+                                     "stations": [{"id": i, "joints_rad": q.tolist()} for i, q in enumerate(PLAN)]}))
+    assert np.allclose(read_joint_plan(plan_json), PLAN)
+    lines = tmp_path / "plan.jsonl"
+    lines.write_text("".join(json.dumps({"joints_deg": np.degrees(q).tolist()}) + "\n" for q in PLAN))
+    assert np.allclose(read_joint_plan(lines), PLAN)
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(json.dumps({"joints_rad": [0.1] * 5}) + "\n")
+    with pytest.raises(FormatError, match="expected 6 joint values"):
+        read_joint_plan(bad)
+    deg = tmp_path / "deg.json"
+    deg.write_text(json.dumps([np.degrees(q).tolist() for q in PLAN]))   # degrees given as radians
+    with pytest.raises(CaptureError, match="look like degrees"):
+        read_joint_plan(deg)

@@ -24,7 +24,8 @@ WIRE_RAD = np.radians(0.001)   # the controller reports joints in 0.001 deg
 
 @pytest.fixture(scope="module")
 def phantom(tmp_path_factory):
-    res = make_phantom(tmp_path_factory.mktemp("phantom"), PhantomConfig.small(n_stations=3, n_views=2, frames_per_view=2))
+    cfg = PhantomConfig.small(n_stations=3, n_views=2, frames_per_view=2, write_ct=False)
+    res = make_phantom(tmp_path_factory.mktemp("phantom"), cfg)
     return read_session(res.session_dir)
 
 

@@ -1,0 +1,69 @@
+"""Depth scale and offset from depth pixels on the board, given the solved camera and board poses.
+
+Why a second stage: depth and corners see the same board, so depth only ties the depth scale to
+the board's printed scale; the absolute scale comes from the arm's motion. Solved jointly with
+free per-station flange poses, the tens of thousands of depth residuals dominate that weakly
+observed direction and bias it (measured on the phantom's `hard` profile: 0.6 % scale error
+jointly, 0.02 % in two stages). With the poses fixed the problem is linear in (scale, offset):
+    z_board(p) = b . ((scale * d + offset) * ray) + b0 = 0,
+b the board-z row of T_board_cam; solved by iteratively reweighted (Huber) least squares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..robot.transforms import inv_T
+from .observations import StationObservation
+
+
+@dataclass
+class DepthFit:
+    scale: float
+    offset_m: float
+    cov: np.ndarray          # 2x2 [scale, offset], from the residual scatter
+    rms_m: float
+    per_station_rms_m: dict[int, float]
+    n_pixels: int
+
+
+def fit_depth(observations: list[StationObservation], T_board_cam: dict[int, np.ndarray],
+              huber_k: float = 3.0, iterations: int = 8) -> DepthFit | None:
+    rows, rhs, w0, sid = [], [], [], []
+    for o in observations:
+        if o.depth is None or o.station_id not in T_board_cam or not o.depth.depth_m.size:
+            continue
+        B = T_board_cam[o.station_id]
+        b = B[2, :3]
+        c = B[2, 3] + (0.0 if o.depth.origin_cam is None else float(b @ o.depth.origin_cam))
+        rb = o.depth.rays_cam @ b
+        rows.append(np.stack([rb * o.depth.depth_m, rb], axis=1))
+        rhs.append(-np.full(rb.shape, c))
+        w0.append(1.0 / o.depth.sigma_m)
+        sid.append(np.full(rb.shape, o.station_id))
+    if not rows:
+        return None
+    A, y, w0, sid = np.vstack(rows), np.concatenate(rhs), np.concatenate(w0), np.concatenate(sid)
+    w = w0.copy()
+    for _ in range(iterations):
+        Aw = A * w[:, None]
+        x = np.linalg.lstsq(Aw, y * w, rcond=None)[0]
+        e = (A @ x - y) * w0
+        s = 1.4826 * np.median(np.abs(e))
+        # Huber weights on the whitened residual (in units of the robust scale)
+        u = np.abs(e) / max(s, 1e-12)
+        w = w0 * np.sqrt(np.where(u <= huber_k, 1.0, huber_k / np.maximum(u, 1e-12)))
+    r = A @ x - y
+    Aw = A * w[:, None]
+    cov = np.linalg.inv(Aw.T @ Aw) * s ** 2
+    per = {int(i): float(np.sqrt(np.mean(r[sid == i] ** 2))) for i in np.unique(sid)}
+    return DepthFit(float(x[0]), float(x[1]), cov, float(np.sqrt(np.mean(r ** 2))), per, int(len(y)))
+
+
+def camera_in_board(mount: str, X: np.ndarray, W: np.ndarray, T_base_flange: np.ndarray) -> np.ndarray:
+    """T_board_cam for one station from the solved chain."""
+    if mount == "eye-in-hand":
+        return inv_T(W) @ T_base_flange @ X
+    return inv_T(W) @ inv_T(T_base_flange) @ X
