@@ -66,6 +66,7 @@ SYNTH_PROFILES = {  # fallback world without the phantom body: rendered board vi
     "hard": dict(depth_scale=1.01, depth_offset_m=0.001, depth_units_m=0.001, pixel_noise=4.0,
                  print_scale=1.004, flange_noise=(np.deg2rad(0.005), 0.03e-3)),
 }
+SYNTH_PROFILES["d435i"]["flange_noise"] = (np.deg2rad(0.003), 0.02e-3)
 
 
 def make_synthetic_case(profile: str, seed: int, n_stations: int, small: bool = False) -> Case:
@@ -169,6 +170,8 @@ def main() -> None:
     ap.add_argument("--source", choices=("phantom", "synthetic"), default="phantom",
                     help="phantom world (default) or bare rendered board views (fallback)")
     ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    ap.add_argument("--coverage-source", choices=("phantom", "synthetic"), default="phantom",
+                    help="where the extra coverage runs come from: small phantom sessions or rendered board views")
     a = ap.parse_args()
     global make_case
     if a.source == "synthetic":
@@ -193,10 +196,17 @@ def main() -> None:
     cover = list(rows)
     seed = 1000
     while len(cover) < n_cover:
-        r = run_case(make_case("d435i" if seed % 2 == 0 else "hard", seed, 8, small=True))
+        profile = "d435i" if seed % 2 == 0 else "hard"
+        case = (make_synthetic_case(profile, seed, 15) if a.coverage_source == "synthetic"
+                else make_case(profile, seed, 8, small=True))
+        r = run_case(case)
+        r["source"] = a.coverage_source
         cover.append(r)
+        print(f"coverage run {len(cover)}: {profile} d2 {r['mahalanobis2']:.1f}", file=sys.stderr, flush=True)
         seed += 1
     summary = summarise(rows, cover)
+    summary["coverage"]["sources"] = {"main runs": a.source, "extra runs": a.coverage_source,
+                                      "n_main": len(rows), "n_extra": len(cover) - len(rows)}
     atomic_write_json(RESULTS, {"summary": summary, "runs": rows, "coverage_runs": cover[len(rows):],
                                 "quick": quick, "source": a.source,
                                 "note": "timings on a shared 2-core machine are noisy"})

@@ -114,12 +114,13 @@ def feasible(ik: ProbeIK, p: np.ndarray, n: np.ndarray, n_spins: int = 72) -> bo
 
 
 def choose_shift(P, Nn, scene: Scene, cm) -> tuple[np.ndarray, ProbeIK]:
-    grid = [np.array([dx, dy, dz]) for dx in np.arange(-0.4, 0.21, 0.1) for dy in (-0.1, 0.0, 0.1)
+    """The couch shift with the most collision-free targets among a region's first dozen."""
+    grid = [np.array([dx, dy, dz]) for dx in np.arange(-0.4, 0.31, 0.1) for dy in (-0.1, 0.0, 0.1)
             for dz in np.arange(-0.1, 0.41, 0.1)]
     sub = slice(0, 12)
     scored = sorted(grid, key=lambda d: (-reach_count(P[sub] + d, Nn[sub]), np.linalg.norm(d)))
     best = None
-    for d in scored[:4]:
+    for d in scored[:6]:
         ik = ProbeIK(MODEL, TOOL, cm, scene.translated(d), IKConfig())
         k = sum(feasible(ik, p + d, n) for p, n in zip(P[sub], Nn[sub]))
         if best is None or k > best[0]:
@@ -235,12 +236,13 @@ def main() -> None:
     solvers = {"ugrt": None, "vendor": vendor, "ikpy": ikpy}
     rows = {k: [] for k in solvers}
     times = {k: [] for k in solvers}
+    cpu = {k: [] for k in solvers}
     regions = {}
     for r, (P, Nn) in cands.items():
         d, ik = choose_shift(P, Nn, scene, cm)
         chosen, infeasible = [], 0
         for p, n in zip(P, Nn):
-            if len(chosen) == per_region:
+            if len(chosen) == per_region or infeasible >= 4 * per_region:
                 break
             if feasible(ik, p + d, n):
                 chosen.append((p + d, n))
@@ -250,9 +252,13 @@ def main() -> None:
                       "reach_at_phantom_placement": reach_count(P[:24], Nn[:24]) / min(24, len(P))}
         print(f"region {r}: couch shift {np.round(d, 2).tolist()} m, {len(chosen)} feasible targets "
               f"({infeasible} infeasible skipped)", flush=True)
+        if not chosen:
+            continue
         ik.solve(*chosen[0], DEFAULT_HOME_RAD)      # warm the caches (BVH, casadi) before timing
         for p, n in chosen:
+            c0 = time.process_time()
             res = ik.solve(p, n, DEFAULT_HOME_RAD)
+            cpu["ugrt"].append(time.process_time() - c0)
             times["ugrt"].append(res.time_s)
             jr = judge(ik, res.q if res.success else None, p, n)
             jr["region"] = r
@@ -262,16 +268,20 @@ def main() -> None:
                 f = solvers[name]
                 if f is None:
                     continue
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 try:
                     q = f(p, n)
                 except Exception:
                     q = None
                 times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
                 jr = judge(ik, q, p, n)
                 jr["region"] = r
                 rows[name].append(jr)
     summary = {k: summarize(rows[k], times[k]) for k in solvers if rows[k]}
+    for k in summary:
+        summary[k]["cpu_median_ms"] = float(np.median(cpu[k]) * 1e3)
+        summary[k]["cpu_p95_ms"] = float(np.percentile(cpu[k], 95) * 1e3)
     per_region = {k: {r: summarize([x for x in rows[k] if x["region"] == r],
                                    [t for x, t in zip(rows[k], times[k]) if x["region"] == r])["success"]
                       for r in regions} for k in summary}
@@ -280,20 +290,22 @@ def main() -> None:
               "targets": {"pos_tol_mm": POS_TOL_M * 1e3, "axis_tol_deg": AXIS_TOL_DEG, "clearance_mm": 20.0},
               "regions": regions, "summary": summary, "success_by_region": per_region,
               "ugrt_false_claims": false_claims, "wall_s": time.perf_counter() - t_start,
+              "load_average": list(os.getloadavg()),
               "note": "timing on a shared 2-core machine: noisy; success judged by one independent check"}
     out = atomic_write_json(ROOT / "results" / "ik.json", result)
     print()
     print(f"{'solver':8s} {'n':>4s} {'success':>8s} {'pose ok':>8s} {'pos max mm':>10s} {'axis max':>9s} "
-          f"{'clr min mm':>10s} {'collide':>7s} {'t med ms':>8s} {'t p95 ms':>8s}")
+          f"{'clr min mm':>10s} {'collide':>7s} {'t med ms':>8s} {'t p95 ms':>8s} {'cpu med':>7s} {'cpu p95':>7s}")
     for k, s in summary.items():
         print(f"{k:8s} {s['n']:4d} {s['success'] * 100:7.1f}% {s['pose_ok'] * 100:7.1f}% {s['pos_err_max_mm']:10.4f} "
               f"{s['axis_err_max_deg']:9.3f} {s['clearance_min_mm']:10.1f} {s['collisions']:7d} "
-              f"{s['time_median_ms']:8.1f} {s['time_p95_ms']:8.1f}")
+              f"{s['time_median_ms']:8.1f} {s['time_p95_ms']:8.1f} {s['cpu_median_ms']:7.1f} {s['cpu_p95_ms']:7.1f}")
     print("success by region:", {k: {r: f"{v * 100:.1f}%" for r, v in d.items()} for k, d in per_region.items()})
     print(f"ugrt answers claimed ok but failing the independent check: {false_claims}")
     print("reach at the phantom's own placement (closed form, no collisions):",
           {r: f"{v['reach_at_phantom_placement'] * 100:.0f}%" for r, v in regions.items()})
-    print(f"wrote {out} ({result['wall_s']:.0f} s; timing on a shared machine is noisy)")
+    print(f"wrote {out} ({result['wall_s']:.0f} s; load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cores: wall-clock times are inflated, CPU times less so)")
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ from .io import FormatError, atomic_write_bytes, atomic_write_json
 from .markups import Markup, write_mrk_json
 from .phantom_body import BodyModel, make_body
 from .phantom_board import BoardPlate
-from .phantom_camera import (ColourNoise, DepthNoise, Scene, Surface, edge_mask, expose, measure_depth,
+from .phantom_camera import (ColourNoise, DepthNoise, Scene, Surface, dot3, edge_mask, expose, measure_depth,
                              pixel_rays, shade)
 from .phantom_ct import LABEL_NAMES, build_ct, write_nifti
 from .phantom_stations import (Obstacles, ViewTarget, calib_stations_eye_in_hand, calib_stations_eye_to_hand,
@@ -188,16 +188,9 @@ def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None,
     scene = Scene(surfaces)
     markers_base = np.array([apply_T(T_base_body, m.p_body[None])[0] for m in body.markers])
     T_body_base = inv_T(T_base_body)
-    margin = 0.03
 
     def inside(p_base: np.ndarray) -> np.ndarray:
-        p = apply_T(T_body_base, np.atleast_2d(p_base))
-        phi = np.arctan2(p[:, 0], -p[:, 1])
-        r = body.radius(phi, np.clip(p[:, 2], -body.half_length_m, body.half_length_m))
-        in_body = (np.hypot(p[:, 0], p[:, 1]) < r + margin) & (np.abs(p[:, 2]) < body.half_length_m + margin)
-        below_couch_top = (p[:, 1] > body.back_y_m - margin) & (np.abs(p[:, 0]) < body.couch_half_width_m + margin) & \
-            (np.abs(p[:, 2]) < body.couch_half_length_m + margin)
-        return in_body | below_couch_top
+        return body.inside(apply_T(T_body_base, np.atleast_2d(p_base)), 0.03)
 
     return World(body, T_base_body, T_base_ct, scene, 0, markers_base, Obstacles(inside), intrinsics)
 
@@ -250,7 +243,7 @@ def _render(world: World, plate: BoardPlate | None, T_base_cam: np.ndarray, rays
             hit.z_m = np.where(on_board, z_board, hit.z_m)
             n_cam = -(inv_T(T_base_cam)[:3, :3] @ plate.T_base_board[:3, 2])  # the printed face's normal
             hit.normal_cam[on_board] = n_cam
-            hit.cos_incidence[on_board] = np.abs(rays.unit[on_board] @ n_cam)
+            hit.cos_incidence[on_board] = np.abs(dot3(rays.unit[on_board], n_cam))
             hit.material[on_board] = -2
             grey = plate.render_albedo(T_base_cam, rays, on_board)
             albedo[on_board] = grey[on_board][:, None]
@@ -338,9 +331,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     if cfg.n_views > 0 and cfg.mount == "eye-in-hand":
         targets = []
         for reg in body.regions:
-            p = apply_T(world.T_base_body, body.surface_point(reg.phi_rad, reg.z_m)[None])[0]
-            n = world.T_base_body[:3, :3] @ body.normal(reg.phi_rad, reg.z_m)
-            targets.append(ViewTarget(reg.id, p, n))
+            p_body, n_body = body.region_point(reg)
+            targets.append(ViewTarget(reg.id, apply_T(world.T_base_body, p_body[None])[0],
+                                      world.T_base_body[:3, :3] @ n_body))
 
         def visible(T_base_cam, point):
             v = point - T_base_cam[:3, 3]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from .phantom_camera import dot3
 from .session import BoardSpec
 
 TEXELS_PER_M = 10000.0  # 10 texels per mm
@@ -62,11 +63,11 @@ class BoardPlate:
         """Depth z (inf on miss) and nominal board coordinates (..., 2) of rays (..., 3) with z = 1."""
         T_board_cam = np.linalg.inv(self.T_base_board) @ T_base_cam
         R, t = T_board_cam[:3, :3], T_board_cam[:3, 3]
-        dz = rays_cam @ R[2]
+        dz = dot3(rays_cam, R[2])
         with np.errstate(divide="ignore", invalid="ignore"):
             lam = -t[2] / dz
-        x = (t[0] + lam * (rays_cam @ R[0])) / self.print_scale
-        y = (t[1] + lam * (rays_cam @ R[1])) / self.print_scale
+        x = (t[0] + lam * dot3(rays_cam, R[0])) / self.print_scale
+        y = (t[1] + lam * dot3(rays_cam, R[1])) / self.print_scale
         w, h = self.size_m
         inside = (lam > 0) & (dz > 0) & (x >= -MARGIN_M) & (x <= w + MARGIN_M) & (y >= -MARGIN_M) & (y <= h + MARGIN_M)
         return np.where(inside, lam, np.inf), np.stack([x, y], -1)  # dz > 0: the printed face is seen

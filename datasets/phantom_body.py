@@ -193,6 +193,21 @@ class BodyModel:
         return box_mesh([-self.couch_half_width_m, y0, -self.couch_half_length_m],
                         [self.couch_half_width_m, y1, self.couch_half_length_m])
 
+    def region_point(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
+        """Centre of a region on the skin and its outward normal (body frame)."""
+        return self.surface_point(region.phi_rad, region.z_m), self.normal(region.phi_rad, region.z_m)
+
+    def inside(self, p: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """Points (N,3, body frame) within `margin_m` of the body or the couch top (for arm clearance)."""
+        phi = np.arctan2(p[:, 0], -p[:, 1])
+        r = self.radius(phi, np.clip(p[:, 2], -self.half_length_m, self.half_length_m))
+        in_body = (np.hypot(p[:, 0], p[:, 1]) < r + margin_m) & (np.abs(p[:, 2]) < self.half_length_m + margin_m)
+        return in_body | self.on_couch(p, margin_m)
+
+    def on_couch(self, p: np.ndarray, margin_m: float) -> np.ndarray:
+        return (p[:, 1] > self.back_y_m - margin_m) & (np.abs(p[:, 0]) < self.couch_half_width_m + margin_m) & \
+            (np.abs(p[:, 2]) < self.couch_half_length_m + margin_m)
+
     # ---- volumes --------------------------------------------------------------------------
 
     def all_ellipsoids(self) -> list[Ellipsoid]:

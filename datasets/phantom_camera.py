@@ -27,6 +27,15 @@ SUBPIXEL = 0.08
 MIN_Z_M, MAX_Z_M = 0.2, 3.0
 
 
+def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """v @ R.T for (..., 3) arrays, elementwise: BLAS threads on a loaded 2-core machine cost more than they give."""
+    return v[..., 0:1] * R[:, 0] + v[..., 1:2] * R[:, 1] + v[..., 2:3] * R[:, 2]
+
+
+def dot3(v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    return v[..., 0] * a[0] + v[..., 1] * a[1] + v[..., 2] * a[2]
+
+
 def depth_sigma_m(z: np.ndarray, subpixel: float = SUBPIXEL, f_ir: float = F_IR_PX, baseline: float = BASELINE_M):
     """RMS depth noise of the D435i at depth z (m)."""
     return np.asarray(z) ** 2 * subpixel / (f_ir * baseline)
@@ -84,7 +93,7 @@ class Hit:
     def points_base(self, mask: np.ndarray) -> np.ndarray:
         """Hit points (N,3) in the base frame at the pixels in `mask`."""
         p_cam = self.rays_cam[mask] * self.z_m[mask][:, None]
-        return p_cam @ self.T_base_cam[:3, :3].T + self.T_base_cam[:3, 3]
+        return rotate(p_cam, self.T_base_cam[:3, :3]) + self.T_base_cam[:3, 3]
 
 
 @dataclass
@@ -113,13 +122,13 @@ class Scene:
         R, t = T_base_cam[:3, :3], T_base_cam[:3, 3]
         rays = np.empty((H * W, 6), np.float32)
         rays[:, :3] = t
-        rays[:, 3:] = rays_cam.reshape(-1, 3) @ R.T
+        rays[:, 3:] = rotate(rays_cam.reshape(-1, 3), R)
         ans = self.raycaster().cast_rays(o3d.core.Tensor(rays))
         t_hit = ans["t_hit"].numpy()  # in units of the ray (z = 1): the depth itself
         gid = ans["geometry_ids"].numpy().astype(np.int32)
         miss = ~np.isfinite(t_hit)
         gid[miss] = -1
-        n_cam = ans["primitive_normals"].numpy() @ R.astype(np.float32)
+        n_cam = rotate(ans["primitive_normals"].numpy(), R.T.astype(np.float32))
         dot = np.einsum("ij,ij->i", n_cam, unit.reshape(-1, 3))
         n_cam *= -np.sign(dot)[:, None]
         cosi = np.abs(dot)
@@ -150,23 +159,25 @@ def measure_depth(hit: Hit, noise: DepthNoise, rng: np.random.Generator,
                   static: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """One noisy depth frame (m, float64, 0 = no data) from a ray-cast hit; call once per burst frame.
 
-    `static` = edge_mask(hit.z_m) may be passed in to share it across a burst.
+    `static` = edge_mask(hit.z_m) may be passed in to share it across a burst. Random draws are
+    float32 (their resolution is far below the noise); the depth itself stays float64.
     """
     z = hit.z_m
     valid = np.isfinite(z) & (z > MIN_Z_M) & (z < MAX_Z_M)
     zt = np.where(valid, z, 0.0)
     out = noise.scale * zt + noise.offset_m
+    shape = z.shape
     if noise.subpixel > 0:
-        out = out + rng.standard_normal(z.shape) * depth_sigma_m(zt, noise.subpixel)
+        out += rng.standard_normal(shape, dtype=np.float32) * depth_sigma_m(zt, noise.subpixel)
     if noise.dropouts:
-        u = rng.random(z.shape)
-        p_drop = 1.0 - np.clip((hit.cos_incidence - np.cos(np.radians(84))) /
-                               (np.cos(np.radians(70)) - np.cos(np.radians(84))), 0.0, 1.0)
-        valid &= u >= p_drop
+        p_keep = np.clip((hit.cos_incidence - np.cos(np.radians(84))) /
+                         (np.cos(np.radians(70)) - np.cos(np.radians(84))), 0.0, 1.0)
+        valid &= rng.random(shape, dtype=np.float32) < p_keep
         edge, z_far = static if static is not None else edge_mask(z, noise.edge_jump_m)
-        u2 = rng.random(z.shape)
-        fly = edge & (u2 < 0.3) & np.isfinite(z_far) & (z_far < MAX_Z_M)
-        out = np.where(fly, out + rng.random(z.shape) * (noise.scale * z_far - out), out)
+        u2 = rng.random(shape, dtype=np.float32)
+        fly = edge & (u2 < 0.3) & (z_far < MAX_Z_M)
+        if fly.any():
+            out[fly] += rng.random(int(fly.sum()), dtype=np.float32) * (noise.scale * z_far[fly] - out[fly])
         valid &= ~(edge & (u2 >= 0.3) & (u2 < 0.7))
     return np.where(valid, out, 0.0)
 
@@ -195,10 +206,10 @@ def shade(hit: Hit, scene: Scene, albedo_override: np.ndarray | None = None) -> 
 
 def expose(radiance: np.ndarray, cn: ColourNoise, rng: np.random.Generator) -> np.ndarray:
     """Radiance -> 8-bit BGR: gain, gamma, blur, sensor noise, quantisation."""
-    img = np.clip(radiance * cn.exposure, 0.0, 1.0) ** cn.gamma
+    img = np.clip(radiance.astype(np.float32) * np.float32(cn.exposure), 0.0, 1.0) ** np.float32(cn.gamma)
     if cn.blur_px > 0:
-        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), cn.blur_px)
-    img = img * 255.0
+        img = cv2.GaussianBlur(img, (0, 0), cn.blur_px)
+    img *= np.float32(255.0)
     if cn.sigma > 0:
-        img = img + rng.standard_normal(img.shape).astype(np.float32) * cn.sigma
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cn.sigma)
     return np.clip(np.round(img), 0, 255).astype(np.uint8)

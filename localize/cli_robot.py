@@ -48,18 +48,20 @@ def move_cmd(
     skip_refused: bool = typer.Option(False, "--skip-refused", help="move through the planned targets only"),
 ) -> None:
     """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm."""
+    from ..robot.drivers import connect_arm
     from ..robot.motion import execute_plan
     from ..robot.plan import read_plan
-    from ..robot.realman import RealmanAddress, RealmanArm
+    from ..robot.realman import RealmanAddress
     from ..robot.safety import SafetyGates
 
     plan = read_plan(plan_file)
-    RealmanAddress.parse(robot)    # a bad URI fails before anything else
+    if robot.startswith("realman://"):
+        RealmanAddress.parse(robot)    # a bad URI fails before anything else
     gates = SafetyGates(allow_refused_targets=skip_refused)
     if not execute:
         execute_plan(plan, None, gates, execute=False, out=console.print, dwell_s=dwell_s)
         return
-    arm = RealmanArm.connect(robot)
+    arm = connect_arm(robot)
     try:
         execute_plan(plan, arm, gates, execute=True, out=console.print, dwell_s=dwell_s)
     finally:

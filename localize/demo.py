@@ -85,12 +85,20 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
 
     t = time.perf_counter()
     stage("evaluation")
-    ev = evaluate_session(session, read_truth(ph.truth_dir), cal, EvalConfig(seed=seed), lc, full=loc,
-                          progress=stage)
+    truth = read_truth(ph.truth_dir)
+    ev = evaluate_session(session, truth, cal, EvalConfig(seed=seed), lc, full=loc, progress=stage, graph=run.graph)
     atomic_write_json(out_dir / "evaluation.json", ev.to_json())
     plot_errors(out_dir, ev)
     plot_model(out_dir / "model.png", loc)
     lap("evaluation", t)
+
+    from .visualize import rerun_available, write_rrd
+    if rerun_available():   # the optional viz extra: a recording of the run for the rerun viewer
+        t = time.perf_counter()
+        stage("rerun recording")
+        rrd = write_rrd(out_dir / "run.rrd", loc, plan, session, truth)
+        say(f"rerun recording: {rrd} (open with `rerun {rrd}`)")
+        lap("recording", t)
     timing["total"] = float(sum(timing.values()))
     extra = "## Timing (s)\n\n| stage | s |\n|---|---|\n" + "\n".join(
         f"| {k} | {v:.2f} |" for k, v in timing.items()) + "\n"

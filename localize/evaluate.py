@@ -78,13 +78,14 @@ def view_subsets(view_ids: list[int], n: int, size: int | None, rng: np.random.G
 
 def evaluate_session(session: Session, truth: Truth, calibration: Calibration, config: EvalConfig | None = None,
                      loc_config: LocalizeConfig | None = None, full: Localization | None = None,
-                     progress: Progress | None = None) -> Evaluation:
+                     progress: Progress | None = None, graph=None) -> Evaluation:
+    """`graph`: the calibration's CalibrationGraph, so every repeat localisation is a joint solve too."""
     cfg = config or EvalConfig()
     lc = loc_config or LocalizeConfig()
     rng = np.random.default_rng(cfg.seed)
     truth_by_name = {t.name: t for t in truth.targets}
     if full is None:
-        full = localize_session(session, calibration, lc)
+        full = localize_session(session, calibration, lc, graph=graph)
     ct_model = full.registration.ct_model
 
     subsets = view_subsets([v.id for v in session.views], cfg.n_repeat, cfg.subset_size, rng)
@@ -95,7 +96,7 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
             progress(f"repeat positioning {k + 1}/{len(subsets)}")
         sub_cfg = LocalizeConfig(**{**lc.__dict__, "view_ids": ids})
         try:
-            loc = localize_session(session, calibration, sub_cfg, ct_model=ct_model)
+            loc = localize_session(session, calibration, sub_cfg, ct_model=ct_model, graph=graph)
         except Exception as e:  # a failed localisation is a result of the protocol, not a crash
             rows.append({"run": k, "views": ids, "failed": str(e)})
             continue

@@ -82,6 +82,20 @@ def subset_views(session: Session, view_ids: list[int] | None) -> Session:
     return s
 
 
+def copy_graph(cg):
+    """A CalibrationGraph whose factor list and values are independent of `cg` (factors are shared, immutable)."""
+    if cg is None:
+        return None
+    import gtsam
+
+    out = copy.copy(cg)
+    out.graph = gtsam.NonlinearFactorGraph(cg.graph)
+    out.values = gtsam.Values(cg.values)
+    out.reprojection = dict(cg.reprojection)
+    out.depth = dict(cg.depth)
+    return out
+
+
 def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
     """Skin targets: the given markups file, else the CT's own (markups or the skin above the tumour)."""
     if markups_path is not None:
@@ -96,6 +110,7 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     cfg = config or LocalizeConfig()
     t0 = time.perf_counter()
     s = subset_views(session, cfg.view_ids)
+    graph = copy_graph(graph)   # the scan's surface factors must not leak into the caller's calibration graph
     reg = register_session(s, calibration, cfg.registration, progress=progress, ct_model=ct_model, graph=graph)
     t_reg = time.perf_counter() - t0
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor
 from ..robot.planner import PlannerConfig, plan_targets
+from ..robot.errors import SafetyError
 from ..robot.safety import SafetyGates, check_plan
 from .pipeline import Localization
 
@@ -42,6 +43,9 @@ def plan_localization(loc: Localization, T_flange_probe: np.ndarray, gates: Safe
     The scene for collisions is today's stitched body surface: what the arm can actually hit.
     Raises SafetyError (nothing is written) when a gate fails.
     """
+    reg = loc.registration
+    if not reg.converged:   # a failed registration (raise_on_failure=False) never reaches the IK
+        raise SafetyError(f"registration failed, refusing to plan: {reg.failure or 'not converged'}")
     plan = localization_to_plan(loc, T_flange_probe, robot)
     plan = plan_targets(plan, loc.registration.body_cloud_base, planner, q_current)
     check_plan(plan, gates)

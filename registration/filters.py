@@ -98,8 +98,8 @@ def remove_couch(cloud: Cloud, up: np.ndarray = np.array([0.0, 0.0, 1.0]), dista
             continue
         h = pts @ n + d
         above = h > margin_m
-        below = h < -margin_m
-        if below.sum() <= 0.05 * above.sum():
+        below = h < -(distance_m + margin_m)   # couch sides, legs, floor: a few; a body under a plane: many
+        if below.sum() <= 0.12 * above.sum():
             return cloud.select(above), np.array([*n, d])
         rest[idx[np.asarray(inl, dtype=int)]] = False
     return cloud, None

@@ -39,7 +39,7 @@ class RegistrationConfig:
     dbscan_eps_m: float = 0.008
     view_voxel_m: float = 0.002
     pixel_stride: int = 2                # every 2nd pixel: 0.6 mm at 0.4 m is finer than the voxels anyway
-    z_range_m: tuple[float, float] = (0.15, 1.2)
+    z_range_m: tuple[float, float] = (0.15, 0.9)    # the body is at 0.3-0.6 m; drops the floor
     workspace_lo_base: tuple[float, float, float] | None = None   # optional crop box in the base frame
     workspace_hi_base: tuple[float, float, float] | None = None
     up_base: tuple[float, float, float] = (0.0, 0.0, 1.0)
@@ -193,17 +193,20 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     body = st.cloud_base
     plane = None
     if cfg.remove_couch:
-        body, plane = remove_couch(body, up)
+        # the plane is found on a coarse copy (it is big and flat) and cut from the full cloud
+        _, plane = remove_couch(voxel_down(body, 0.006), up)
         if plane is None:
             warnings.append("no couch plane found: kept every point")
-    body = _cut(body, np.eye(4), None, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.0)
+    body = _cut(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
     if cfg.dbscan and len(body) > 50:
-        body = dbscan_largest(voxel_down(body, 0.003), cfg.dbscan_eps_m, 8)
+        coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5)
+        from scipy.spatial import cKDTree
+        body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006)[0]))
     clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
     if cfg.dbscan:
         from scipy.spatial import cKDTree
-        tree = cKDTree(body.points)
-        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.005)[0]))
+        tree = cKDTree(voxel_down(body, 0.004).points)
+        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.006)[0]))
                   for c, T in zip(clouds, st.T_base_cam)]
     if len(body) < 200:
         raise DegenerateError(f"only {len(body)} body points after filtering: is the body in view?")

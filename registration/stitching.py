@@ -29,9 +29,9 @@ reg = o3d.pipelines.registration
 class StitchConfig:
     method: str = "kiss"                 # "kiss" or "fpfh" (paper baseline) or "none" (FK only)
     map_voxel_m: float = 0.003
-    max_points_per_voxel: int = 4
+    max_points_per_voxel: int = 1
     max_distance_m: float = 100.0        # kiss-icp prunes map points this far from the sensor: never here
-    source_voxel_m: float = 0.005
+    source_voxel_m: float = 0.006
     max_correspondence_m: float = 0.015
     kernel_m: float = 0.002
     max_iterations: int = 100
@@ -39,7 +39,7 @@ class StitchConfig:
     max_threads: int = 1
     max_correction_m: float = 0.02
     max_correction_deg: float = 5.0
-    output_voxel_m: float = 0.0015       # merged body cloud
+    output_voxel_m: float = 0.0025       # merged body cloud
     fpfh_voxel_m: float = 0.005          # baseline only
 
 

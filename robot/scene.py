@@ -30,6 +30,7 @@ class Scene:
     triangles: np.ndarray | None = None  # (F,3) vertex indices for a mesh scene
     source: str = ""
     ik_normals_base: np.ndarray | None = None  # (M,3) outward normals of the IK points, when known
+    ik_voxel_m: float = 0.01
 
     def __post_init__(self):
         self._ik_tree = cKDTree(self.ik_points_base)
@@ -46,9 +47,9 @@ class Scene:
             raise FormatError(source or "scene", None, "the scene has no (finite) points")
         N = None if normals_base is None else np.asarray(normals_base, dtype=float).reshape(-1, 3)
         if N is None:
-            return cls(P, None, voxel_downsample(P, ik_voxel_m), None, source)
+            return cls(P, None, voxel_downsample(P, ik_voxel_m), None, source, None, ik_voxel_m)
         ik_P, ik_N = voxel_downsample(P, ik_voxel_m, N)
-        return cls(P, N, ik_P, None, source, ik_N)
+        return cls(P, N, ik_P, None, source, ik_N, ik_voxel_m)
 
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, triangles: np.ndarray, ik_voxel_m: float = 0.01,
@@ -58,13 +59,13 @@ class Scene:
         samples, sample_normals = sample_mesh(V, F, spacing_m=ik_voxel_m / 2)
         ik_P, ik_N = voxel_downsample(np.vstack([V, samples]), ik_voxel_m,
                                       np.vstack([vertex_normals(V, F), sample_normals]))
-        return cls(V, None, ik_P, F, source, ik_N)
+        return cls(V, None, ik_P, F, source, ik_N, ik_voxel_m)
 
     def translated(self, d_m: np.ndarray) -> "Scene":
         """The same scene moved by d (a couch shift), without re-sampling."""
         d = np.asarray(d_m, dtype=float).reshape(3)
         return Scene(self.points_base + d, self.normals_base, self.ik_points_base + d, self.triangles,
-                     self.source, self.ik_normals_base)
+                     self.source, self.ik_normals_base, self.ik_voxel_m)
 
     # ---- queries -----------------------------------------------------------------------
 
@@ -125,28 +126,36 @@ class Scene:
 
     def _mesh_clearances(self, segments: np.ndarray, radii_m: np.ndarray, coarse_m: float = 0.01,
                          fine_m: float = 0.0005, watch_m: float = 0.05) -> np.ndarray:
-        """Exact point-to-triangle distances along each capsule axis, coarse then fine.
+        """Exact point-to-triangle distances where they matter, bounds elsewhere.
 
-        The distance to a surface is 1-Lipschitz along the axis, so between coarse samples it can
-        dip at most half a step below them: every window that could hold a minimum within
-        `watch_m` of the capsule radius is searched again at `fine_m`.
+        Coarse pass: axis samples every `coarse_m` against the down-sampled points, which are
+        within `cover` of every surface point, so the surface is no nearer than d - cover. The
+        distance is 1-Lipschitz along the axis: around every coarse local minimum whose bound
+        comes within `watch_m` of the capsule radius, the axis is searched again at `fine_m`
+        with exact (Open3D) signed distances; so are samples that look inside. A capsule with no
+        such window reports its bound (it is more than `watch_m` clear anyway).
         """
+        cover = self.ik_voxel_m * np.sqrt(3.0)
         L = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
         n = np.maximum(2, np.ceil(L / coarse_m).astype(int) + 1)
         ts = [np.linspace(0, 1, k) for k in n]
-        signed = self._signed_distances(np.concatenate([s[0] + t[:, None] * (s[1] - s[0]) for s, t in zip(segments, ts)]))
-        parts = np.split(signed, np.cumsum(n)[:-1])
+        X = np.concatenate([s[0] + t[:, None] * (s[1] - s[0]) for s, t in zip(segments, ts)])
+        d_ik, idx = self._ik_tree.query(X)
+        behind = np.zeros(len(X), bool)
+        if self.ik_normals_base is not None:
+            behind = np.einsum("ij,ij->i", X - self.ik_points_base[idx], self.ik_normals_base[idx]) < 0
+        parts = np.split(d_ik - cover, np.cumsum(n)[:-1])
+        behind_parts = np.split(behind, np.cumsum(n)[:-1])
         out = np.empty(len(segments))
+        rest = np.empty(len(segments))      # the bound over the samples no window covers
         fine_X, fine_owner = [], []
-        for i, (seg, t, d, r) in enumerate(zip(segments, ts, parts, radii_m)):
-            if np.any(d < 0):
-                out[i] = d[d < 0].min() - r      # inside: the deepest sample
-                continue
-            out[i] = d.min() - r
+        for i, (seg, t, lb, bh, r) in enumerate(zip(segments, ts, parts, behind_parts, radii_m)):
+            out[i] = max(lb.min(), 0.0) - r
             step = L[i] / (len(t) - 1)
-            # Windows around coarse local minima that could hold the capsule's true minimum.
-            local = (d <= np.r_[np.inf, d[:-1]]) & (d <= np.r_[d[1:], np.inf])
-            cand = local & (d - step <= d.min()) & (d - 0.5 * step - r < watch_m)
+            local = (lb <= np.r_[np.inf, lb[:-1]]) & (lb <= np.r_[lb[1:], np.inf])
+            cand = (local & (lb - 0.5 * step - r < watch_m)) | bh
+            covered = cand | np.r_[cand[1:], False] | np.r_[False, cand[:-1]]
+            rest[i] = max(lb[~covered].min(), 0.0) if np.any(~covered) else np.inf
             for k in np.nonzero(cand)[0]:
                 tf = np.linspace(max(t[k] - 1.0 / (len(t) - 1), 0), min(t[k] + 1.0 / (len(t) - 1), 1),
                                  max(3, int(np.ceil(2 * step / fine_m)) + 1))
@@ -156,8 +165,9 @@ class Scene:
             d_f = self._signed_distances(np.concatenate(fine_X))
             owner = np.concatenate(fine_owner)
             for i in np.unique(owner):
-                if out[i] + radii_m[i] >= 0:
-                    out[i] = min(out[i], d_f[owner == i].min() - radii_m[i])
+                di = d_f[owner == i]
+                # Exact values replace the bound; inside (negative) wins outright.
+                out[i] = (di[di < 0].min() if np.any(di < 0) else min(di.min(), rest[i])) - radii_m[i]
         return out
 
     def _signed_distances(self, X: np.ndarray) -> np.ndarray:

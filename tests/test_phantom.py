@@ -78,10 +78,10 @@ def test_ct_body_label_surface_within_one_voxel(world):
     verts, _, _, _ = marching_cubes(body_mask, 0.5, spacing=tuple(grid.spacing_m[::-1]))
     p_ct = verts[:, ::-1] + grid.origin_ct_m
     body = make_body(np.random.default_rng(np.random.SeedSequence(SEED).spawn(10)[0]), CFG.markers_per_region)
-    V, F = body.skin_mesh(n_phi=2048, dz_m=0.0005)
+    V, F = body.skin_mesh(n_phi=1024, dz_m=0.001)  # chord error of a few um
     rc = o3d.t.geometry.RaycastingScene()
     rc.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    p_body = (p_ct - body.c_ct)[::7]
+    p_body = (p_ct - body.c_ct)[::5]
     d = rc.compute_distance(o3d.core.Tensor(p_body.astype(np.float32))).numpy()
     voxel = grid.spacing_m.max()
     assert np.percentile(d, 99) < voxel and np.median(d) < grid.spacing_m.min()

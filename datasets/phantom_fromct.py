@@ -1,0 +1,164 @@
+"""`--from-ct`: the phantom world built around a given CT volume (or a body label map).
+
+The CT is assumed axial, patient supine head first (LPS: x left, y posterior, z superior), as
+planning CTs are. The body is the largest connected component of `labels > 0` (with --labels)
+or of `HU > -400` with the couch cut away (rows posterior of the body's flat back are dropped
+by a morphological opening that removes the thin couch shell); the camera's surface is the
+marching-cubes mesh of that body at the CT's full resolution (sub-voxel, from the HU values when
+there are no labels), so the rendered skin is as fine as the data allows.
+
+Regions are found on that mesh the way the analytic body defines them: the skin point whose
+outward normal is nearest to the directions phi = 0 (1, anterior, upper half), +45 deg (2),
+-40 deg (3) and +90 deg (4, left flank), each in its own band of z and near the band's middle; markers ring each centre at
+18 mm. The tumour is the centroid of the smallest non-body label when labels are given, else a
+point 6 cm under the region-1 centre. The couch of the room is a box under the body's back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .io import FormatError, atomic_write_json
+from .phantom_body import Ellipsoid, Marker, Region, box_mesh
+from .phantom_ct import CTGrid, read_volume, write_nifti
+
+
+@dataclass
+class MeshBody:
+    """A measured body with the interface of `BodyModel` that the phantom world uses."""
+
+    V_body: np.ndarray
+    F: np.ndarray
+    N_body: np.ndarray            # per-vertex outward normals
+    c_ct: np.ndarray
+    regions: tuple[Region, ...]
+    region_points: dict[int, tuple[np.ndarray, np.ndarray]]
+    tumour: Ellipsoid
+    markers: list[Marker] = field(default_factory=list)
+    back_y_m: float = 0.1
+    half_length_m: float = 0.15
+    couch_top_thickness_m: float = 0.05
+    couch_half_width_m: float = 0.26
+    couch_half_length_m: float = 0.60
+
+    def skin_mesh(self, **_) -> tuple[np.ndarray, np.ndarray]:
+        return self.V_body, self.F
+
+    def couch_box(self) -> tuple[np.ndarray, np.ndarray]:
+        return box_mesh([-self.couch_half_width_m, self.back_y_m, -self.couch_half_length_m],
+                        [self.couch_half_width_m, self.back_y_m + self.couch_top_thickness_m, self.couch_half_length_m])
+
+    def region_point(self, region: Region) -> tuple[np.ndarray, np.ndarray]:
+        return self.region_points[region.id]
+
+    def inside(self, p: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """Conservative clearance test: the body's bounding box (grown by the margin) or the couch."""
+        lo, hi = self.V_body.min(0) - margin_m, self.V_body.max(0) + margin_m
+        in_box = np.all((p >= lo) & (p <= hi), axis=1)
+        couch = (p[:, 1] > self.back_y_m - margin_m) & (np.abs(p[:, 0]) < self.couch_half_width_m + margin_m) & \
+            (np.abs(p[:, 2]) < self.couch_half_length_m + margin_m)
+        return in_box | couch
+
+
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    from scipy import ndimage
+
+    lab, n = ndimage.label(mask)
+    if n == 0:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes))
+
+
+def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    tri = V[F]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    N = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(N, F[:, k], fn)
+    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+
+
+def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generator, markers_per_region: int = 3) -> MeshBody:
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    ct_path = Path(ct_path)
+    if labels_path is not None:
+        lab, grid = read_volume(labels_path)
+        mask = _largest_component(lab > 0)
+        field_zyx, level = ndimage.gaussian_filter(mask.astype(np.float32), 0.5), 0.5
+        small = [v for v in np.unique(lab) if v > 1]
+    else:
+        hu, grid = read_volume(ct_path)
+        lab = None
+        raw = hu > -400
+        # the couch shell is a few voxels thin: an opening removes it before picking the body
+        mask = _largest_component(ndimage.binary_opening(raw, np.ones((1, 5, 5), bool)))
+        mask = ndimage.binary_dilation(mask, np.ones((3, 3, 3), bool)) & raw
+        field_zyx = np.where(ndimage.binary_dilation(mask, iterations=2), hu.astype(np.float32), -1000.0)
+        level, small = -400.0, []
+    if mask.sum() < 1000:
+        raise FormatError(labels_path or ct_path, None, "no body found (expected labels > 0 or HU > -400)")
+    verts, faces, _, _ = marching_cubes(field_zyx, level, spacing=tuple(grid.spacing_m[::-1]))
+    p_ct = verts[:, ::-1] + grid.origin_ct_m
+    # body frame: CT axes, origin at the body's centre (bounding box middle in x, z; centroid in y)
+    c_ct = np.array([(p_ct[:, 0].min() + p_ct[:, 0].max()) / 2, p_ct[:, 1].mean(), (p_ct[:, 2].min() + p_ct[:, 2].max()) / 2])
+    V = p_ct - c_ct
+    F = faces[:, ::-1].astype(np.int64)  # (z,y,x) -> (x,y,z) swaps handedness: keep normals outward
+    N = _vertex_normals(V, F)
+    if np.mean(np.einsum("ij,ij->i", N, V - V.mean(0))) < 0:
+        F, N = F[:, ::-1], -N
+    half_len = float((V[:, 2].max() - V[:, 2].min()) / 2)
+    deg = np.pi / 180
+    specs = [(1, "flat", 0.0, (0.1, 0.5)), (2, "concave", 45 * deg, (-0.5, -0.1)),
+             (3, "convex", -40 * deg, (-0.5, -0.1)), (4, "strongly curved", 90 * deg, (0.1, 0.5))]
+    regions, points, markers = [], {}, []
+    for rid, kind, phi, (z0, z1) in specs:
+        band = (V[:, 2] > z0 * half_len * 2 - 1e-9) & (V[:, 2] < z1 * half_len * 2 + 1e-9)
+        u = np.array([np.sin(phi), -np.cos(phi), 0.0])
+        z_mid = (z0 + z1) * half_len  # band centre (the band is given in fractions of the length)
+        score = np.where(band, N @ u + 0.2 * (V @ u) / max(np.abs(V @ u).max(), 1e-9)
+                         - 0.5 * np.abs(V[:, 2] - z_mid) / half_len, -np.inf)
+        i = int(np.argmax(score))
+        regions.append(Region(rid, kind, phi, float(V[i, 2])))
+        points[rid] = (V[i].copy(), N[i].copy())
+        for k in range(markers_per_region):
+            if k == 0:
+                j = i
+            else:
+                ang = 2 * np.pi * (k - 1) / max(markers_per_region - 1, 1) + 0.4
+                t1 = np.cross(N[i], [0, 0, 1.0])
+                t1 /= max(np.linalg.norm(t1), 1e-9)
+                t2 = np.cross(N[i], t1)
+                want = V[i] + 0.018 * (np.cos(ang) * t1 + np.sin(ang) * t2)
+                j = int(np.argmin(np.linalg.norm(V - want, axis=1)))
+            markers.append(Marker(f"R{rid}-{k + 1}", rid, V[j].copy(), N[j].copy()))
+    if lab is not None and small:
+        vols = {v: int((lab == v).sum()) for v in small}
+        v_t = min(vols, key=vols.get)
+        idx = np.argwhere(lab == v_t)[:, ::-1].mean(0)
+        t_c = grid.origin_ct_m + idx * grid.spacing_m - c_ct
+    else:
+        t_c = points[1][0] - 0.06 * points[1][1]
+    tumour = Ellipsoid("tumour", 6, tuple(t_c), (0.01, 0.01, 0.01), 0.0)
+    return MeshBody(V, F, N, c_ct, tuple(regions), points, tumour, markers,
+                    back_y_m=float(V[:, 1].max()) + 0.001, half_length_m=half_len)
+
+
+def copy_ct(ct_path: Path, labels_path: Path | None, ct_dir: Path) -> None:
+    """The given CT (and labels) into the session as NIfTI, whatever format they came in."""
+    hu, grid = read_volume(ct_path)
+    write_nifti(ct_dir / "ct.nii.gz", hu, grid)
+    if labels_path is not None:
+        lab, lgrid = read_volume(labels_path)
+        write_nifti(ct_dir / "labels.nii.gz", lab, lgrid)
+        atomic_write_json(ct_dir / "labels.json", {str(int(v)): ("background" if v == 0 else "body" if v == 1 else f"label_{int(v)}")
+                                                   for v in np.unique(lab)})
+
+
+__all__ = ["MeshBody", "body_from_ct", "copy_ct", "CTGrid"]
