@@ -170,6 +170,7 @@ def main() -> None:
     ap.add_argument("--source", choices=("phantom", "synthetic"), default="phantom",
                     help="phantom world (default) or bare rendered board views (fallback)")
     ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    ap.add_argument("--cached-only", action="store_true", help="use only phantom sessions already in the cache")
     ap.add_argument("--coverage-source", choices=("phantom", "synthetic"), default="phantom",
                     help="where the extra coverage runs come from: small phantom sessions or rendered board views")
     a = ap.parse_args()
@@ -185,6 +186,8 @@ def main() -> None:
     rows = []
     for profile in ("d435i", "hard"):
         for seed in range(n_seeds):
+            if a.cached_only and a.source == "phantom" and not (CACHE / f"{profile}_s{seed}_n{a.stations}" / "done").exists():
+                continue
             t0 = time.perf_counter()
             r = run_case(make_case(profile, seed, a.stations))
             rows.append(r)

@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before Open3D loads: OpenMP spinning on a shared machine hurts
+
 import numpy as np
 
 from ugrt.calib.result import Calibration
@@ -40,12 +42,16 @@ from ugrt.robot.transforms import apply_T, inv_T, make_T, rot_x, rot_y, rot_z
 
 CACHE = Path(os.environ.get("UGRT_BENCH_CACHE", "/tmp/ugrt-bench-cache")) / "registration"
 OUT = Path(__file__).resolve().parent / "results" / "registration.json"
+PAPER_STARTS = 3
 
 
 def session_dir(profile: str, seed: int) -> Path:
     from ugrt.datasets.phantom import PhantomConfig, make_phantom
 
     out = CACHE / f"{profile}-s{seed}"
+    t0 = time.time()
+    while out.exists() and not (out / "truth" / "truth.json").exists() and time.time() - t0 < 900:
+        time.sleep(5)  # another process is writing this session
     if not (out / "truth" / "truth.json").exists():
         try:
             make_phantom(out, PhantomConfig(seed=seed, n_stations=0, n_views=8, frames_per_view=10, noise=profile))
@@ -100,7 +106,7 @@ def run_session(profile: str, seed: int, n_starts: int, rng: np.random.Generator
         row[name] = {"tre_tumour_mm": float(tre_mm(r.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
                      "tre_targets_mm": tre_mm(r.T_base_ct, tr.T_base_ct, targets_ct).tolist() if len(targets_ct) else [],
                      "converged": bool(r.converged), "failure": r.failure, "fitness": r.fitness, "rmse_mm": 1e3 * r.rmse_m,
-                     "overlap": r.overlap, "timing_s": r.timing_s,
+                     "overlap": r.overlap, "timing_s": r.timing_s, "cpu_s": r.cpu_s,
                      "stitch_err_mm": float(np.median(view_errors_mm(stitched, T_true_cam))),
                      "fk_err_mm": float(np.median(view_errors_mm([v.T_base_flange @ cal.T_flange_cam for v in s.views], T_true_cam))),
                      "sd_tumour_mm": float(1e3 * np.sqrt(np.trace(_point_cov(r.cov_T_base_ct, r.T_base_ct, tr.tumor_ct_m))))
@@ -112,14 +118,20 @@ def run_session(profile: str, seed: int, n_starts: int, rng: np.random.Generator
     # random starts: surface registration (coarse + fine) from perturbed set-ups
     centre = tr.T_base_ct[:3, :3] @ tr.tumor_ct_m + tr.T_base_ct[:3, 3]
     starts = []
-    for _ in range(n_starts):
+    for k in range(n_starts):
         S = random_start(tr.T_base_ct, centre, rng)
+        c0 = time.process_time()
         a = align_ct_to_scan(body, ct, S, AlignConfig())
-        b = align_ct_to_scan(body, ct, S, AlignConfig.paper())
-        ea = float(tre_mm(a.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0])
-        eb = float(tre_mm(b.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0])
-        starts.append({"ugrt_tre_mm": ea, "ugrt_converged": bool(a.converged), "ugrt_s": float(sum(a.timing_s.values())),
-                       "paper_tre_mm": eb, "paper_s": float(sum(b.timing_s.values()))})
+        ca = time.process_time() - c0
+        row_s = {"ugrt_tre_mm": float(tre_mm(a.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
+                 "ugrt_converged": bool(a.converged), "ugrt_cpu_s": ca}
+        # The paper's unbounded FPFH + RANSAC ignores the start: a few runs (seeds) per session suffice.
+        if k < PAPER_STARTS:
+            c0 = time.process_time()
+            b = align_ct_to_scan(body, ct, S, dataclasses.replace(AlignConfig.paper(), seed=k))
+            row_s.update(paper_tre_mm=float(tre_mm(b.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
+                         paper_cpu_s=time.process_time() - c0)
+        starts.append(row_s)
     row["starts"] = starts
     return row
 
@@ -140,17 +152,20 @@ def summarise(rows: list[dict]) -> dict:
         for name in ("ugrt", "paper"):
             tum = np.array([r[name]["tre_tumour_mm"] for r in rs])
             tgt = np.concatenate([r[name]["tre_targets_mm"] for r in rs]) if rs else np.zeros(0)
-            stages = {}
+            stages, wall = {}, {}
             for r in rs:
-                for k, v in r[name]["timing_s"].items():
+                for k, v in r[name]["cpu_s"].items():
                     stages.setdefault(k, []).append(v)
+                for k, v in r[name]["timing_s"].items():
+                    wall.setdefault(k, []).append(v)
             d[name] = {"tre_tumour_median_mm": float(np.median(tum)), "tre_tumour_max_mm": float(np.max(tum)),
                        "tre_targets_median_mm": float(np.median(tgt)) if len(tgt) else None,
                        "tre_targets_p95_mm": float(np.percentile(tgt, 95)) if len(tgt) else None,
                        "converged": int(sum(r[name]["converged"] for r in rs)),
                        "stitch_err_median_mm": float(np.median([r[name]["stitch_err_mm"] for r in rs])),
                        "fk_err_median_mm": float(np.median([r[name]["fk_err_mm"] for r in rs])),
-                       "time_stage_median_s": {k: float(np.median(v)) for k, v in stages.items()}}
+                       "time_stage_median_s": {k: float(np.median(v)) for k, v in stages.items()},
+                       "wall_stage_median_s": {k: float(np.median(v)) for k, v in wall.items()}}
             t = d[name]["time_stage_median_s"]
             d[name]["registration_s"] = float(sum(v for k, v in t.items()
                                                   if k in ("fuse", "filter", "stitch", "coarse", "joint", "score")))
@@ -159,9 +174,10 @@ def summarise(rows: list[dict]) -> dict:
             ok_u = [s["ugrt_tre_mm"] < 2.0 and s["ugrt_converged"] for s in st]
             silent = [s["ugrt_converged"] and s["ugrt_tre_mm"] >= 2.0 for s in st]
             d["starts"] = {"n": len(st), "ugrt_success": float(np.mean(ok_u)), "ugrt_silent_failures": int(sum(silent)),
-                           "paper_success": float(np.mean([s["paper_tre_mm"] < 2.0 for s in st])),
-                           "ugrt_align_s_median": float(np.median([s["ugrt_s"] for s in st])),
-                           "paper_align_s_median": float(np.median([s["paper_s"] for s in st]))}
+                           "paper_n": int(sum("paper_tre_mm" in s for s in st)),
+                           "paper_success": float(np.mean([s["paper_tre_mm"] < 2.0 for s in st if "paper_tre_mm" in s])),
+                           "ugrt_align_cpu_s_median": float(np.median([s["ugrt_cpu_s"] for s in st])),
+                           "paper_align_cpu_s_median": float(np.median([s["paper_cpu_s"] for s in st if "paper_cpu_s" in s]))}
         d["tre_ratio_paper_over_ugrt"] = d["paper"]["tre_tumour_median_mm"] / max(d["ugrt"]["tre_tumour_median_mm"], 1e-9)
         d["stitch_speedup_kiss_vs_fpfh"] = (d["paper"]["time_stage_median_s"].get("stitch", np.nan)
                                             / max(d["ugrt"]["time_stage_median_s"].get("stitch", np.nan), 1e-9))
@@ -170,7 +186,8 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def print_table(summary: dict) -> None:
-    print("\nRegistration benchmark (phantom; timing on a shared 2-core machine is noisy)\n")
+    print("\nRegistration benchmark (phantom). Times are CPU seconds (single-threaded, OMP_NUM_THREADS=1):\n"
+          "the shared 2-core machine ran at load 10-14, so wall times were 3-6x longer and mean little.\n")
     hdr = f"{'profile':8} {'pipeline':7} {'TRE tumour med/max mm':>22} {'TRE targets med/p95 mm':>23} {'conv':>5} " \
           f"{'stitch err mm':>13} {'stitch s':>8} {'reg s':>6}"
     print(hdr)
@@ -184,13 +201,15 @@ def print_table(summary: dict) -> None:
                   f"{x['time_stage_median_s'].get('stitch', float('nan')):8.2f} {x['registration_s']:6.2f}")
         s = d.get("starts")
         if s:
-            print(f"{prof:8} random starts n={s['n']}: ugrt success {100 * s['ugrt_success']:.1f} % "
-                  f"(silent failures {s['ugrt_silent_failures']}), paper success {100 * s['paper_success']:.1f} %; "
-                  f"align s median ugrt {s['ugrt_align_s_median']:.2f}, paper {s['paper_align_s_median']:.2f}")
+            print(f"{prof:8} random starts: ugrt success {100 * s['ugrt_success']:.1f} % of {s['n']} "
+                  f"(silent failures {s['ugrt_silent_failures']}), paper success {100 * s['paper_success']:.1f} % of {s['paper_n']}; "
+                  f"align CPU s median ugrt {s['ugrt_align_cpu_s_median']:.2f}, paper {s['paper_align_cpu_s_median']:.2f}")
         print(f"{prof:8} TRE ratio paper/ugrt {d['tre_ratio_paper_over_ugrt']:.1f}x; "
               f"kiss-icp stitching {d['stitch_speedup_kiss_vs_fpfh']:.1f}x faster than pairwise FPFH+ICP")
         st = d["ugrt"]["time_stage_median_s"]
-        print(f"{prof:8} ugrt stages (median s): " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+        print(f"{prof:8} ugrt stages (median CPU s): " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+        st = d["paper"]["time_stage_median_s"]
+        print(f"{prof:8} paper stages (median CPU s): " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
     print()
 
 
@@ -200,14 +219,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--starts", type=int, default=None, help="random starts in total per profile")
     ap.add_argument("--profiles", default=None, help="comma-separated: d435i,hard")
+    ap.add_argument("--merge", nargs="*", default=None, help="only summarise these partial result files")
     a = ap.parse_args(argv)
+    if a.merge is not None:
+        rows = [r for f in a.merge for r in json.loads(Path(f).read_text())["rows"]]
+        summary = summarise(rows)
+        atomic_write_json(OUT, {"benchmark": "registration", "merged": a.merge, "summary": summary, "rows": rows,
+                                "note": "times are CPU seconds; the shared machine was heavily loaded"})
+        print_table(summary)
+        print(f"wrote {OUT}")
+        return 0
     seeds = a.seeds or (2 if a.quick else 10)
     profiles = (a.profiles or ("d435i" if a.quick else "d435i,hard")).split(",")
     total_starts = a.starts or (20 if a.quick else 200)
     per_session = int(np.ceil(total_starts / seeds))
     rng = np.random.default_rng(2024)
     rows = []
-    partial = OUT.with_name("registration.partial.json")
+    partial = OUT.with_name(f"registration.partial.{'-'.join(profiles)}.json")
     for prof in profiles:
         for seed in range(seeds):
             t = time.perf_counter()

@@ -16,7 +16,7 @@ Factors: one reprojection factor per image, one depth-plane factor per depth ima
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -223,7 +223,8 @@ def depth_residuals_sigma(cg: CalibrationGraph, values: gtsam.Values) -> dict[in
 
 
 def build_calibration_graph(observations: list[StationObservation], intrinsics: StreamIntrinsics | np.ndarray,
-                            board=None, mount: str = "eye-in-hand", config: GraphConfig | None = None) -> CalibrationGraph:
+                            board=None, mount: str = "eye-in-hand", config: GraphConfig | None = None,
+                            classical: dict[str, ClassicalRun] | None = None) -> CalibrationGraph:
     """The reprojection (+ depth) problem, initialised from the best classical method.
 
     `intrinsics` gives the pinhole [fx, fy, cx, cy] of the undistorted pixels in `observations`.
@@ -232,7 +233,8 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
     those sigmas, so covariances from `optimize()` are on the scale of the data, and its values
     are the last of these solves (itself started from the classical method), so `optimize()`
     converges in a few iterations.
-    `board` is accepted for symmetry with the pipeline (corner positions come with the observations).
+    `board` is accepted for symmetry with the pipeline (corner positions come with the observations);
+    `classical` reuses classical runs already made on the same observations.
     """
     cfg = config or GraphConfig()
     if mount not in ("eye-in-hand", "eye-to-hand"):
@@ -249,7 +251,7 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
         return cg
 
     cg = new_graph()
-    cg.classical = run_all_classical(mount, obs, k)
+    cg.classical = classical if classical is not None else run_all_classical(mount, obs, k)
     start = best_classical(cg.classical) if cfg.init_method == "best" else cg.classical[cfg.init_method]
     if start.result is None:
         raise DegenerateError(f"initial method {cfg.init_method} failed: {start.error}")

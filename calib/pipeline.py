@@ -44,6 +44,8 @@ class CalibConfig:
     depth_baseline_m: float = 0.050
     correlation_threshold: float = 0.8
     encoder_sigma_rad: float = np.deg2rad(0.005)   # a-priori joint noise; the graph rescales it from the data
+    intrinsics_refinement: str = "auto"   # "auto" (a residual test), or "config" (graph.refine_intrinsics decides)
+    intrinsics_min_variance_gain: float = 0.05
 
 
 @dataclass
@@ -212,6 +214,28 @@ def calibrate_session(session: Session, method: str = "graph", mount: str | None
     return run
 
 
+def _choose_intrinsics_refinement(obs, intr, mount, cfg: CalibConfig, warnings: list[str]):
+    """Refine [fx, fy, cx, cy] only when it explains the corners clearly better.
+
+    Four extra unknowns always lower the residual a little (by ~4 / n_residuals in variance);
+    refining them when the intrinsics file is right only adds their uncertainty to the hand-eye
+    (measured on the phantom: +0.005 deg). A factory calibration that is off shows as a much
+    larger drop (the `hard` phantom: corner sigma 0.33 -> 0.07 px).
+    """
+    import dataclasses
+    probe = build_calibration_graph(obs, intr, None, mount, dataclasses.replace(cfg.graph, refine_intrinsics=False,
+                                                                                   noise_iterations=1))
+    refined = build_calibration_graph(obs, intr, None, mount, dataclasses.replace(cfg.graph, refine_intrinsics=True,
+                                                                                     noise_iterations=1),
+                                      classical=probe.classical)
+    gain = 1.0 - (refined.sigma_px / probe.sigma_px) ** 2
+    use = gain > cfg.intrinsics_min_variance_gain
+    if use:
+        warnings.append(f"camera intrinsics refined: they explain the corners {100 * gain:.0f} % better than "
+                        "camera/intrinsics.json (check the camera's factory calibration)")
+    return dataclasses.replace(cfg.graph, refine_intrinsics=use), probe.classical
+
+
 def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsics, mount: str, method: str,
                        cfg: CalibConfig, warnings: list[str] | None = None) -> CalibrationRun:
     """Everything after detection; shared by sessions and precomputed pose pairs."""
@@ -227,7 +251,10 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     cg, sol = None, None
     rows: list[MethodRow] = []
     if method in ("graph", "all"):
-        cg = build_calibration_graph(obs, intr, None, mount, cfg.graph)
+        gcfg, classical = cfg.graph, None
+        if cfg.intrinsics_refinement == "auto":
+            gcfg, classical = _choose_intrinsics_refinement(obs, intr, mount, cfg, warnings)
+        cg = build_calibration_graph(obs, intr, None, mount, gcfg, classical)
         sol = cg.optimize(cfg.graph.max_iterations)
         if not sol.converged:
             raise NotConvergedError(f"the calibration graph did not converge in {sol.iterations} iterations "
@@ -308,7 +335,8 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 for row in per_station:
                     if row["id"] in fit.per_station_rms_m:
                         row["depth_rms_m"] = fit.per_station_rms_m[row["id"]]
-        if cfg.graph.refine_intrinsics:
+        cal.extra["intrinsics_refined"] = bool(K.INTRINSICS in [int(x) for x in sol.values.keys()])
+        if cal.extra["intrinsics_refined"]:
             kk = sol.vector(K.INTRINSICS)
             cal.intrinsics = CameraIntrinsics(StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs),
                                               intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
@@ -343,6 +371,7 @@ def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand
     cfg.use_depth = False
     cfg.graph.estimate_board_scale = False   # a pose carries no separate scale information
     cfg.graph.refine_intrinsics = False
+    cfg.intrinsics_refinement = "config"
     fx, fy, cx, cy = VIRTUAL_K
     virt = StreamIntrinsics(int(2 * cx), int(2 * cy), fx, fy, cx, cy)
     run = solve_observations(observations_from_pairs(pairs), CameraIntrinsics(virt, virt), mount, method, cfg)

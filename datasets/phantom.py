@@ -20,6 +20,13 @@ depth units), `d435i` (the DESIGN.md noise model, dropouts, flying pixels, 0.005
 noise), `hard` (as d435i plus 1 % depth scale bias, 1 mm depth units, 0.02 deg encoder noise,
 +0.3 % board print scale, stronger blur and exposure changes, factory intrinsics off by 0.4 %).
 
+Session contents: camera/intrinsics.json gives the colour stream and an identical "depth"
+stream (depth is aligned to colour: same pixel grid, same K, same Brown-Conrady coefficients,
+k1 ~ 0.04: deproject depth pixels through cv2.undistortPoints). The true intrinsics are in
+truth.json extras "intrinsics_color" (they differ from the session's only on `hard`). ct/labels
+values: 1 body, 2 bladder, 3 uterus, 4 rectum, 5 bone, 6 tumour (body mask = labels > 0; the
+couch is in the HU volume but unlabelled). Markers are white 10 mm discs on the skin.
+
 Eye-to-hand truth: `T_flange_cam` and `T_base_board` are identity placeholders; the extras
 `T_base_cam` and `T_flange_board` carry the truth.
 """
@@ -28,7 +35,7 @@ from __future__ import annotations
 
 import datetime as _dt
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -452,4 +459,4 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     return PhantomResult(sdir, tdir, truth, timing)
 
 
-__all__ = ["PhantomConfig", "PhantomResult", "NoiseProfile", "make_phantom", "PROFILES", "asdict"]
+__all__ = ["PhantomConfig", "PhantomResult", "NoiseProfile", "make_phantom", "PROFILES"]

@@ -6,8 +6,8 @@ printed face looks along -z. Chessboard corners are at (i * square, j * square, 
 has a white margin around the pattern. `print_scale` (> 1: printed larger than specified) is the
 `hard` profile's print error: geometry scales, the specification in board.json does not.
 
-Colour is supersampled 3 x 3 per pixel on the board (bilinear interpolation of the per-pixel
-rays gives the sub-pixel rays), which is what makes the corners sub-pixel accurate.
+Colour is supersampled 3 x 3 per pixel at the pattern's edges (first-order interpolation of the
+per-pixel rays gives the sub-pixel rays), which is what makes the corners sub-pixel accurate.
 """
 
 from __future__ import annotations
@@ -79,17 +79,26 @@ class BoardPlate:
         return tex[v, u]
 
     def render_albedo(self, T_base_cam: np.ndarray, cam, mask: np.ndarray, ss: int = 3) -> np.ndarray:
-        """Supersampled (ss x ss) board albedo at the pixels in `mask` (H, W); NaN elsewhere."""
+        """Board albedo at the pixels in `mask` (H, W), NaN elsewhere: one sample per pixel, then
+        ss x ss supersampling wherever the 3 x 3 neighbourhood is not uniform (square and marker
+        edges, where the anti-aliasing sets the sub-pixel corner positions)."""
         H, W = mask.shape
         out = np.full((H, W), np.nan)
         if not mask.any():
             return out
-        r0, du, dv = cam.rays[mask], cam.du[mask], cam.dv[mask]
-        acc = np.zeros(r0.shape[0])
-        offs = (np.arange(ss) + 0.5) / ss - 0.5
-        for ou in offs:
-            for ov in offs:
-                _, xy = self.intersect(T_base_cam, r0 + ou * du + ov * dv)
-                acc += self.sample(xy)
-        out[mask] = acc / (ss * ss)
+        _, xy = self.intersect(T_base_cam, cam.rays[mask])
+        single = np.zeros((H, W), np.float32)
+        single[mask] = self.sample(xy)
+        k = np.ones((3, 3), np.uint8)
+        edge = mask & ((cv2.dilate(single, k) - cv2.erode(single, k)) > 1e-3)
+        out[mask] = single[mask]
+        if edge.any():
+            r0, du, dv = cam.rays[edge], cam.du[edge], cam.dv[edge]
+            acc = np.zeros(r0.shape[0])
+            offs = (np.arange(ss) + 0.5) / ss - 0.5
+            for ou in offs:
+                for ov in offs:
+                    _, xy = self.intersect(T_base_cam, r0 + ou * du + ov * dv)
+                    acc += self.sample(xy)
+            out[edge] = acc / (ss * ss)
         return out

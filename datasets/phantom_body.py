@@ -277,7 +277,7 @@ def _place_markers(body: BodyModel, per_region: int) -> list[Marker]:
             if k == 0:
                 ds, dz = 0.0, 0.0
             else:
-                ang = 2 * np.pi * (k - 1) / max(per_region - 1, 1) + 0.4
+                ang = 2 * np.pi * (k - 1) / max(per_region, 3) + 0.4
                 ds, dz = 0.018 * np.cos(ang), 0.018 * np.sin(ang)
             phi = reg.phi_rad + ds / body.arc_radius_m
             z = reg.z_m + dz

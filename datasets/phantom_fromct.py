@@ -131,7 +131,7 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
             if k == 0:
                 j = i
             else:
-                ang = 2 * np.pi * (k - 1) / max(markers_per_region - 1, 1) + 0.4
+                ang = 2 * np.pi * (k - 1) / max(markers_per_region, 3) + 0.4
                 t1 = np.cross(N[i], [0, 0, 1.0])
                 t1 /= max(np.linalg.norm(t1), 1e-9)
                 t2 = np.cross(N[i], t1)

@@ -190,10 +190,8 @@ def scan_views(n: int, rng: np.random.Generator, intr: StreamIntrinsics, targets
             T_base_cam = _with_roll(look_at(eye, aim, up=(0.0, 0.0, 1.0)), np.radians(rng.uniform(-30.0, 30.0)))
             if not in_view(intr, T_base_cam, tgt.point_base[None], margin_px=80.0):
                 continue
-            if not visible(T_base_cam, tgt.point_base):
-                continue
             q = reach(model, T_base_cam @ inv_T(T_flange_cam), obstacles, prev, T_base_cam[:3, 3])
-            if q is None:
+            if q is None or not visible(T_base_cam, tgt.point_base):  # IK first: a single-ray cast costs more
                 continue
             prev = q
             out.append((tgt.region, Placement(q, fk(model, q), fk(model, q) @ T_flange_cam)))

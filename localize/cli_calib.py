@@ -23,7 +23,8 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
           mount: Optional[str] = typer.Option(None, "--mount", help="eye-in-hand|eye-to-hand (default: the session's)"),
           out: Path = typer.Option(Path("calibration.json"), "-o", "--out", help="calibration.json to write"),
           intrinsics: str = typer.Option("camera", "--intrinsics", help="camera (intrinsics.json) | calibrate (from the board images)"),
-          refine_flange: bool = typer.Option(False, "--refine-flange", help="per-station flange poses under the repeatability prior"),
+          refine_flange: bool = typer.Option(True, "--refine-flange/--fixed-flange", help="per-station flange poses under the joint-noise prior"),
+          refine_intrinsics: str = typer.Option("auto", "--refine-intrinsics", help="auto (when the corners say so) | yes | no"),
           no_depth: bool = typer.Option(False, "--no-depth", help="ignore depth images (no depth scale/offset)")) -> None:
     """Hand-eye calibration from ChArUco stations (or precomputed target poses), with covariance."""
     if mount is not None and mount not in MOUNTS:
@@ -32,6 +33,10 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
         raise FormatError("--intrinsics", None, f"expected 'camera' or 'calibrate', got {intrinsics!r}")
     cfg = CalibConfig(calibrate_intrinsics=intrinsics == "calibrate")
     cfg.graph.refine_flange = refine_flange
+    if refine_intrinsics not in ("auto", "yes", "no"):
+        raise FormatError("--refine-intrinsics", None, f"expected auto, yes or no, got {refine_intrinsics!r}")
+    cfg.intrinsics_refinement = "auto" if refine_intrinsics == "auto" else "config"
+    cfg.graph.refine_intrinsics = refine_intrinsics == "yes"
     cfg.use_depth = not no_depth
     if session.is_file():
         pairs, file_mount = read_pose_pairs(session)

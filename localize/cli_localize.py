@@ -44,7 +44,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
              targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
              output: Path = typer.Option(Path("plan.json"), "-o", "--output"),
              gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
-             no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`")) -> None:
+             no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`"),
+             rrd: Optional[Path] = typer.Option(None, "--rrd", help="also write a rerun recording (.rrd) of the run "
+                                                                   "(needs the viz extra: rerun-sdk)")) -> None:
     """Tumour and skin targets in the base frame with covariances, probe poses and the IK plan -> plan.json."""
     import time
 
@@ -55,6 +57,10 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
     from .pipeline import LocalizeConfig, localize_session
     from .planning import localization_to_plan, plan_localization
 
+    if rrd is not None:
+        from .visualize import INSTALL_HINT, VisualizationUnavailable, rerun_available
+        if not rerun_available():   # say so before minutes of work, not after
+            raise VisualizationUnavailable(f"--rrd: {INSTALL_HINT}")
     cal = read_calibration(calibration)
     s = read_session(session)
     cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
@@ -75,6 +81,10 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             from ..robot.errors import SafetyError
             raise SafetyError(f"targets {bad} exceed the {gate_mm} mm 95 % radius gate; nothing written")
     write_plan(output, plan)
+    if rrd is not None:
+        from .visualize import write_rrd
+        write_rrd(rrd, loc, plan, s)
+        console.print(f"rerun recording -> {rrd}")
     console.print(_summary(loc, None if no_ik else plan))
     for w in plan.warnings:
         console.print(f"[yellow]warning:[/] {w}")

@@ -23,8 +23,14 @@ def make(out: Path = typer.Argument(..., help="output folder: OUT/session and OU
          from_ct: Optional[Path] = typer.Option(None, "--from-ct", help="build the world around this CT volume"),
          labels: Optional[Path] = typer.Option(None, help="body label map for --from-ct (label > 0 = body)")) -> None:
     """Generate a synthetic session with ground truth."""
-    from ..datasets.phantom import PhantomConfig, make_phantom
+    from ..datasets.io import FormatError
+    from ..datasets.phantom import NoiseProfile, PhantomConfig, make_phantom
 
+    NoiseProfile.named(noise)  # refuse bad options before the progress bar starts
+    if mount not in ("eye-in-hand", "eye-to-hand"):
+        raise FormatError("--mount", None, f"expected 'eye-in-hand' or 'eye-to-hand', got {mount!r}")
+    if labels is not None and from_ct is None:
+        raise FormatError("--labels", None, "--labels needs --from-ct")
     cfg = PhantomConfig(seed=seed, n_stations=stations, n_views=views, frames_per_view=frames, noise=noise,
                         mount=mount, from_ct=from_ct, labels=labels)
     with Progress(TextColumn("[bold]{task.description:<16}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),

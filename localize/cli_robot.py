@@ -34,7 +34,7 @@ def plan_cmd(
     with console.status("planning probe poses"):
         plan = plan_targets(plan, load_scene(scene), cfg)
     for t in plan.targets:
-        console.print(f"{t.name:10s} {t.status:8s} {t.message}")
+        console.print(f"{t.name:10s} {t.status:8s} {t.message}", markup=False, highlight=False)
     out = write_plan(output or plan_file, plan)
     console.print(f"wrote {out} ({plan.timing_s.get('plan', 0):.2f} s)")
 
@@ -58,12 +58,15 @@ def move_cmd(
     if robot.startswith("realman://"):
         RealmanAddress.parse(robot)    # a bad URI fails before anything else
     gates = SafetyGates(allow_refused_targets=skip_refused)
+
+    def out(line: str) -> None:
+        console.print(line, markup=False, highlight=False)
     if not execute:
-        execute_plan(plan, None, gates, execute=False, out=console.print, dwell_s=dwell_s)
+        execute_plan(plan, None, gates, execute=False, out=out, dwell_s=dwell_s)
         return
     arm = connect_arm(robot)
     try:
-        execute_plan(plan, arm, gates, execute=True, out=console.print, dwell_s=dwell_s)
+        execute_plan(plan, arm, gates, execute=True, out=out, dwell_s=dwell_s)
     finally:
         arm.close()
 

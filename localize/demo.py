@@ -22,6 +22,7 @@ from ..datasets.session import read_session
 from ..datasets.truth import read_truth
 from ..registration.result import write_registration
 from ..robot.plan import write_plan
+from ..robot.planner import PlannerConfig
 from ..robot.safety import SafetyGates
 from .evaluate import EvalConfig, Evaluation, evaluate_session
 from .pipeline import LocalizeConfig, Localization, localize_session
@@ -41,7 +42,8 @@ class DemoResult:
 
 
 def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = lambda s: None,
-             say: Say = print, move_arm: bool = True, phantom: PhantomConfig | None = None) -> DemoResult:
+             say: Say = print, move_arm: bool = True, phantom: PhantomConfig | None = None,
+             eval_config: EvalConfig | None = None) -> DemoResult:
     out_dir = Path(out_dir)
     timing: dict[str, float] = {}
 
@@ -71,9 +73,14 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
 
     t = time.perf_counter()
     stage("IK plan")
-    gates = SafetyGates()
-    plan = plan_localization(loc, lc.T_flange_probe, gates)
+    # The demo plans every reachable target and names the others (plan.warnings), rather than
+    # stopping the whole run at the first out-of-reach target; the uncertainty gates stay hard.
+    gates = SafetyGates(allow_refused_targets=True)
+    plan = plan_localization(loc, lc.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
     write_plan(out_dir / "plan.json", plan)
+    refused = [t.name for t in plan.targets if not t.planned]
+    if refused:
+        say(f"not planned (see plan.json warnings): {', '.join(refused)}")
     lap("plan", t)
 
     motions = 0
@@ -86,7 +93,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     t = time.perf_counter()
     stage("evaluation")
     truth = read_truth(ph.truth_dir)
-    ev = evaluate_session(session, truth, cal, EvalConfig(seed=seed), lc, full=loc, progress=stage, graph=run.graph)
+    ev = evaluate_session(session, truth, cal, eval_config or EvalConfig(seed=seed), lc, full=loc, progress=stage, graph=run.graph)
     atomic_write_json(out_dir / "evaluation.json", ev.to_json())
     plot_errors(out_dir, ev)
     plot_model(out_dir / "model.png", loc)

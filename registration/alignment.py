@@ -31,16 +31,16 @@ reg = o3d.pipelines.registration
 
 @dataclass
 class AlignConfig:
-    coarse: str = "fpfh"                 # "fpfh" (bounded RANSAC + multistart) or "setup" (multistart only)
-    voxel_m: float = 0.005               # FPFH / coarse sampling
-    fpfh_radius_m: float = 0.025
+    coarse: str = "setup"                # "setup" (re-centred set-up + yaw multistart) or "fpfh" (+ bounded RANSAC)
+    voxel_m: float = 0.008               # FPFH / coarse sampling
+    fpfh_radius_m: float = 0.04
     ransac_max_rotation_deg: float = 60.0
-    ransac_iterations: int = 20000
+    ransac_iterations: int = 3000
     multistart_yaw_deg: tuple[float, ...] = (0.0, -30.0, 30.0, -60.0, 60.0)
     icp_schedule_m: tuple[float, ...] = (0.04, 0.015, 0.006, 0.003)
-    icp_iterations: int = 20
+    icp_iterations: int = 15
     huber_m: float = 0.0015              # robust kernel width of the fine ICP
-    fine_voxel_m: float = 0.0025
+    fine_voxel_m: float = 0.004
     inlier_m: float = 0.003              # fitness / rmse threshold
     overlap_m: float = 0.005
     up_base: tuple[float, float, float] = (0.0, 0.0, 1.0)
@@ -56,7 +56,8 @@ class AlignConfig:
     @classmethod
     def paper(cls) -> "AlignConfig":
         """The paper's alignment as a user would reproduce it: unbounded FPFH + RANSAC, then plain ICP."""
-        return cls(coarse="fpfh", ransac_max_rotation_deg=180.0, multistart_yaw_deg=(0.0,), point_to_point=True,
+        return cls(coarse="fpfh", voxel_m=0.005, fpfh_radius_m=0.025, ransac_iterations=100000, fine_voxel_m=0.0025,
+                   ransac_max_rotation_deg=180.0, multistart_yaw_deg=(0.0,), point_to_point=True,
                    icp_schedule_m=(0.02, 0.01, 0.005, 0.003), huber_m=0.0, flip_checks=False)
 
 
@@ -102,6 +103,11 @@ def _ct_clouds(ct: CTModel, cfg: AlignConfig) -> dict:
     if cfg.coarse == "fpfh" and cache["fpfh"] is None:
         cache["fpfh"] = _fpfh(cache["coarse"], cfg.fpfh_radius_m)
     return cache
+
+
+def prepare_ct(ct: CTModel, cfg: AlignConfig | None = None) -> None:
+    """Compute (and cache on the model) the CT clouds and features alignment uses."""
+    _ct_clouds(ct, cfg or AlignConfig())
 
 
 def score(scan_base: np.ndarray, ct_tree: cKDTree, ct_normals: np.ndarray, ct_points: np.ndarray,
@@ -155,9 +161,17 @@ def setup_start(scan_base: np.ndarray, ct: CTModel, head_base: np.ndarray, up_ba
 
 def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.ndarray, cfg: AlignConfig) -> list[np.ndarray]:
     """T_ct_base candidates: the start, yaw multistarts about up through the scan centroid, bounded RANSAC."""
-    T_ct_base0 = inv_T(T_base_ct_start)
     up = np.asarray(cfg.up_base, float)
     c = scan_base.mean(axis=0)
+    # Re-centre the start: the CT's upward-facing skin over the scan (a set-up can be 10 cm off).
+    R0 = T_base_ct_start[:3, :3]
+    top = ct.points_ct[(ct.normals_ct @ R0.T) @ up > 0.3] @ R0.T + T_base_ct_start[:3, 3]
+    if len(top) > 10:
+        shift = c - top.mean(axis=0)
+        shift -= (shift @ up) * up
+        shift += (np.percentile(scan_base @ up, 98) - np.percentile(top @ up, 98)) * up
+        T_base_ct_start = make_T(R0, T_base_ct_start[:3, 3] + shift)
+    T_ct_base0 = inv_T(T_base_ct_start)
     cands = []
     for yaw in cfg.multistart_yaw_deg if cfg.coarse == "setup" or cfg.ransac_max_rotation_deg < 180 else ():
         # Rotate the scan about the vertical through its centroid, then map with the start.
@@ -229,6 +243,12 @@ def align_ct_to_scan(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nda
         if best_key is None or key > best_key:
             best, best_key = T, key
     t2 = time.perf_counter()
+    # Only the part of the scan inside the CT's S-I range can match (the CT ends, the camera does not).
+    p_ct = scan_base @ best[:3, :3].T + best[:3, 3]
+    z = ct.points_ct[:, 2]
+    in_range = (p_ct[:, 2] >= z.min() + 0.005) & (p_ct[:, 2] <= z.max() - 0.005)
+    if in_range.sum() > 100:
+        scan_base = scan_base[in_range]
     fine = to_o3d(scan_base).voxel_down_sample(cfg.fine_voxel_m)
     T_ct_base = icp(fine, tgt, best, cfg.icp_schedule_m[-2:], cfg.icp_iterations, cfg.huber_m, cfg.point_to_point)
     t3 = time.perf_counter()

@@ -177,8 +177,7 @@ def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg
     field_ = np.pad(field_, 1, constant_values=field_.min())
     verts, faces = _marching(ref, field_, level)
     verts = verts - ref.direction @ (ref.spacing_m * 1.0)  # undo the one-voxel pad
-    if ct is not None:
-        verts, faces = _near_mask(verts, faces, mask, ref)
+    verts, faces = _near_mask(verts, faces, mask, ref)
     normals = _vertex_normals(verts, faces)
     # Marching-cubes winding depends on the index-to-LPS handedness: fix the sign globally.
     c = verts.mean(axis=0)
@@ -190,13 +189,16 @@ def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg
 
 def _near_mask(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, ref: Volume) -> tuple[np.ndarray, np.ndarray]:
     """Keep the faces whose vertices touch the body mask (drops iso-surfaces of pads, couch edges)."""
-    kji = np.round(ref.ct_to_ijk(verts)[:, ::-1]).astype(np.int64)
+    kji_f = ref.ct_to_ijk(verts)[:, ::-1]
+    kji = np.round(kji_f).astype(np.int64)
     near = np.zeros(len(verts), bool)
     shape = np.array(mask.shape)
     for d in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
         q = np.clip(kji + d, 0, shape - 1)
         near |= mask[q[:, 0], q[:, 1], q[:, 2]]
-    keep_f = near[faces].all(axis=1)
+    # The volume's own faces close a body cut by the scan range with flat caps: not skin.
+    inside = np.all((kji_f > 0.75) & (kji_f < np.array(mask.shape) - 1.75), axis=1)
+    keep_f = (near & inside)[faces].all(axis=1)
     used = np.zeros(len(verts), bool)
     used[faces[keep_f].ravel()] = True
     remap = np.cumsum(used) - 1

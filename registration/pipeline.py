@@ -19,7 +19,7 @@ from ..calib.result import Calibration
 from ..datasets.session import Session
 from ..robot.errors import DegenerateError, NotConvergedError
 from ..robot.transforms import inv_T, pose_error
-from .alignment import AlignConfig, AlignResult, align_ct_to_scan, overlap_fraction, score, setup_start
+from .alignment import AlignConfig, AlignResult, align_ct_to_scan, overlap_fraction, prepare_ct, score, setup_start
 from .ct_surface import CTModel, CTSurfaceConfig, extract_ct_model
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import JointConfig, JointSolution, ViewPoints, solve_joint
@@ -80,9 +80,10 @@ class RegistrationResult:
     T_base_ct_start: np.ndarray | None = None
     stitch_corrections: list[np.ndarray] = field(default_factory=list)
     joint: JointSolution | None = None
+    cpu_s: dict[str, float] = field(default_factory=dict)
 
     def to_record(self) -> RegistrationRecord:
-        extra = {"n_body_points": int(len(self.body_cloud_base)),
+        extra = {"n_body_points": int(len(self.body_cloud_base)), "cpu_s": self.cpu_s,
                  "stitch_corrections": [C for C in self.stitch_corrections]}
         if self.joint is not None:
             extra["joint"] = {"rounds": self.joint.rounds, "n_points": self.joint.n_points,
@@ -93,23 +94,29 @@ class RegistrationResult:
 
 
 class _Timer:
+    """Wall time per stage (what a user waits) and CPU time (what the work costs on a busy machine)."""
+
     def __init__(self, progress: Progress | None):
         self.t: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self.progress = progress
         self._t0 = time.perf_counter()
+        self._c0 = time.process_time()
         self._name = ""
 
     def stage(self, name: str) -> None:
-        now = time.perf_counter()
+        now, cnow = time.perf_counter(), time.process_time()
         if self._name:
             self.t[self._name] = self.t.get(self._name, 0.0) + now - self._t0
-        self._name, self._t0 = name, now
+            self.cpu[self._name] = self.cpu.get(self._name, 0.0) + cnow - self._c0
+        self._name, self._t0, self._c0 = name, now, cnow
         if self.progress and name:
             self.progress(name)
 
     def done(self) -> dict[str, float]:
         self.stage("")
         self.t["total"] = float(sum(v for k, v in self.t.items() if k != "total"))
+        self.cpu["total"] = float(sum(v for k, v in self.cpu.items() if k != "total"))
         return self.t
 
 
@@ -122,11 +129,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
     intr = intr_all.color if intr_all.aligned else intr_all.depth
     T_depth_grid = inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
-    k = max(1, int(cfg.pixel_stride))
-    if k > 1:  # fuse only the pixels that will be used; pixel u = k u' keeps (u - cx) / fx
-        from dataclasses import replace
-        intr = replace(intr, width=len(range(0, intr.width, k)), height=len(range(0, intr.height, k)),
-                       fx=intr.fx / k, fy=intr.fy / k, cx=intr.cx / k, cy=intr.cy / k)
+    k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
     out = []
     for v in session.views:
         if timer:
@@ -144,7 +147,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             timer.stage("filter")
         if cfg.gaussian_sigma_px > 0:
             d = gaussian_depth(d, cfg.gaussian_sigma_px)
-        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m)
+        c = depth_to_cloud_strided(d, intr, k, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m)
         if not np.allclose(T_depth_grid, np.eye(4)):
             c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
         if cfg.view_voxel_m > 0:
@@ -153,6 +156,20 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             c = dbscan_largest(c, cfg.dbscan_eps_m, 8)
         out.append(c)
     return out
+
+
+def depth_to_cloud_strided(d_small: np.ndarray, intr, k: int, color, scale: float, offset: float, z_range) -> Cloud:
+    """Back-project a depth image that was sub-sampled by k (d_small = depth[::k, ::k])."""
+    if k == 1:
+        return depth_to_cloud(d_small, intr, color, scale, offset, z_range)
+    full = np.zeros((intr.height, intr.width), np.float32)
+    full[::k, ::k] = d_small
+    col = None
+    if color is not None:
+        col = np.zeros((intr.height, intr.width, 3), np.uint8)
+        col[::k, ::k] = color
+    c = depth_to_cloud(full, intr, col, scale, offset, z_range, stride=k)
+    return c
 
 
 def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> Cloud:
@@ -185,6 +202,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     timer.stage("ct_surface")
     ct = ct_model or extract_ct_model(session.ct.volume, session.ct.labels, session.ct.labels_names,
                                       session.ct.targets, cfg.ct)
+    prepare_ct(ct, cfg.align)  # CT features: once per CT (cached on the model), not per registration
     timer.stage("stitch")
     T_fk = [v.T_base_flange @ Y0 for v in session.views]
     st: StitchResult = stitch(clouds, T_fk, cfg.stitch)
@@ -225,6 +243,16 @@ def register_session(session: Session, calibration: Calibration, config: Registr
                             "give the patient's head direction (head_base) or a set-up start")
     al = best
     timing_align = al.timing_s
+    # The camera sees more body than the CT's scan length: keep what lies within the CT's S-I range.
+    z_lo, z_hi = ct.points_ct[:, 2].min() + 0.005, ct.points_ct[:, 2].max() - 0.005
+    T_ct_base = inv_T(al.T_base_ct)
+
+    def in_ct(c: Cloud, T_base_cam: np.ndarray) -> Cloud:
+        z = (c.points @ (T_ct_base @ T_base_cam)[:3, :3].T + (T_ct_base @ T_base_cam)[:3, 3])[:, 2]
+        return c.select((z >= z_lo) & (z <= z_hi))
+
+    body = in_ct(body, np.eye(4))
+    clouds = [in_ct(c, T) for c, T in zip(clouds, st.T_base_cam)]
 
     T_bc, Y, cov_Y = al.T_base_ct, Y0, calibration.cov_T_flange_cam
     cov_bc = np.full((6, 6), np.nan)
@@ -255,7 +283,8 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     timing = timer.done()
     timing.update({f"align_{k}": v for k, v in timing_align.items()})
     res = RegistrationResult(T_bc, cov_bc, Y, cov_Y, fitness, rmse, overlap, converged, timing, final_cloud.points,
-                             ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint)
+                             ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint,
+                             dict(timer.cpu))
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res

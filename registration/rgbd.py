@@ -121,29 +121,51 @@ def fuse_burst(depths_m: list[np.ndarray], method: str = "weighted", fx_px: floa
                       np.where(ok, used, 0).astype(np.int32))
 
 
+_RAYS: dict[tuple, np.ndarray] = {}
+
+
+def pixel_rays(intr: StreamIntrinsics, stride: int = 1) -> np.ndarray:
+    """(H, W, 2) normalised ray (x/z, y/z) of each pixel centre, lens distortion inverted (cached)."""
+    key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(np.asarray(intr.coeffs, float)), stride)
+    r = _RAYS.get(key)
+    if r is None:
+        v, u = np.mgrid[0:intr.height:stride, 0:intr.width:stride].astype(np.float64)
+        coeffs = np.asarray(intr.coeffs, float)
+        if np.any(coeffs != 0):
+            import cv2
+            pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+            und = cv2.undistortPoints(pts, intr.K, coeffs, None, None, None,
+                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))
+            r = und.reshape(u.shape + (2,))
+        else:
+            r = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy], axis=-1)
+        if len(_RAYS) > 16:
+            _RAYS.clear()
+        _RAYS[key] = r
+    return r
+
+
 def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.ndarray | None = None,
                    depth_scale: float = 1.0, depth_offset_m: float = 0.0, z_range_m: tuple[float, float] = (0.15, 2.0),
                    sigma_m: np.ndarray | None = None, stride: int = 1) -> Cloud:
     """Back-project a depth image (metres) through pinhole intrinsics into the camera frame.
 
-    The calibrated depth model `z_true = scale * z + offset` is applied first. Lens distortion of the
-    depth stream is ignored (the D435i reports zero coefficients for it); `stride` sub-samples pixels.
+    The calibrated depth model `z_true = scale * z + offset` is applied first; lens distortion is
+    inverted (aligned depth lives on the distorted colour grid); `stride` sub-samples pixels.
     """
     d = check_depth(depth_m)
     if d.shape != (intr.height, intr.width):
         raise DegenerateError(f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics say "
                               f"{intr.width}x{intr.height}")
-    v, u = np.mgrid[0:d.shape[0]:stride, 0:d.shape[1]:stride]
     z = d[::stride, ::stride]
     valid = z > 0
     z = np.where(valid, depth_scale * z + depth_offset_m, 0.0)
     valid &= (z >= z_range_m[0]) & (z <= z_range_m[1])
     if not valid.any():
         raise DegenerateError(f"no depth inside the working range {z_range_m[0]}-{z_range_m[1]} m")
-    zz, uu, vv = z[valid], u[valid], v[valid]
-    x = (uu - intr.cx) / intr.fx * zz
-    y = (vv - intr.cy) / intr.fy * zz
-    pts = np.column_stack([x, y, zz]).astype(np.float64)
+    rays = pixel_rays(intr, stride)
+    zz = z[valid]
+    pts = np.column_stack([rays[..., 0][valid] * zz, rays[..., 1][valid] * zz, zz]).astype(np.float64)
     colors = None
     if color_bgr is not None:
         c = np.asarray(color_bgr)

@@ -19,7 +19,13 @@ import numpy as np
 from .kinematics import ArmModel, fk, link_frames
 
 
+_CHECKED: set[tuple] = set()
+
+
 def _check_structure(model: ArmModel) -> None:
+    key = tuple((d.a_prev_m, d.alpha_prev_rad, d.d_m, d.offset_rad) for d in model.dh)
+    if key in _CHECKED:
+        return
     r = model.dh
     ok = (model.dof == 6 and r[0].a_prev_m == 0 and r[1].a_prev_m == 0 and r[1].d_m == 0 and r[2].d_m == 0
           and r[3].a_prev_m == 0 and r[4].a_prev_m == 0 and r[4].d_m == 0
@@ -28,6 +34,7 @@ def _check_structure(model: ArmModel) -> None:
           and np.isclose(r[5].alpha_prev_rad, np.pi / 2))
     if not ok:
         raise ValueError(f"{model.name}: closed-form IK needs the RM65 structure (spherical wrist, no offsets)")
+    _CHECKED.add(key)
 
 
 def ik_all(model: ArmModel, T_base_flange: np.ndarray, tol_m: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:

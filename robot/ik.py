@@ -39,6 +39,7 @@ from .scene import Scene
 from .symbolic import fk_sx
 
 FAR_M = 100.0   # padding for unused point slots: a point this far never binds
+_SOLVERS: dict = {}
 
 
 @dataclass
@@ -117,6 +118,18 @@ class ProbeIK:
     # ---- the NLP -----------------------------------------------------------------------
 
     def _build(self) -> None:
+        # The NLP depends on the arm, tool, capsules, margins and solver settings, not on the scene:
+        # one build serves every ProbeIK with the same key (a couch shift, another patient).
+        key = (tuple((d.a_prev_m, d.alpha_prev_rad, d.d_m, d.offset_rad) for d in self.model.dh),
+               self.T_flange_probe.tobytes(), self.need_m.tobytes(),
+               tuple((cap.frame, cap.a.tobytes(), cap.b.tobytes()) for cap in self.collision.capsules),
+               self.config.slots, self.config.max_iter, self.config.axis_tol_deg, self.w.tobytes())
+        if key not in _SOLVERS:
+            self._build_new()
+            _SOLVERS[key] = (self._solver, self._lbg, self._ubg, self._C, self._M, self._slot_w)
+        self._solver, self._lbg, self._ubg, self._C, self._M, self._slot_w = _SOLVERS[key]
+
+    def _build_new(self) -> None:
         c, m = self.config, self.model
         C, M = len(self.collision.capsules), c.slots
         q = ca.SX.sym("q", m.dof)
@@ -240,7 +253,7 @@ class ProbeIK:
         T0 = fk(self.model, q0, self.T_flange_probe)
         x0 = probe_frame(n_in, np.zeros(1))[0][:, 0]
         spin0 = np.arctan2(T0[:3, 0] @ np.cross(n_in, x0), T0[:3, 0] @ x0)
-        spins = spin0 + np.linspace(-half_width, half_width, 21)
+        spins = spin0 + np.linspace(-half_width, half_width, 11)
         T = np.zeros((len(spins), 4, 4))
         T[:, :3, :3] = probe_frame(n_in, spins)
         T[:, :3, 3] = p

@@ -175,6 +175,7 @@ def test_session_eye_to_hand_board_on_flange(eth_session):
     assert s.info.mount == "eye-to-hand"
     cfg = CalibConfig()
     cfg.graph.refine_intrinsics = False   # the synthetic camera's intrinsics file is exact
+    cfg.intrinsics_refinement = "config"
     run = calibrate_session(s, "all", config=cfg)
     cal = run.calibration
     assert cal.T_flange_cam is None and cal.cov_T_base_cam.shape == (6, 6)
@@ -291,6 +292,7 @@ def test_refine_flange_and_intrinsics_options(eih_session):
     cfg = CalibConfig()
     cfg.graph.refine_flange = True
     cfg.graph.refine_intrinsics = True
+    cfg.intrinsics_refinement = "config"
     run = calibrate_session(read_session(root), "graph", config=cfg)
     keys = {int(k) for k in run.solution.values.keys()}
     assert K.INTRINSICS in keys and all(K.T_BASE_FLANGE(i) in keys for i in run.calibration.stations_used)

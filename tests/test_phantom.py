@@ -180,3 +180,36 @@ def test_eye_to_hand(tmp_path):
     obj = np.asarray(board.getChessboardCorners(), float)[ids.ravel()]
     uv, _ = cv2.projectPoints(apply_T(T_cam_board, obj), np.zeros(3), np.zeros(3), intr.K, intr.coeffs)
     assert np.median(np.linalg.norm(corners.reshape(-1, 2) - uv.reshape(-1, 2), axis=1)) < 0.3
+
+
+def test_from_ct_world_around_a_given_ct(world, tmp_path):
+    """--from-ct with a label map: regions, markers and tumour come from that CT's body."""
+    res, s, t = world
+    out = make_phantom(tmp_path, PhantomConfig.small(seed=SEED, n_stations=0, n_views=4, frames_per_view=1,
+                                                    from_ct=s.ct.volume, labels=s.ct.labels))
+    s2, t2 = read_session(out.session_dir), read_truth(out.truth_dir)
+    assert len(s2.views) == 4 and sorted(set(t2.extra["views_region"])) == [1, 2, 3, 4]
+    assert np.linalg.norm(t2.tumor_ct_m - t.tumor_ct_m) < 1e-3  # the smallest label's centroid: the tumour
+    labels, grid = read_volume(s2.ct.labels)
+    ref, _ = read_volume(s.ct.labels)
+    assert np.array_equal(labels, ref)
+    # every marker lies on the given CT's body surface: its voxel neighbourhood holds body and air
+    for tt in t2.targets:
+        k, j, i = np.round((tt.ct_m - grid.origin_ct_m) / grid.spacing_m).astype(int)[::-1]
+        nb = labels[k - 1:k + 2, j - 1:j + 2, i - 1:i + 2]
+        assert (nb > 0).any() and (nb == 0).any(), tt.name
+
+
+def test_cli_check_and_clear_errors(world, tmp_path):
+    from typer.testing import CliRunner
+
+    from ugrt.localize.cli import app
+
+    res, _, _ = world
+    runner = CliRunner()
+    ok = runner.invoke(app, ["phantom", "check", str(res.session_dir)])
+    assert ok.exit_code == 0 and "stations" in ok.output
+    bad = make_phantom  # the bad profile name is refused before anything is written
+    with pytest.raises(Exception, match="noise profile"):
+        bad(tmp_path / "x", PhantomConfig.small(noise="loud"))
+    assert not (tmp_path / "x").exists()

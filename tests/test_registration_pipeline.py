@@ -103,7 +103,7 @@ def test_wrong_ct_is_refused(world, tmp_path):
     write_volume(root / "ct" / "ct.nii.gz", hu)
     (root / "ct" / "labels.nii.gz").unlink()
     with pytest.raises(NotConvergedError, match="fitness|RMSE|ambiguous|flipped"):
-        register_session(read_session(root), world_calibration())
+        register_session(read_session(root), world_calibration(), RegistrationConfig(head_base=(0.0, 1.0, 0.0)))
 
 
 def test_registration_json_round_trip_and_cli(world, result, tmp_path):

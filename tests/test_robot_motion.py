@@ -168,6 +168,7 @@ def test_cli_plan_then_move_dry_run_then_execute(files):
         r = runner.invoke(app, ["move", str(files / "planned.json"), "--robot", uri])
         assert r.exit_code == 0, r.output
         assert "dry run: 7 motions" in r.output and r.output.count("movel") == 4
+        assert "[1/7] movej" in r.output and "[7/7] movej" in r.output
         assert not sim.log                      # a dry run does not even connect
         r = runner.invoke(app, ["move", str(files / "planned.json"), "--robot", uri, "--execute"])
         assert r.exit_code == 0, r.output

@@ -1,0 +1,301 @@
+"""Localisation benchmark (issue 6): ugrt side by side with the paper's pipeline, on the same sessions.
+
+For each noise profile and seed, one phantom session (25 calibration stations, 8 scan views of 10
+frames, a planning CT) is localised twice:
+
+  ugrt    factor-graph calibration, then joint registration (the scan's surface factors join the
+          calibration graph): calibrate_session(method="graph") + localize_session(graph=...)
+  paper   the best classical OpenCV hand-eye method, chosen by its own reprojection residuals (never
+          by the truth), + RegistrationConfig.paper(): best frame, Gaussian, DBSCAN, voxel, FPFH/RANSAC
+          + ICP, no joint graph
+
+and scored with the paper's protocol (localize/evaluate.py): repeat positioning (every target from
+>= 10 different camera-pose sets), random positioning (8 random skin points), probe-axis error
+against the true normal, share of true positions inside the reported 95 % ellipsoids. Errors of all
+seeds are pooled per region. A failed localisation counts as a failure (listed, never dropped
+silently). `ugrt localize` time = localisation of all 8 views + IK plan, as the CLI does it.
+
+  .venv/bin/python bench/localize.py            full: 10 seeds x {d435i, hard}
+  .venv/bin/python bench/localize.py --quick    2 seeds, d435i (or UGRT_BENCH_QUICK=1)
+
+Sessions are cached under /tmp/ugrt-bench-cache/localize/ (each takes minutes to render on a loaded
+machine). Timings on this shared 2-core machine are noisy: read them as context, not as a spec.
+Results are written after every case, so an interrupted run keeps what it measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ugrt.calib.pipeline import CalibConfig, calibrate_session, solve_observations
+from ugrt.datasets.io import atomic_write_json
+from ugrt.datasets.session import read_session
+from ugrt.datasets.truth import read_truth
+from ugrt.localize.evaluate import EvalConfig, evaluate_session
+from ugrt.localize.metrics import PAPER, ErrorStats, error_stats
+from ugrt.localize.pipeline import LocalizeConfig, localize_session
+from ugrt.localize.planning import plan_localization
+from ugrt.registration.pipeline import RegistrationConfig
+from ugrt.robot.safety import SafetyGates
+
+CACHE = Path("/tmp/ugrt-bench-cache/localize")
+RESULTS = Path(__file__).resolve().parent / "results" / "localize.json"
+PIPELINES = ("ugrt", "paper")
+REGIONS = ("1", "2", "3", "4", "overall")
+REGION_NAMES = {"1": "1 flat", "2": "2 concave", "3": "3 convex", "4": "4 strongly curved", "overall": "all"}
+# issue 6's targets for ugrt
+TARGETS = {"d435i": {"mae_axis_mm": 0.4, "mae_t_mm": 0.6, "max_t_mm": 1.5, "axis_err_mean_deg": 1.0,
+                     "coverage95": (0.90, 0.99), "localize_s": 3.0},
+           "hard": {"mae_t_mm": 1.0, "localize_s": 3.0}}
+
+
+@dataclass
+class Case:
+    profile: str
+    seed: int
+    session_dir: Path
+    truth_dir: Path
+
+
+def make_case(profile: str, seed: int) -> Case:
+    """A cached phantom session; generated (into a temp folder, then renamed) when missing."""
+    from ugrt.datasets.phantom import PhantomConfig, make_phantom
+    out = CACHE / f"{profile}_s{seed}"
+    if not (out / "done").exists():
+        tmp = CACHE / f".tmp_{profile}_s{seed}_{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        t = time.perf_counter()
+        make_phantom(tmp, PhantomConfig(seed=seed, noise=profile))
+        (tmp / "done").write_text("ok\n")
+        shutil.rmtree(out, ignore_errors=True)
+        tmp.rename(out)
+        print(f"  generated {profile} seed {seed} in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+    return Case(profile, seed, out / "session", out / "truth")
+
+
+def best_classical(run) -> str:
+    """The OpenCV method with the lowest reprojection RMS of its own: what a user can pick without truth."""
+    ok = [m for m in run.methods if m.method != "graph" and m.T_hand_eye is not None and not m.error
+          and np.isfinite(m.rms_px)]
+    if not ok:
+        raise RuntimeError("every classical hand-eye method failed: " + "; ".join(f"{m.method}: {m.error}" for m in run.methods))
+    return min(ok, key=lambda m: m.rms_px).method
+
+
+def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) -> dict:
+    reg = RegistrationConfig() if name == "ugrt" else RegistrationConfig.paper()
+    lc = LocalizeConfig(registration=reg)
+    out: dict = {"pipeline": name, "calibration": cal.method,
+                 "depth": {"scale": cal.depth_scale, "offset_m": cal.depth_offset_m}}
+    t = time.perf_counter()
+    try:
+        full = localize_session(session, cal, lc, graph=graph)
+    except Exception as e:   # a failed localisation is a result of the benchmark
+        out.update(failed=f"{type(e).__name__}: {e}", localize_s=time.perf_counter() - t)
+        return out
+    out["localize_s"] = time.perf_counter() - t
+    out["registration"] = {"fitness": full.registration.fitness, "rmse_mm": 1e3 * full.registration.rmse_m,
+                           "converged": full.registration.converged, "timing_s": full.registration.timing_s}
+    t = time.perf_counter()
+    try:
+        plan_localization(full, lc.T_flange_probe, SafetyGates())
+        out["plan"] = "ok"
+    except Exception as e:   # e.g. a gate: the run still localised, the plan refused
+        out["plan"] = f"{type(e).__name__}: {e}"
+    out["plan_s"] = time.perf_counter() - t
+    out["warnings"] = full.warnings
+    t = time.perf_counter()
+    ev = evaluate_session(session, truth, cal, EvalConfig(n_repeat=n_repeat, seed=case.seed), lc, full=full, graph=graph)
+    out["evaluate_s"] = time.perf_counter() - t
+    out["rows"] = [{k: r[k] for k in ("run", "views", "target", "region", "err_mm", "err_t_mm", "radius95_mm",
+                                      "inside95", "axis_err_deg", "pred_base_m", "true_base_m", "cov_m2")}
+                   if "failed" not in r else {"run": r["run"], "views": r["views"], "failed": r["failed"]}
+                   for r in ev.rows]
+    out["random_rows"] = [{k: r[k] for k in ("err_mm", "err_t_mm", "radius95_mm", "pred_base_m", "true_base_m", "cov_m2")}
+                          for r in ev.random_rows]
+    out["tumour"] = ev.tumour.to_json()
+    out["n_repeat_failed"] = sum("failed" in r for r in ev.rows)
+    return out
+
+
+def run_case(case: Case, n_repeat: int) -> dict:
+    session = read_session(case.session_dir)        # the pipelines see the session folder only
+    truth = read_truth(case.truth_dir)              # the benchmark scores against the truth
+    res: dict = {"profile": case.profile, "seed": case.seed, "n_views": len(session.views)}
+    t = time.perf_counter()
+    try:
+        run = calibrate_session(session, method="all")   # the graph, plus every classical method's own residuals
+    except Exception as e:
+        res["failed"] = f"calibration: {type(e).__name__}: {e}"
+        return res
+    res["calibrate_s"] = time.perf_counter() - t
+    res["methods"] = [{"method": m.method, "rms_px": m.rms_px, "error": m.error} for m in run.methods]
+    best = best_classical(run)
+    res["paper_hand_eye"] = best
+    cal_paper = solve_observations(run.observations, run.calibration.intrinsics, run.calibration.mount, best,
+                                   CalibConfig()).calibration
+    res["pipelines"] = {}
+    for name, cal, graph in (("ugrt", run.calibration, run.graph), ("paper", cal_paper, None)):
+        t = time.perf_counter()
+        try:
+            res["pipelines"][name] = _pipeline(name, case, session, truth, cal, graph, n_repeat)
+        except Exception as e:
+            res["pipelines"][name] = {"pipeline": name, "failed": f"{type(e).__name__}: {e}",
+                                      "traceback": traceback.format_exc(limit=4)}
+        print(f"  {case.profile} seed {case.seed} {name}: {time.perf_counter() - t:.0f} s"
+              + (f" FAILED {res['pipelines'][name]['failed']}" if "failed" in res["pipelines"][name] else ""),
+              file=sys.stderr, flush=True)
+    return res
+
+
+def _stats(rows: list[dict]) -> ErrorStats:
+    return error_stats(np.array([r["pred_base_m"] for r in rows]), np.array([r["true_base_m"] for r in rows]),
+                       np.array([r["cov_m2"] for r in rows]), np.array([r["axis_err_deg"] for r in rows]))
+
+
+def aggregate(cases: list[dict], profile: str, name: str) -> dict:
+    """Pool every seed's repeat-positioning rows per region; count failures as failures."""
+    runs = [c["pipelines"][name] for c in cases if c["profile"] == profile and name in c.get("pipelines", {})]
+    n_cases = sum(c["profile"] == profile for c in cases)
+    failed_full = [f"seed {c['seed']}: {c.get('failed') or c['pipelines'][name]['failed']}" for c in cases
+                   if c["profile"] == profile and ("failed" in c or "failed" in c["pipelines"].get(name, {}))]
+    rows = [r for p in runs if "failed" not in p for r in p["rows"] if "failed" not in r]
+    n_rep_failed = sum(p.get("n_repeat_failed", 0) for p in runs if "failed" not in p)
+    n_rep_total = sum(len({r["run"] for r in p["rows"]}) for p in runs if "failed" not in p)
+    out: dict = {"cases": n_cases, "failed_sessions": failed_full,
+                 "repeat_runs": n_rep_total, "repeat_runs_failed": n_rep_failed, "repeat": {}}
+    for region in REGIONS:
+        rr = rows if region == "overall" else [r for r in rows if str(r["region"]) == region]
+        if rr:
+            out["repeat"][region] = _stats(rr).to_json()
+    rnd = [r for p in runs if "failed" not in p for r in p["random_rows"]]
+    out["random"] = (error_stats(np.array([r["pred_base_m"] for r in rnd]), np.array([r["true_base_m"] for r in rnd]),
+                                 np.array([r["cov_m2"] for r in rnd])).to_json() if rnd else None)
+    loc_s = [p["localize_s"] + p.get("plan_s", 0.0) for p in runs if "failed" not in p]
+    out["localize_s"] = {"median": float(np.median(loc_s)), "max": float(np.max(loc_s))} if loc_s else None
+    out["plans_refused"] = [p["plan"] for p in runs if "failed" not in p and p.get("plan") != "ok"]
+    return out
+
+
+def check_targets(agg: dict, profile: str) -> dict[str, bool]:
+    tg = TARGETS.get(profile, {})
+    rep = agg["repeat"].get("overall")
+    ok: dict[str, bool] = {}
+    if rep is None:
+        return {k: False for k in tg}
+    if "mae_axis_mm" in tg:
+        ok["per-axis MAE <= %.1f mm" % tg["mae_axis_mm"]] = max(rep["mae_x_mm"], rep["mae_y_mm"], rep["mae_z_mm"]) <= tg["mae_axis_mm"]
+    if "mae_t_mm" in tg:
+        ok["translation MAE <= %.1f mm" % tg["mae_t_mm"]] = rep["mae_t_mm"] <= tg["mae_t_mm"]
+    if "max_t_mm" in tg:
+        ok["max <= %.1f mm" % tg["max_t_mm"]] = rep["max_t_mm"] <= tg["max_t_mm"]
+    if "axis_err_mean_deg" in tg:
+        ok["probe axis <= %.0f deg mean" % tg["axis_err_mean_deg"]] = rep["axis_err_mean_deg"] <= tg["axis_err_mean_deg"]
+    if "coverage95" in tg:
+        lo, hi = tg["coverage95"]
+        ok["95 %% coverage in %.0f-%.0f %%" % (100 * lo, 100 * hi)] = lo <= rep["coverage95"] <= hi
+    if "localize_s" in tg:
+        ok["localize <= %.0f s (8 views, median)" % tg["localize_s"]] = (agg["localize_s"] is not None
+                                                                         and agg["localize_s"]["median"] <= tg["localize_s"])
+    ok["no failed session"] = not agg["failed_sessions"] and agg["repeat_runs_failed"] == 0
+    return ok
+
+
+def _f(v, fmt="{:.3f}") -> str:
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
+
+
+def tables(summary: dict) -> str:
+    lines = []
+    for profile, per in summary["profiles"].items():
+        lines += [f"## profile {profile}: repeat positioning (pooled over seeds; errors in the base frame)", "",
+                  "| pipeline | region | n | MAE X | MAE Y | MAE Z | transl. MAE | min | max | probe axis (deg) | in 95 % |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for name in PIPELINES:
+            agg = per[name]
+            if not agg["repeat"]:
+                lines.append(f"| {name} | - | 0 | all runs failed | | | | | | | |")
+            for region, s in agg["repeat"].items():
+                lines.append(f"| {name} | {REGION_NAMES[region]} | {s['n']} | {_f(s['mae_x_mm'])} | {_f(s['mae_y_mm'])} | "
+                             f"{_f(s['mae_z_mm'])} | {_f(s['mae_t_mm'])} | {_f(s['min_t_mm'])} | {_f(s['max_t_mm'])} | "
+                             f"{_f(s['axis_err_mean_deg'], '{:.2f}')} | {_f(100 * s['coverage95'], '{:.0f} %')} |")
+        lines.append(f"| paper (CIRS 404A) | all | - | {PAPER['mae_x_mm']:.3f} | {PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
+                     f"{PAPER['mae_t_mm']:.3f} | {PAPER['min_t_mm']:.3f} | {PAPER['max_t_mm']:.3f} | - | - |")
+        lines += ["", f"## profile {profile}: random positioning, failures, time", "",
+                  "| pipeline | sessions | failed sessions | repeat runs failed | random n | random max (mm) | "
+                  "random in 95 % | localize + plan, median / max (s) | plans refused |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for name in PIPELINES:
+            agg = per[name]
+            rnd = agg["random"] or {}
+            ls = agg["localize_s"] or {}
+            lines.append(f"| {name} | {agg['cases']} | {len(agg['failed_sessions'])} | "
+                         f"{agg['repeat_runs_failed']}/{agg['repeat_runs']} | {rnd.get('n', 0)} | {_f(rnd.get('max_t_mm'))} | "
+                         f"{_f(100 * rnd['coverage95'], '{:.0f} %') if rnd else '-'} | "
+                         f"{_f(ls.get('median'), '{:.2f}')} / {_f(ls.get('max'), '{:.2f}')} | {len(agg['plans_refused'])} |")
+        lines.append(f"| paper (CIRS 404A) | - | - | - | 8 | {PAPER['random_max_mm']:.3f} | - | - | - |")
+        fails = [(n, f) for n in PIPELINES for f in per[n]["failed_sessions"]]
+        if fails:
+            lines += ["", "Failures:"] + [f"- {n} {f}" for n, f in fails]
+        ok = summary["targets"].get(profile, {})
+        if ok:
+            lines += ["", f"ugrt targets on {profile}: " + ", ".join(f"{k}: {'PASS' if v else 'FAIL'}" for k, v in ok.items())]
+        lines.append("")
+    lines.append("Timings are wall-clock on a shared, loaded 2-core machine: noisy, context only.")
+    return "\n".join(lines)
+
+
+def summarize(cases: list[dict], meta: dict) -> dict:
+    profiles = sorted({c["profile"] for c in cases}, key=lambda p: ("d435i", "hard").index(p) if p in ("d435i", "hard") else 9)
+    per = {p: {n: aggregate(cases, p, n) for n in PIPELINES} for p in profiles}
+    return {"schema": "ugrt.bench.localize/1", **meta, "paper": PAPER, "targets_spec": TARGETS, "profiles": per,
+            "targets": {p: check_targets(per[p]["ugrt"], p) for p in profiles}, "cases": cases}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="2 seeds, d435i only")
+    ap.add_argument("--seeds", type=int, default=None, help="seeds per profile (full: 10, quick: 2)")
+    ap.add_argument("--profiles", default=None, help="comma list (full: d435i,hard; quick: d435i)")
+    ap.add_argument("--repeats", type=int, default=10, help="repeat-positioning localisations per session (paper: >= 10)")
+    ap.add_argument("--cached-only", action="store_true", help="skip sessions not in the cache instead of generating them")
+    ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    ap.add_argument("-o", "--output", type=Path, default=RESULTS)
+    a = ap.parse_args(argv)
+    quick = a.quick or os.environ.get("UGRT_BENCH_QUICK", "") not in ("", "0")
+    n_seeds = a.seeds or (2 if quick else 10)
+    profiles = (a.profiles or ("d435i" if quick else "d435i,hard")).split(",")
+    order = [(p, s) for s in range(n_seeds) for p in profiles]   # seed-major: a partial run covers every profile
+    CACHE.mkdir(parents=True, exist_ok=True)
+    if a.warm_cache:
+        for p, s in order:
+            make_case(p, s)
+        return 0
+    meta = {"mode": "quick" if quick else "full", "seeds": n_seeds, "profiles": profiles, "repeats": a.repeats}
+    cases: list[dict] = []
+    t0 = time.perf_counter()
+    for p, s in order:
+        if a.cached_only and not (CACHE / f"{p}_s{s}" / "done").exists():
+            print(f"  {p} seed {s}: not cached, skipped", file=sys.stderr)
+            continue
+        cases.append(run_case(make_case(p, s), a.repeats))
+        meta["elapsed_s"] = time.perf_counter() - t0
+        atomic_write_json(a.output, summarize(cases, meta))   # after every case: a partial run keeps its results
+    summary = summarize(cases, meta)
+    atomic_write_json(a.output, summary)
+    print(tables(summary))
+    print(f"\n-> {a.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

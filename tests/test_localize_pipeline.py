@@ -1,0 +1,165 @@
+"""The localisation pipeline end to end on a small phantom: a session copy without truth/, refusals, the demo.
+
+One session-scoped phantom; truth is read only here, in the test, never by the pipeline.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ugrt.calib.pipeline import calibrate_session
+from ugrt.calib.result import Calibration, write_calibration
+from ugrt.datasets.phantom import PhantomConfig, PhantomResult, make_phantom
+from ugrt.datasets.session import Session, read_session
+from ugrt.datasets.truth import Truth, read_truth
+from ugrt.localize.pipeline import LocalizeConfig, Localization, localize_session
+from ugrt.localize.planning import plan_localization
+from ugrt.robot.errors import SafetyError, UgrtError
+from ugrt.robot.plan import read_plan, write_plan
+from ugrt.robot.safety import SafetyGates
+
+SEED = 4
+CLOSE_MM = 3.0   # "within a few mm": the issue's bar is ~1 mm on average; one small session is noisier
+
+
+@dataclass
+class World:
+    phantom: PhantomResult
+    truth: Truth
+    session_dir: Path        # a copy of the session folder alone, no truth/ beside it
+    session: Session
+    calibration: Calibration
+    calibration_path: Path
+    loc: Localization
+
+
+@pytest.fixture(scope="session")
+def world(tmp_path_factory) -> World:
+    ph = make_phantom(tmp_path_factory.mktemp("phantom") / "ph", PhantomConfig.small(seed=SEED))
+    work = tmp_path_factory.mktemp("copy")
+    sdir = work / "session"
+    shutil.copytree(ph.session_dir, sdir)            # the session folder only
+    session = read_session(sdir)
+    run = calibrate_session(session, method="graph")
+    cal_path = write_calibration(work / "calibration.json", run.calibration)
+    loc = localize_session(session, run.calibration, LocalizeConfig())
+    return World(ph, read_truth(ph.truth_dir), sdir, session, run.calibration, cal_path, loc)
+
+
+def _ugrt(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
+    """Run the real `ugrt` entry point in-process: exit code, stdout, stderr."""
+    from ugrt.localize.cli import main
+    monkeypatch.setattr(sys, "argv", ["ugrt", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+    out = capsys.readouterr()
+    return int(e.value.code or 0), out.out, out.err
+
+
+def test_plan_from_a_session_copy_lands_on_the_truth(world: World, tmp_path):
+    assert not (world.session_dir.parent / "truth").exists()
+    assert world.session_dir.resolve() != world.phantom.session_dir.resolve()
+    from ugrt.robot.planner import PlannerConfig
+    loc = world.loc
+    # Targets the arm cannot reach are marked, not fatal: reachability is the IK's business, tested there.
+    plan = plan_localization(loc, LocalizeConfig().T_flange_probe, SafetyGates(allow_refused_targets=True),
+                             PlannerConfig(on_failure="mark"))
+    p = write_plan(tmp_path / "plan.json", plan)
+    back = read_plan(p)
+    true = {t.name: t for t in world.truth.targets}
+    assert {t.name for t in back.targets} == set(true)
+    planned = [t for t in back.targets if t.planned]
+    assert planned, [t.message for t in back.targets]
+    for t in planned:
+        assert t.joints_rad is not None and t.approach_joints_rad is not None, t.name
+    for t in back.targets:
+        err_mm = 1e3 * np.linalg.norm(t.base_m - true[t.name].base_m)
+        assert err_mm < CLOSE_MM, f"{t.name}: {err_mm:.2f} mm from the truth"
+        cos = float(t.normal_base @ true[t.name].normal_base)
+        assert cos > np.cos(np.radians(5.0)), f"{t.name}: probe axis off by {np.degrees(np.arccos(cos)):.1f} deg"
+    assert 1e3 * np.linalg.norm(back.tumor.base_m - world.truth.tumor_base_m) < CLOSE_MM
+    # honest uncertainty: the covariances are real, positive definite and not absurdly large
+    for t in back.targets:
+        w = np.linalg.eigvalsh(t.cov_m2)
+        assert w.min() > 0 and np.sqrt(w.max()) < 2e-3
+
+
+def test_radius_gate_refuses_to_plan(world: World):
+    with pytest.raises(SafetyError, match="95 % uncertainty radius"):
+        plan_localization(world.loc, LocalizeConfig().T_flange_probe, SafetyGates(max_target_radius95_m=1e-5))
+
+
+def test_failed_registration_refuses_to_plan(world: World):
+    import copy
+    loc = copy.copy(world.loc)
+    loc.registration = copy.copy(world.loc.registration)
+    loc.registration.converged = False
+    loc.registration.failure = "fitness 0.31 < 0.85"
+    with pytest.raises(SafetyError, match="registration failed.*fitness 0.31"):
+        plan_localization(loc, LocalizeConfig().T_flange_probe, SafetyGates())
+
+
+def _wrong_ct_session(world: World, dst: Path, scale: float = 1.3) -> Path:
+    """The same session with another (30 % larger) patient's CT: the scan cannot match it."""
+    import SimpleITK as sitk
+    shutil.copytree(world.session_dir, dst)
+    for name in ("ct.nii.gz", "labels.nii.gz"):
+        f = dst / "ct" / name
+        if f.exists():
+            img = sitk.ReadImage(str(f))
+            img.SetSpacing(tuple(s * scale for s in img.GetSpacing()))
+            img.SetOrigin(tuple(o * scale for o in img.GetOrigin()))
+            sitk.WriteImage(img, str(f))
+    return dst
+
+
+def test_cli_refuses_a_wrong_ct(world: World, tmp_path, monkeypatch, capsys):
+    s = _wrong_ct_session(world, tmp_path / "session")
+    out = tmp_path / "plan.json"
+    code, _, err = _ugrt(monkeypatch, capsys, "localize", str(s), "--calibration", str(world.calibration_path),
+                         "-o", str(out))
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
+    assert "registration" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_cli_refuses_over_the_radius_gate(world: World, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "plan.json"
+    code, _, err = _ugrt(monkeypatch, capsys, "localize", str(world.session_dir), "--calibration",
+                         str(world.calibration_path), "-o", str(out), "--gate-mm", "0.001", "--no-ik")
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
+    assert "0.001 mm" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_demo_end_to_end(world: World, tmp_path, monkeypatch):
+    from ugrt.localize import demo as demo_mod
+    from ugrt.localize.evaluate import EvalConfig
+
+    def reuse_phantom(out_dir, config=None, progress=None):   # the fixture's world, not a second rendering
+        shutil.copytree(world.phantom.session_dir, Path(out_dir) / "session")
+        shutil.copytree(world.phantom.truth_dir, Path(out_dir) / "truth")
+        return PhantomResult(Path(out_dir) / "session", Path(out_dir) / "truth", read_truth(Path(out_dir) / "truth"))
+
+    monkeypatch.setattr(demo_mod, "make_phantom", reuse_phantom)
+    said: list[str] = []
+    res = demo_mod.run_demo(tmp_path / "demo", seed=SEED, stage=lambda s: None, say=said.append,
+                            phantom=PhantomConfig.small(seed=SEED), eval_config=EvalConfig(n_repeat=2, seed=SEED))
+    for name in ("calibration.json", "registration.json", "plan.json", "evaluation.json", "report.md"):
+        assert (tmp_path / "demo" / name).is_file(), name
+    plan = read_plan(tmp_path / "demo" / "plan.json")
+    planned = [t for t in plan.targets if t.joints_rad is not None]
+    assert planned and res.motions >= len(planned), f"{res.motions} motions for {len(planned)} targets"
+    assert any("motions executed" in s for s in said)
+    assert res.evaluation.repeat and "overall" in res.evaluation.repeat
+    assert res.evaluation.repeat["overall"].mae_t_mm < CLOSE_MM
+    from ugrt.localize.visualize import rerun_available
+    assert (tmp_path / "demo" / "run.rrd").is_file() == rerun_available()
