@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -42,7 +41,7 @@ from ugrt.robot.ik import IKConfig, ProbeIK, probe_frame  # noqa: E402
 from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk  # noqa: E402
 from ugrt.robot.scene import Scene, load_scene, vertex_normals  # noqa: E402
 from ugrt.robot.simulator import DEFAULT_HOME_RAD  # noqa: E402
-from ugrt.robot.transforms import T_to_pose6, pose6_to_T, rot_x, rot_z  # noqa: E402
+from ugrt.robot.transforms import T_to_pose6, rot_x, rot_z  # noqa: E402
 
 MODEL = RM65_6F
 TOOL = default_probe_tool().T_flange_tool

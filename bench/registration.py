@@ -38,7 +38,7 @@ from ugrt.datasets.truth import read_truth
 from ugrt.registration.alignment import AlignConfig, align_ct_to_scan
 from ugrt.registration.ct_surface import extract_ct_model
 from ugrt.registration.pipeline import RegistrationConfig, register_session
-from ugrt.robot.transforms import apply_T, inv_T, make_T, rot_x, rot_y, rot_z
+from ugrt.robot.transforms import apply_T, make_T, rot_x, rot_y, rot_z
 
 CACHE = Path(os.environ.get("UGRT_BENCH_CACHE", "/tmp/ugrt-bench-cache")) / "registration"
 OUT = Path(__file__).resolve().parent / "results" / "registration.json"

@@ -268,6 +268,27 @@ def _write_ct(body: BodyModel, rng: np.random.Generator, ct_dir: Path, cfg: Phan
     atomic_write_json(ct_dir / "labels.json", {str(k): v for k, v in LABEL_NAMES.items()})
 
 
+def _clear_previous(sdir: Path, tdir: Path) -> None:
+    """Remove an earlier phantom's session/truth (stale images or a stale ct/ would mix in); refuse
+    to touch a folder that is not one."""
+    import json
+    import shutil
+
+    for d, marker in ((sdir, "session.json"), (tdir, "truth.json")):
+        if not d.exists() or not any(d.iterdir()):
+            continue
+        ours = False
+        try:
+            doc = json.loads((d / marker).read_text())
+            ours = str(doc.get("notes", "")).startswith("ugrt phantom") if marker == "session.json" \
+                else doc.get("schema") == "ugrt.truth/1"
+        except (OSError, ValueError):
+            pass
+        if not ours:
+            raise FormatError(d, None, "exists and is not a phantom output: refusing to overwrite it")
+        shutil.rmtree(d)
+
+
 def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progress: Progress | None = None) -> PhantomResult:
     """Write OUT/session (what hardware would record) and OUT/truth (what only evaluation may read)."""
     import time
@@ -284,6 +305,7 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
 
     out = Path(out_dir)
     sdir, tdir = out / "session", out / "truth"
+    _clear_previous(sdir, tdir)
     (r_body, r_setup, r_cam, r_board, r_stations, r_views, r_noise, r_ct, r_enc, r_colour) = _rngs(cfg.seed, 10)
 
     report("world", 0.0)

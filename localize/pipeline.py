@@ -19,7 +19,7 @@ import numpy as np
 from ..calib.result import Calibration
 from ..datasets.markups import read_markups
 from ..datasets.session import Session
-from ..registration.ct_surface import CTModel, CTTarget
+from ..registration.ct_surface import CTModel, CTTarget, skin_above
 from ..registration.normals import estimate_normals
 from ..registration.pipeline import RegistrationConfig, RegistrationResult, register_session
 from ..robot.errors import DegenerateError
@@ -97,10 +97,20 @@ def copy_graph(cg):
 
 
 def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
-    """Skin targets: the given markups file, else the CT's own (markups or the skin above the tumour)."""
+    """Skin targets: the given markups (else the CT's own), and always the skin above the tumour.
+
+    The probe's clinical target is the skin above the tumour (anterior, as the patient lies
+    supine); planned markers come in addition.
+    """
     if markups_path is not None:
-        return [CTTarget(m.name, m.lps_m, None, "markups") for m in read_markups(markups_path)]
-    return list(ct.targets)
+        out = [CTTarget(m.name, m.lps_m, None, "markups") for m in read_markups(markups_path)]
+    else:
+        out = list(ct.targets)
+    if ct.tumour_centroid_ct is not None and not any(t.source == "above-tumour" for t in out):
+        p = skin_above(ct.vertices_ct, ct.triangles, ct.tumour_centroid_ct)
+        if p is not None:
+            out.insert(0, CTTarget("above-tumour", p, None, "above-tumour"))
+    return out
 
 
 def localize_session(session: Session, calibration: Calibration, config: LocalizeConfig | None = None,

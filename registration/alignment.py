@@ -4,10 +4,12 @@ Source is the scan (base frame, a partial view of the top of the body); target i
 (full surface), so the scan is a subset of the target and point-to-plane ICP fits it without
 overlap trimming. The estimate is T_ct_base; callers get T_base_ct.
 
-Coarse: FPFH + RANSAC whose rotation is bounded relative to the set-up start (the torso is close
-to symmetric under 180 deg turns: an unbounded RANSAC can land there), plus ICP multistarts
-around the set-up; the best-scoring candidate wins. A result that rotated more than
-`max_rotation_from_start_deg` from the start, or whose CT anterior does not face up, is a flip.
+Coarse (default "setup"): the set-up start re-centred over the scan, then yaw multistarts about
+the vertical (+-30, +-60 deg) refined by coarse ICP; the best-scoring candidate wins. Option
+"fpfh" adds FPFH + RANSAC whose rotation is bounded relative to the start (the torso is close to
+symmetric under 180 deg turns: an unbounded RANSAC, the paper's choice, can land there). A
+result that turned more than `max_rotation_from_start_deg` from the start, or whose CT anterior
+does not face up, is a flip and is reported as failed, as is low fitness, high RMSE or low overlap.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 from scipy.spatial import cKDTree
 
 from ..robot.errors import NotConvergedError
-from ..robot.transforms import inv_T, make_T, rotation_angle, rot_z
+from ..robot.transforms import inv_T, make_T, rotation_angle
 from .ct_surface import ANTERIOR_CT, CTModel
 from .filters import to_o3d
 

@@ -1,11 +1,12 @@
 """Surface normals at any query point: hybrid radius/KNN plane fit (the paper), or curvature-adaptive.
 
 The paper fits a least-squares plane (PCA) to at most `max_nn = 20` neighbours within 0.05 m.
-On a dense RGBD cloud 20 neighbours span only a few millimetres, so the normal follows the depth
-noise; on a curved region a 5 cm radius averages the curvature away. "adaptive" tries growing
-radii and keeps the largest one whose plane residual is still explained by the noise, i.e.
-before curvature starts to dominate: flat skin gets a wide, quiet neighbourhood, curved skin a
-tight one.
+On a raw, dense RGBD cloud 20 neighbours span only a few millimetres, so the normal follows the
+depth noise; "adaptive" then helps: it tries growing radii and keeps the largest one whose plane
+residual is still explained by the noise (before curvature dominates). On the pipeline's fused,
+voxelised (2.5 mm) cloud the 20 neighbours already span ~1 cm and the fused noise is ~0.1 mm,
+and the paper's hybrid search measured better (phantom seed 0, 12 targets: median 0.32 deg,
+max 1.5 deg vs adaptive 0.57 / 2.0 deg), so "hybrid" is the default.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def _pca_normal(nbrs: np.ndarray) -> tuple[np.ndarray, float, float]:
     return V[:, 0], float(w[0] / max(w.sum(), 1e-30)), float(np.sqrt(w[0]))
 
 
-def estimate_normals(points: np.ndarray, query: np.ndarray | None = None, *, method: str = "adaptive",
+def estimate_normals(points: np.ndarray, query: np.ndarray | None = None, *, method: str = "hybrid",
                      radius_m: float = 0.05, max_nn: int = 20, noise_m: float = 0.0008,
                      radii_m: tuple[float, ...] = (0.006, 0.010, 0.015, 0.020, 0.030, 0.040),
                      outward_from: np.ndarray | None = None, viewpoint: np.ndarray | None = None,

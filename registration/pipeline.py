@@ -19,7 +19,7 @@ from ..calib.result import Calibration
 from ..datasets.session import Session
 from ..robot.errors import DegenerateError, NotConvergedError
 from ..robot.transforms import inv_T, pose_error
-from .alignment import AlignConfig, AlignResult, align_ct_to_scan, overlap_fraction, prepare_ct, score, setup_start
+from .alignment import AlignConfig, align_ct_to_scan, overlap_fraction, prepare_ct, score, setup_start
 from .ct_surface import CTModel, CTSurfaceConfig, extract_ct_model
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import JointConfig, JointSolution, ViewPoints, solve_joint
@@ -62,6 +62,17 @@ class RegistrationConfig:
 
 
 @dataclass
+class TargetNormal:
+    """A skin target in the base frame with the scan's surface normal there and the CT's, and their angle."""
+
+    name: str
+    base_m: np.ndarray
+    normal_base_scan: np.ndarray
+    normal_base_ct: np.ndarray | None
+    angle_deg: float
+
+
+@dataclass
 class RegistrationResult:
     T_base_ct: np.ndarray
     cov_T_base_ct: np.ndarray
@@ -81,10 +92,14 @@ class RegistrationResult:
     stitch_corrections: list[np.ndarray] = field(default_factory=list)
     joint: JointSolution | None = None
     cpu_s: dict[str, float] = field(default_factory=dict)
+    target_normals: list[TargetNormal] = field(default_factory=list)
 
     def to_record(self) -> RegistrationRecord:
         extra = {"n_body_points": int(len(self.body_cloud_base)), "cpu_s": self.cpu_s,
                  "stitch_corrections": [C for C in self.stitch_corrections]}
+        extra["target_normals"] = [{"name": t.name, "base_m": t.base_m, "normal_base_scan": t.normal_base_scan,
+                                    "normal_base_ct": t.normal_base_ct, "angle_deg": t.angle_deg}
+                                   for t in self.target_normals]
         if self.joint is not None:
             extra["joint"] = {"rounds": self.joint.rounds, "n_points": self.joint.n_points,
                               "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m}
@@ -280,14 +295,35 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     failure = al.failure
     if converged and joint is not None and not joint.converged:
         warnings.append("joint graph optimiser hit its iteration limit")
+    timer.stage("normals")
+    tn = target_normals(final_cloud.points, ct, T_bc, up)
     timing = timer.done()
     timing.update({f"align_{k}": v for k, v in timing_align.items()})
     res = RegistrationResult(T_bc, cov_bc, Y, cov_Y, fitness, rmse, overlap, converged, timing, final_cloud.points,
                              ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint,
-                             dict(timer.cpu))
+                             dict(timer.cpu), tn)
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res
+
+
+def target_normals(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, up: np.ndarray) -> list[TargetNormal]:
+    """Surface normal of the scan at each CT skin target (hybrid radius/KNN plane fit), and the angle to the CT's."""
+    from .normals import angle_deg, estimate_normals
+
+    if not ct.targets or len(body_base) < 10:
+        return []
+    p = np.array([T_base_ct[:3, :3] @ t.ct_m + T_base_ct[:3, 3] for t in ct.targets])
+    inside = p - 0.1 * up  # a point under the skin: the camera looks down at a supine patient
+    n_scan = np.array([estimate_normals(body_base, p[i:i + 1], method="hybrid", outward_from=inside[i])[0]
+                       for i in range(len(p))])
+    out = []
+    for t, pb, ns in zip(ct.targets, p, n_scan):
+        nc = None if t.normal_ct is None else T_base_ct[:3, :3] @ t.normal_ct
+        if nc is not None and ns @ nc < 0:  # on a flank "away from below" is ambiguous; the CT knows outside
+            ns = -ns
+        out.append(TargetNormal(t.name, pb, ns, nc, float(angle_deg(ns, nc)[0]) if nc is not None else float("nan")))
+    return out
 
 
 def _starts(body_base: np.ndarray, ct: CTModel, cfg: RegistrationConfig) -> list[np.ndarray]:

@@ -27,7 +27,7 @@ margins, or reachable only through the body or couch.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np

@@ -92,15 +92,27 @@ class RealmanArm:
     # ---- connect / close ---------------------------------------------------------------
 
     @classmethod
-    def connect(cls, uri: str, model: ArmModel | None = None, timeout_s: float = 1.0) -> "RealmanArm":
+    def connect(cls, uri: str, model: ArmModel | None = None, timeout_s: float = 1.0,
+                connect_timeout_s: float = 2.0, attempts: int = 2) -> "RealmanArm":
         address = RealmanAddress.parse(uri)
         rm = _sdk()
-        sdk_arm = rm.RoboticArm()          # no mode: the threads were started once by _sdk()
-        sdk_arm.rm_set_timeout(int(timeout_s * 1000))
-        handle = sdk_arm.rm_create_robot_arm(address.host, address.port, level=3)
-        if handle.id == -1:
+        sdk_arm = None
+        for _ in range(attempts):
+            sdk_arm = rm.RoboticArm()      # no mode: the threads were started once by _sdk()
+            # The SDK's timeout is one global setting; the eleven connect queries get a generous one.
+            sdk_arm.rm_set_timeout(int(max(timeout_s, connect_timeout_s) * 1000))
+            try:
+                handle = sdk_arm.rm_create_robot_arm(address.host, address.port, level=3)
+                ok = handle.id != -1
+            except ValueError:             # the SDK hands back a NULL handle on some failures
+                ok = False
+            if ok:
+                break
+            sdk_arm = None
+        if sdk_arm is None:
             raise ArmError(f"could not connect to the Realman controller at {address.host}:{address.port} "
                            "(is it on, and is this its address?)")
+        sdk_arm.rm_set_timeout(int(timeout_s * 1000))
         self = cls(sdk_arm, rm, address, model or RM65_6F, timeout_s)
         try:
             self._check_model()

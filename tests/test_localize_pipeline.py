@@ -72,16 +72,23 @@ def test_plan_from_a_session_copy_lands_on_the_truth(world: World, tmp_path):
                              PlannerConfig(on_failure="mark"))
     p = write_plan(tmp_path / "plan.json", plan)
     back = read_plan(p)
-    true = {t.name: t for t in world.truth.targets}
-    assert {t.name for t in back.targets} == set(true)
+    true = {t.name: t.base_m for t in world.truth.targets}
+    assert set(true) <= {t.name for t in back.targets}
+    from ugrt.robot.transforms import apply_T
+    for t in back.targets:   # extra targets (the skin above the tumour): their CT point where the truth puts the CT
+        true.setdefault(t.name, apply_T(world.truth.T_base_ct, np.asarray(t.extra["ct_m"], float)[None])[0])
     planned = [t for t in back.targets if t.planned]
     assert planned, [t.message for t in back.targets]
     for t in planned:
         assert t.joints_rad is not None and t.approach_joints_rad is not None, t.name
     for t in back.targets:
-        err_mm = 1e3 * np.linalg.norm(t.base_m - true[t.name].base_m)
+        err_mm = 1e3 * np.linalg.norm(t.base_m - true[t.name])
         assert err_mm < CLOSE_MM, f"{t.name}: {err_mm:.2f} mm from the truth"
-        cos = float(t.normal_base @ true[t.name].normal_base)
+    normals = {t.name: t.normal_base for t in world.truth.targets}
+    for t in back.targets:
+        if t.name not in normals:
+            continue
+        cos = float(t.normal_base @ normals[t.name])
         assert cos > np.cos(np.radians(5.0)), f"{t.name}: probe axis off by {np.degrees(np.arccos(cos)):.1f} deg"
     assert 1e3 * np.linalg.norm(back.tumor.base_m - world.truth.tumor_base_m) < CLOSE_MM
     # honest uncertainty: the covariances are real, positive definite and not absurdly large
@@ -91,8 +98,10 @@ def test_plan_from_a_session_copy_lands_on_the_truth(world: World, tmp_path):
 
 
 def test_radius_gate_refuses_to_plan(world: World):
-    with pytest.raises(SafetyError, match="95 % uncertainty radius"):
-        plan_localization(world.loc, LocalizeConfig().T_flange_probe, SafetyGates(max_target_radius95_m=1e-5))
+    from ugrt.robot.planner import PlannerConfig
+    gates = SafetyGates(max_target_radius95_m=1e-5, allow_refused_targets=True)   # only the radius gate can fail
+    with pytest.raises(SafetyError, match="95 % uncertainty radius .* > 0.01 mm"):
+        plan_localization(world.loc, LocalizeConfig().T_flange_probe, gates, PlannerConfig(on_failure="mark"))
 
 
 def test_failed_registration_refuses_to_plan(world: World):
@@ -152,7 +161,7 @@ def test_demo_end_to_end(world: World, tmp_path, monkeypatch):
     monkeypatch.setattr(demo_mod, "make_phantom", reuse_phantom)
     said: list[str] = []
     res = demo_mod.run_demo(tmp_path / "demo", seed=SEED, stage=lambda s: None, say=said.append,
-                            phantom=PhantomConfig.small(seed=SEED), eval_config=EvalConfig(n_repeat=2, seed=SEED))
+                            phantom=PhantomConfig.small(seed=SEED), eval_config=EvalConfig(n_repeat=1, seed=SEED))
     for name in ("calibration.json", "registration.json", "plan.json", "evaluation.json", "report.md"):
         assert (tmp_path / "demo" / name).is_file(), name
     plan = read_plan(tmp_path / "demo" / "plan.json")

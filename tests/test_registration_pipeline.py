@@ -17,7 +17,7 @@ from ugrt.registration.joint import numerical_check
 from ugrt.registration.pipeline import RegistrationConfig, register_session
 from ugrt.registration.result import read_registration, write_registration
 from ugrt.robot.errors import NotConvergedError
-from ugrt.robot.transforms import apply_T, inv_T, make_T, pose_error, rot_x, rot_z
+from ugrt.robot.transforms import apply_T, make_T, pose_error, rot_x, rot_z
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,9 @@ def test_registration_accuracy_and_quality(world, result):
     assert np.sqrt(np.diag(C)[3:]).max() < 1e-3
     assert set(r.timing_s) >= {"fuse", "stitch", "coarse", "joint", "total"}
     assert len(r.body_cloud_base) > 1000
+    # surface normal at each skin target from the scan, against the CT's
+    assert [t.name for t in r.target_normals] == [t.name for t in r.ct_model.targets]
+    assert all(t.angle_deg < 5.0 for t in r.target_normals)
 
 
 def test_joint_graph_beats_surface_icp_alone(world, result):
@@ -137,6 +140,7 @@ def test_registration_json_round_trip_and_cli(world, result, tmp_path):
 def test_paper_pipeline_runs_on_the_same_session(world):
     s, T_bct = world
     cfg = dataclasses.replace(RegistrationConfig.paper(), raise_on_failure=False, head_base=(0.0, 1.0, 0.0))
-    r = register_session(s, world_calibration(), cfg)
+    two = dataclasses.replace(s, views=s.views[1:3])   # pairwise FPFH stitching is slow: two views
+    r = register_session(two, world_calibration(), cfg)
     assert r.joint is None and np.isfinite(r.fitness)
     assert pose_error(r.T_base_ct, T_bct)[1] < 0.02

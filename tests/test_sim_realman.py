@@ -14,7 +14,7 @@ pytest.importorskip("Robotic_Arm.rm_robot_interface")
 from ugrt.robot.arm import Arm, ArmError  # noqa: E402
 from ugrt.robot.kinematics import RM65_6F, RM65_B, default_probe_tool, fk  # noqa: E402
 from ugrt.robot.realman import RealmanAddress, RealmanArm, raw_stop  # noqa: E402
-from ugrt.robot.simulator import ArmSimulator, SimFaults  # noqa: E402
+from ugrt.robot.simulator import ArmSimulator  # noqa: E402
 from ugrt.robot.transforms import pose_error  # noqa: E402
 
 TIME_SCALE = 0.25   # motions 4x faster than the real arm, to keep the tests short
