@@ -127,7 +127,8 @@ def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) 
     return out
 
 
-def run_case(case: Case, n_repeat: int) -> dict:
+def run_case(case: Case, n_repeat: int, save=lambda partial: None) -> dict:
+    """Both pipelines on one session; `save(partial)` after each, so a long run shows results early."""
     session = read_session(case.session_dir)        # the pipelines see the session folder only
     truth = read_truth(case.truth_dir)              # the benchmark scores against the truth
     res: dict = {"profile": case.profile, "seed": case.seed, "n_views": len(session.views)}
@@ -154,6 +155,7 @@ def run_case(case: Case, n_repeat: int) -> dict:
         print(f"  {case.profile} seed {case.seed} {name}: {time.perf_counter() - t:.0f} s"
               + (f" FAILED {res['pipelines'][name]['failed']}" if "failed" in res["pipelines"][name] else ""),
               file=sys.stderr, flush=True)
+        save(res)
     return res
 
 
@@ -165,7 +167,7 @@ def _stats(rows: list[dict]) -> ErrorStats:
 def aggregate(cases: list[dict], profile: str, name: str) -> dict:
     """Pool every seed's repeat-positioning rows per region; count failures as failures."""
     runs = [c["pipelines"][name] for c in cases if c["profile"] == profile and name in c.get("pipelines", {})]
-    n_cases = sum(c["profile"] == profile for c in cases)
+    n_cases = sum(c["profile"] == profile and ("failed" in c or name in c.get("pipelines", {})) for c in cases)
     failed_full = [f"seed {c['seed']}: {c.get('failed') or c['pipelines'][name]['failed']}" for c in cases
                    if c["profile"] == profile and ("failed" in c or "failed" in c["pipelines"].get(name, {}))]
     rows = [r for p in runs if "failed" not in p for r in p["rows"] if "failed" not in r]
@@ -287,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
         if a.cached_only and not (CACHE / f"{p}_s{s}" / "done").exists():
             print(f"  {p} seed {s}: not cached, skipped", file=sys.stderr)
             continue
-        cases.append(run_case(make_case(p, s), a.repeats))
+        cases.append(run_case(make_case(p, s), a.repeats,
+                              save=lambda partial: atomic_write_json(a.output, summarize(cases + [partial], meta))))
         meta["elapsed_s"] = time.perf_counter() - t0
         atomic_write_json(a.output, summarize(cases, meta))   # after every case: a partial run keeps its results
     summary = summarize(cases, meta)

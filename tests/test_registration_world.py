@@ -21,6 +21,20 @@ def torso_inside(x, y, z, a=A_M, b=B_M):
     return inside & (y <= 0.8 * b) & (np.abs(z) <= L_M / 2)
 
 
+def _bump(x, z):
+    return 0.018 * np.exp(-(((x - 0.05) / 0.04) ** 2 + ((z - 0.04) / 0.05) ** 2))
+
+
+def skin_point_normal(x, z, a=A_M, b=B_M):
+    """Anterior skin point at (x, z) and its outward normal (CT frame), from the implicit surface."""
+    bump = _bump(x, z)
+    y = -b * np.sqrt(1 - (x / a) ** 2) - bump
+    g = np.array([2 * x / a ** 2 + 2 * (y + bump) / b ** 2 * bump * (-2 * (x - 0.05) / 0.04 ** 2),
+                  2 * (y + bump) / b ** 2,
+                  2 * (y + bump) / b ** 2 * bump * (-2 * (z - 0.04) / 0.05 ** 2)])
+    return np.array([x, y, z]), g / np.linalg.norm(g)
+
+
 def make_ct(spacing=(0.002, 0.002, 0.003), a=A_M, b=B_M, with_couch=True, seed=0):
     """HU volume (partial-volume edges by 2x2x2 super-sampling) and a label map {1 body, 2 tumor}."""
     sx, sy, sz = spacing
@@ -162,8 +176,8 @@ def write_world_session(root, n_views=4, frames=5, seed=0, noise=1.0, ct=None, w
     write_volume(root / "ct/ct.nii.gz", hu)
     write_volume(root / "ct/labels.nii.gz", Volume(lab.array, lab.spacing_m, lab.origin_m, lab.direction))
     (root / "ct/labels.json").write_text('{"1": "body", "2": "tumor"}')
-    write_mrk_json(root / "ct/targets.mrk.json", [Markup("R1-1", np.array([0.0, -B_M, 0.0])),
-                                                  Markup("R2-1", np.array([-0.06, -B_M * np.sqrt(1 - 0.16), 0.05]))])
+    write_mrk_json(root / "ct/targets.mrk.json", [Markup("R1-1", skin_point_normal(0.0, 0.0)[0]),
+                                                  Markup("R2-1", skin_point_normal(-0.06, 0.05)[0])])
     return root, T_bct, T_FLANGE_CAM
 
 
