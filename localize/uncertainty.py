@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
+from ..robot.safety import radius95_m
 from ..robot.transforms import apply_T, skew
 
 CHI2_3_95 = float(chi2.ppf(0.95, 3))
@@ -33,9 +34,8 @@ def propagate_point(T_a_b: np.ndarray, cov_T_a_b: np.ndarray, p_b: np.ndarray,
     return apply_T(T_a_b, p_b[None])[0], 0.5 * (cov + cov.T)
 
 
-def radius95(cov_m2: np.ndarray) -> float:
-    """Largest semi-axis of the 95 % ellipsoid (m): the gate a plan must pass."""
-    return float(np.sqrt(CHI2_3_95 * max(np.linalg.eigvalsh(np.asarray(cov_m2, dtype=float)).max(), 0.0)))
+# The plan gate and our reports must agree on what "95 % radius" means: one definition.
+radius95 = radius95_m
 
 
 def inside95(x: np.ndarray, mean: np.ndarray, cov_m2: np.ndarray) -> bool:

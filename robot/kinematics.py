@@ -2,7 +2,7 @@
 
 Modified (Craig) DH: the transform from link i-1 to link i is
     Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta_i + offset_i) Tz(d_i).
-`ArmModel.dh` is the single source of truth; the casadi model in `ugrt.robot.symbolic`
+`ArmModel.dh` is the one definition of the arm; the casadi model in `ugrt.robot.symbolic`
 is built from the same table.
 """
 

@@ -1,6 +1,6 @@
 """Forward kinematics in casadi, built from the same `ArmModel.dh` table as the numpy FK.
 
-One source of truth: `kinematics.ArmModel.dh` (modified DH, Rx(alpha) Tx(a) Rz(theta+offset)
+One definition of the arm: `kinematics.ArmModel.dh` (modified DH, Rx(alpha) Tx(a) Rz(theta+offset)
 Tz(d)). The casadi expressions feed the IK's constraints and their exact derivatives.
 """
 
