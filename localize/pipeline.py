@@ -24,7 +24,6 @@ from ..registration.normals import estimate_normals
 from ..registration.pipeline import RegistrationConfig, RegistrationResult, register_session
 from ..robot.errors import DegenerateError
 from ..robot.kinematics import default_probe_tool
-from ..robot.transforms import apply_T, inv_T
 from .metrics import angle_deg
 from .uncertainty import propagate_point, radius95
 
@@ -146,8 +145,10 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
         p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, t.ct_m, cov_ct)
         n_ct = _ct_normal(reg.ct_model, t.ct_m)
         n_ct_base = R_bc @ n_ct
-        n_scan = estimate_normals(reg.body_cloud_base, p[None], method="adaptive",
-                                  viewpoint=cams.mean(axis=0))[0]
+        n_scan = estimate_normals(reg.body_cloud_base, p[None], method="hybrid")[0]
+        # A plane fit has no sign; the registered CT says which side is outside (a flank can face
+        # away from the mean camera position, so the viewpoint cannot).
+        n_scan = n_scan if n_scan @ n_ct_base >= 0 else -n_scan
         dis = float(angle_deg(n_ct_base, n_scan)[0])
         if dis > cfg.normal_check_deg:
             warnings.append(f"target {t.name}: CT and scan normals differ by {dis:.1f} deg")
@@ -183,6 +184,3 @@ def probe_pose(target_base: np.ndarray, normal_base: np.ndarray, standoff_m: flo
     T[:3, 3] = np.asarray(target_base, float) - standoff_m * z
     return T
 
-
-def to_ct(T_base_ct: np.ndarray, points_base: np.ndarray) -> np.ndarray:
-    return apply_T(inv_T(T_base_ct), points_base)
