@@ -27,21 +27,6 @@ class FormatError(UgrtError, ValueError):
         super().__init__(f"{where}: {message}")
 
 
-def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def atomic_write_with(path: Path | str, writer: Callable[[Path], Any]) -> Path:
     """Let `writer` fill a temporary file (keeping the suffix, for libraries that sniff it), then rename."""
     path = Path(path)
@@ -57,6 +42,10 @@ def atomic_write_with(path: Path | str, writer: Callable[[Path], Any]) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
+    return atomic_write_with(path, lambda tmp: tmp.write_bytes(data))
 
 
 def _to_jsonable(obj: Any) -> Any:

@@ -11,7 +11,7 @@ only readers of `truth/`.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -94,7 +94,10 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
     for k, ids in enumerate(subsets):
         if progress:
             progress(f"repeat positioning {k + 1}/{len(subsets)}")
-        sub_cfg = LocalizeConfig(**{**lc.__dict__, "view_ids": ids})
+        # Each repeat starts from the session's first localisation, as a re-scan in the same
+        # set-up would; the fine alignment and the joint solve are its own.
+        reg_cfg = replace(lc.registration, T_base_ct_start=full.registration.T_base_ct)
+        sub_cfg = replace(lc, view_ids=ids, registration=reg_cfg)
         try:
             loc = localize_session(session, calibration, sub_cfg, ct_model=ct_model, graph=graph)
         except Exception as e:  # a failed localisation is a result of the protocol, not a crash

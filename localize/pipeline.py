@@ -160,12 +160,19 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     return Localization(reg, tumor, targets, cams, timing, warnings)
 
 
-def _ct_normal(ct: CTModel, p_ct: np.ndarray) -> np.ndarray:
-    """Outward normal of the CT skin at p: a plane fit over the CT surface, oriented like its mesh normals."""
-    n = estimate_normals(ct.points_ct, np.asarray(p_ct, float)[None], method="adaptive", noise_m=0.0003)[0]
-    d = np.linalg.norm(ct.points_ct - p_ct, axis=1)
-    near = ct.normals_ct[np.argsort(d)[:10]].mean(axis=0)
-    return n if n @ near >= 0 else -n
+def _ct_normal(ct: CTModel, p_ct: np.ndarray, radius_m: float = 0.005) -> np.ndarray:
+    """Outward normal of the CT skin at p: the mean of the mesh normals within `radius_m`.
+
+    The marching-cubes normals of the planning CT are noise-free; a few millimetres of averaging
+    removes the voxel staircase without reaching across the curvature of the flanks (a wider
+    plane fit lost degrees there on the phantom).
+    """
+    d = np.linalg.norm(ct.points_ct - np.asarray(p_ct, float), axis=1)
+    near = d < radius_m
+    if near.sum() < 10:
+        near = np.argsort(d)[:10]
+    n = ct.normals_ct[near].mean(axis=0)
+    return n / np.linalg.norm(n)
 
 
 def probe_pose(target_base: np.ndarray, normal_base: np.ndarray, standoff_m: float = 0.0) -> np.ndarray:
