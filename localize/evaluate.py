@@ -19,6 +19,7 @@ import numpy as np
 from ..calib.result import Calibration
 from ..datasets.session import Session
 from ..datasets.truth import Truth
+from ..robot.errors import UgrtError
 from ..robot.transforms import apply_T
 from .metrics import PAPER, ErrorStats, angle_deg, error_stats
 from .pipeline import LocalizeConfig, Localization, localize_session
@@ -48,7 +49,8 @@ class Evaluation:
         return {"schema": "ugrt.evaluation/1",
                 "repeat_positioning": {k: v.to_json() for k, v in self.repeat.items()},
                 "random_positioning": self.random.to_json(), "tumour": self.tumour.to_json(),
-                "paper": PAPER, "view_subsets": self.view_subsets, "runs": self.rows,
+                "paper": PAPER, "view_subsets": self.view_subsets,
+                "failed_runs": [r for r in self.rows if "failed" in r], "runs": self.rows,
                 "random_points": self.random_rows}
 
 
@@ -100,7 +102,7 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
         sub_cfg = replace(lc, view_ids=ids, registration=reg_cfg)
         try:
             loc = localize_session(session, calibration, sub_cfg, ct_model=ct_model, graph=graph)
-        except Exception as e:  # a failed localisation is a result of the protocol, not a crash
+        except UgrtError as e:  # a refused localisation is a result of the protocol, not a crash
             rows.append({"run": k, "views": ids, "failed": str(e)})
             continue
         if loc.tumor is not None:

@@ -115,7 +115,9 @@ def plot_model(path: Path, loc, max_points: int = 20000) -> Path:
         ax.set_zlabel("z (m)")
         ax.set_box_aspect((np.ptp(ct[:, 0]), np.ptp(ct[:, 1]), np.ptp(ct[:, 2])))
         if k == 0:
-            ax.legend(loc="upper left", fontsize=7, markerscale=10)
+            leg = ax.legend(loc="upper left", fontsize=7)
+            for h in leg.legend_handles:  # the clouds' 0.2-pt markers would vanish in the legend
+                h.set_sizes([20])
     fig.suptitle("Multimodal model in the robot base frame (green: probe axes)")
     fig.tight_layout()
     p = atomic_write_with(Path(path), lambda q: fig.savefig(q, dpi=110))
