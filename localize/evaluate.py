@@ -134,9 +134,10 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
     d, _ = cKDTree(reg.body_cloud_base).query(p_base_est, distance_upper_bound=0.003)
     seen = np.flatnonzero(np.isfinite(d))
     pick = rng.choice(seen, size=min(cfg.n_random, len(seen)), replace=False) if len(seen) else np.array([], int)
+    cov_bc = full.cov_T_base_ct if full.cov_T_base_ct is not None else reg.cov_T_base_ct
     random_rows = []
     for i in pick:
-        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, ct_model.points_ct[i])
+        p, C = propagate_point(reg.T_base_ct, cov_bc, ct_model.points_ct[i])
         p_true = apply_T(truth.T_base_ct, ct_model.points_ct[i][None])[0]
         random_rows.append({"ct_m": ct_model.points_ct[i], "pred_base_m": p, "true_base_m": p_true,
                             "err_mm": (p - p_true) * 1000.0, "err_t_mm": float(np.linalg.norm(p - p_true) * 1000.0),

@@ -25,7 +25,7 @@ from ..registration.pipeline import RegistrationConfig, RegistrationResult, regi
 from ..robot.errors import DegenerateError
 from ..robot.kinematics import default_probe_tool
 from .metrics import angle_deg
-from .uncertainty import propagate_point, radius95
+from .uncertainty import depth_calibration_covariance, propagate_point, radius95
 
 Progress = Callable[[str], None]
 
@@ -67,6 +67,7 @@ class Localization:
     camera_positions_base: np.ndarray
     timing_s: dict[str, float]
     warnings: list[str] = field(default_factory=list)
+    cov_T_base_ct: np.ndarray | None = None   # the registration's, plus the depth calibration's share
 
 
 def subset_views(session: Session, view_ids: list[int] | None) -> Session:
@@ -131,9 +132,11 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     cov_ct = None if cfg.target_sigma_ct_m <= 0 else np.eye(3) * cfg.target_sigma_ct_m ** 2
     warnings = list(reg.warnings)
 
+    cov_T_base_ct = reg.cov_T_base_ct + _depth_term(calibration, reg, T_base_cam)
+
     tumor = None
     if reg.ct_model.tumour_centroid_ct is not None:
-        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_ct)
+        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_ct)
         tumor = PointEstimate("tumour", reg.ct_model.tumour_centroid_ct, p, C, source="label")
 
     targets = []
@@ -142,7 +145,7 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
         raise DegenerateError("no skin targets: give --targets MARKUPS, or a CT with a tumour label")
     R_bc = reg.T_base_ct[:3, :3]
     for t in cts:
-        p, C = propagate_point(reg.T_base_ct, reg.cov_T_base_ct, t.ct_m, cov_ct)
+        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, t.ct_m, cov_ct)
         n_ct = _ct_normal(reg.ct_model, t.ct_m)
         n_ct_base = R_bc @ n_ct
         n_scan = estimate_normals(reg.body_cloud_base, p[None], method="hybrid")[0]
@@ -157,7 +160,17 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     timing = {f"registration_{k}": v for k, v in reg.timing_s.items()}
     timing["registration"] = t_reg
     timing["targets"] = time.perf_counter() - t1
-    return Localization(reg, tumor, targets, cams, timing, warnings)
+    return Localization(reg, tumor, targets, cams, timing, warnings, cov_T_base_ct)
+
+
+def _depth_term(calibration: Calibration, reg: RegistrationResult, T_base_cams: list[np.ndarray]) -> np.ndarray:
+    """What the depth calibration's uncertainty adds to T_base_ct (zero when it was not estimated)."""
+    sig = calibration.extra.get("depth_sigma") or {}
+    s_scale, s_off = float(sig.get("scale", 0.0) or 0.0), float(sig.get("offset_m", 0.0) or 0.0)
+    if s_scale == 0.0 and s_off == 0.0:
+        return np.zeros((6, 6))
+    centre = reg.body_cloud_base.mean(axis=0)
+    return depth_calibration_covariance(reg.T_base_ct, T_base_cams, centre, s_scale, s_off)
 
 
 def _ct_normal(ct: CTModel, p_ct: np.ndarray, radius_m: float = 0.005) -> np.ndarray:

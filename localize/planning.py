@@ -30,7 +30,7 @@ def localization_to_plan(loc: Localization, T_flange_probe: np.ndarray, robot: s
     extra = {"T_flange_cam": reg.T_flange_cam, "registration_overlap": reg.overlap,
              "registration_converged": reg.converged}
     return Plan(T_flange_probe=np.asarray(T_flange_probe, float), T_base_ct=reg.T_base_ct,
-                cov_T_base_ct=reg.cov_T_base_ct, tumor=tumor, targets=targets,
+                cov_T_base_ct=loc.cov_T_base_ct if loc.cov_T_base_ct is not None else reg.cov_T_base_ct, tumor=tumor, targets=targets,
                 registration=RegistrationQuality(reg.fitness, reg.rmse_m), timing_s=dict(loc.timing_s),
                 warnings=list(loc.warnings), robot=robot, extra=extra)
 

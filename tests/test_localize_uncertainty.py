@@ -53,3 +53,20 @@ def test_error_stats_per_axis_and_translation():
     assert np.isclose(stats.mae_t_mm, 1.5) and np.isclose(stats.max_t_mm, 2.0) and np.isclose(stats.min_t_mm, 1.0)
     assert np.isclose(stats.axis_err_mean_deg, 2.0)
     assert stats.coverage95 == 1.0  # 1 and 2 mm errors inside sqrt(7.8) mm radii
+
+
+def test_depth_calibration_term_moves_the_surface_along_the_optical_axes():
+    from ugrt.localize.uncertainty import depth_calibration_covariance
+    from ugrt.robot.transforms import look_at
+
+    # Two cameras 0.4 m above a point, both looking straight down: a common depth error moves the
+    # surface vertically by ds * 0.4 + do, and not sideways.
+    target = np.array([0.3, 0.0, -0.2])
+    cams = [look_at(target + [dx, 0.0, 0.4], target + [dx, 0.0, 0.0], up=(1.0, 0.0, 0.0)) for dx in (-0.01, 0.01)]
+    T_base_ct = make_T(rot_z(0.3), [0.1, 0.2, 0.0])
+    C = depth_calibration_covariance(T_base_ct, cams, target, sigma_scale=2e-4, sigma_offset_m=5e-5)
+    R = T_base_ct[:3, :3]
+    C_base = R @ C[3:, 3:] @ R.T
+    assert np.allclose(C[:3, :], 0) and np.allclose(C[:, :3], 0)
+    assert np.isclose(C_base[2, 2], (0.4 * 2e-4) ** 2 + 5e-5 ** 2, rtol=1e-6)
+    assert np.allclose(C_base[:2, :2], 0, atol=1e-14)
