@@ -276,17 +276,28 @@ def capture_calibration(session_dir: Path | str, arm: Arm, camera: RealSenseCame
     done = _check_plan(w._complete_rows(STATIONS_REL), plan, "station", w.root)
     res.resumed = sorted(done)
     with _guard(arm):
-        for sid, q_cmd in enumerate(plan):
-            if sid in done:
-                continue
-            st = move_and_settle(arm, q_cmd, cfg)
-            T = flange_pose(arm, st, cfg, res.warnings, f"station {sid}")
+        for sid, q_cmd, st, T in _visit(arm, plan, done, cfg, res, "station", progress):
             frame = camera.grab_burst(1, not_before_s=time.time() - cfg.settle_time_s)[0]
             w.write_station(sid, frame, st.joints_rad, T, _extra(q_cmd, st))
-            res.captured.append(sid)
-            if progress:
-                progress(sid, len(plan))
     return res
+
+
+def _visit(arm: Arm, plan: np.ndarray, done: set, cfg: CaptureConfig, res: CaptureResult, kind: str,
+           progress: Callable[[int, int], None] | None):
+    """Move to each pose not yet captured and let it settle; the caller records there.
+
+    Callers iterate under `_guard(arm)`: an error in their recording is raised in their frame,
+    not in this generator, so the guard must be theirs.
+    """
+    for i, q_cmd in enumerate(plan):
+        if i in done:
+            continue
+        st = move_and_settle(arm, q_cmd, cfg)
+        T = flange_pose(arm, st, cfg, res.warnings, f"{kind} {i}")
+        yield i, q_cmd, st, T
+        res.captured.append(i)
+        if progress:
+            progress(i, len(plan))
 
 
 def capture_scan(session_dir: Path | str, arm: Arm, camera: RealSenseCamera, views: Sequence[np.ndarray],
@@ -304,18 +315,11 @@ def capture_scan(session_dir: Path | str, arm: Arm, camera: RealSenseCamera, vie
     done = _check_plan(w._complete_rows(VIEWS_REL), plan, "view", w.root)
     res.resumed = sorted(done)
     with _guard(arm):
-        for vid, q_cmd in enumerate(plan):
-            if vid in done:
-                continue
-            st = move_and_settle(arm, q_cmd, cfg)
-            T = flange_pose(arm, st, cfg, res.warnings, f"view {vid}")
+        for vid, q_cmd, st, T in _visit(arm, plan, done, cfg, res, "view", progress):
             with w.scan_view(vid, st.joints_rad, T, _extra(q_cmd, st)) as view:
                 camera.flush(not_before_s=time.time() - cfg.settle_time_s)
                 for _ in range(frames_per_view):
                     view.add(camera.grab())
-            res.captured.append(vid)
-            if progress:
-                progress(vid, len(plan))
     return res
 
 
