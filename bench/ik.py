@@ -5,13 +5,12 @@
     .venv/bin/python bench/ik.py --phantom DIR   # reuse a `make_phantom` output (else one is made)
 
 Scene: the phantom world's skin + couch mesh (truth/body_base.ply). Targets: skin points (mesh
-vertices, area-weighted normals) within 25 mm of each region's markers. The RM65-6F with a
-160 mm probe cannot put the probe perpendicular on all four regions from one base placement
-(the wrist centre sits 0.33 m out along the normal; see the note printed below), so each region
-gets the couch shift - the treatment couch translates - that maximises its reach, found by
-the closed-form IK. Only targets with at least one collision-free perpendicular configuration
-(exhaustive check: 72 spins x 8 closed-form branches, exact clearance) enter the comparison, so
-a failure is a solver failure, not an impossible target.
+vertices, area-weighted normals) within 25 mm of each region's markers, at the phantom's own
+placement (datasets/phantom.py BODY_CENTRE_BASE and the regions of phantom_body.py were chosen so
+the RM65-6F with the 160 mm probe reaches every region perpendicularly from one base placement;
+the closed-form reach is printed below). Only targets with at least one collision-free
+perpendicular configuration (exhaustive check: 72 spins x 8 closed-form branches, exact
+clearance) enter the comparison, so a failure is a solver failure, not an impossible target.
 
 Solvers, all from the same start (the home configuration) on the same targets:
   ugrt    casadi + Ipopt, probe axis within 0.5 deg, free spin, 20 mm clearance, joint margins
@@ -39,7 +38,7 @@ from ugrt.robot.analytic_ik import ik_all  # noqa: E402
 from ugrt.robot.collision import capsule_segments, load_collision_model  # noqa: E402
 from ugrt.robot.ik import IKConfig, ProbeIK, probe_frame  # noqa: E402
 from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk  # noqa: E402
-from ugrt.robot.scene import Scene, load_scene, vertex_normals  # noqa: E402
+from ugrt.robot.scene import load_scene, vertex_normals  # noqa: E402
 from ugrt.robot.simulator import DEFAULT_HOME_RAD  # noqa: E402
 from ugrt.robot.transforms import T_to_pose6, rot_x, rot_z  # noqa: E402
 
@@ -110,21 +109,6 @@ def feasible(ik: ProbeIK, p: np.ndarray, n: np.ndarray, n_spins: int = 72) -> bo
         return False
     Q = Q[ik.scene.quick_clearance(ik.segments_batch(Q), ik.radii + ik.margin_m)]
     return any(ik.check(q, p, -n).ok for q in Q[:8])
-
-
-def choose_shift(P, Nn, scene: Scene, cm) -> tuple[np.ndarray, ProbeIK]:
-    """The couch shift with the most collision-free targets among a region's first dozen."""
-    grid = [np.array([dx, dy, dz]) for dx in np.arange(-0.4, 0.31, 0.1) for dy in (-0.1, 0.0, 0.1)
-            for dz in np.arange(-0.1, 0.41, 0.1)]
-    sub = slice(0, 12)
-    scored = sorted(grid, key=lambda d: (-reach_count(P[sub] + d, Nn[sub]), np.linalg.norm(d)))
-    best = None
-    for d in scored[:6]:
-        ik = ProbeIK(MODEL, TOOL, cm, scene.translated(d), IKConfig())
-        k = sum(feasible(ik, p + d, n) for p, n in zip(P[sub], Nn[sub]))
-        if best is None or k > best[0]:
-            best = (k, d, ik)
-    return best[1], best[2]
 
 
 # ---- the baselines ----------------------------------------------------------------------
@@ -237,20 +221,19 @@ def main() -> None:
     times = {k: [] for k in solvers}
     cpu = {k: [] for k in solvers}
     regions = {}
+    ik = ProbeIK(MODEL, TOOL, cm, scene, IKConfig())
     for r, (P, Nn) in cands.items():
-        d, ik = choose_shift(P, Nn, scene, cm)
         chosen, infeasible = [], 0
         for p, n in zip(P, Nn):
             if len(chosen) == per_region or infeasible >= 4 * per_region:
                 break
-            if feasible(ik, p + d, n):
-                chosen.append((p + d, n))
+            if feasible(ik, p, n):
+                chosen.append((p, n))
             else:
                 infeasible += 1
-        regions[r] = {"couch_shift_m": d.tolist(), "targets": len(chosen), "infeasible_skipped": infeasible,
+        regions[r] = {"targets": len(chosen), "infeasible_skipped": infeasible,
                       "reach_at_phantom_placement": reach_count(P[:24], Nn[:24]) / min(24, len(P))}
-        print(f"region {r}: couch shift {np.round(d, 2).tolist()} m, {len(chosen)} feasible targets "
-              f"({infeasible} infeasible skipped)", flush=True)
+        print(f"region {r}: {len(chosen)} feasible targets ({infeasible} infeasible skipped)", flush=True)
         if not chosen:
             continue
         ik.solve(*chosen[0], DEFAULT_HOME_RAD)      # warm the caches (BVH, casadi) before timing

@@ -6,10 +6,19 @@
 Frames. `base` is the robot base (z up); the couch runs along base y in front of the arm (+x).
 The patient lies supine, left side towards the arm: CT axes L, P, S map to base -x, -z, -y, and
 `T_base_ct` adds a per-seed set-up error (yaw +-3 deg, roll/pitch +-1.5 deg, +-2 cm in x and y,
-+-1 cm in z). The body's axis sits 0.32 m in front of the arm, its anterior surface ~0.18 m below
-the base: camera poses 0.30-0.45 m from the skin over all four regions are reachable (each one
-is checked with the arm's kinematics). The ChArUco board lies on a stand on the couch beyond the
-phantom's superior end (eye-in-hand), or rides on the flange (eye-to-hand, static camera).
++-1 cm in z). The ChArUco board lies on a stand on the couch beyond the phantom's end nearer the
+arm (eye-in-hand), or rides on the flange (eye-to-hand, static camera).
+
+Placement. The arm stands on a bracket beside the couch (as the paper's U-shaped bracket on the
+bed): the body's axis runs 0.27 m in front of the base (x), its centre 0.20 m along the couch
+towards the patient's head (-y), 0.045 m below the base plane (couch top 0.145 m below it, the
+anterior skin ~0.075 m above it). The RM65's wrist centre sits 0.33 m (0.36 m at the approach)
+out along the skin normal and must stay 0.19-0.47 m from the shoulder (joint 3's stops close the
+inside of that shell), so the placement and the regions (phantom_body.REGION_PLACEMENT) were
+chosen together with the closed-form IK and the exact collision check: the skin above the tumour
+and the regions' markers take the perpendicular probe with its 30 mm approach and straight
+descent inside the 3 deg joint margins, with room for the set-up error; the camera views
+(0.30-0.45 m from the skin) and calibration stations are checked with the kinematics as drawn.
 
 The camera sees the analytic skin (a fine mesh, 0.8 mm x 1 mm), never the CT: no inverse crime.
 Seeds make everything byte-identical: independent random streams per component and a
@@ -59,7 +68,7 @@ from .truth import Truth, TruthTarget, write_truth
 
 PROFILES = ("ideal", "d435i", "hard")
 R_BASE_BODY = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])  # L,P,S -> -x,-z,-y
-BODY_CENTRE_BASE = np.array([0.32, 0.0, -0.30])
+BODY_CENTRE_BASE = np.array([0.27, -0.20, -0.045])  # see "Placement" in the module docstring
 SKIN_ALBEDO = (0.62, 0.70, 0.82)   # BGR, a beige phantom
 MARKER_ALBEDO = (0.97, 0.97, 0.97)
 MARKER_RADIUS_M = 0.005
@@ -204,11 +213,17 @@ def _build_world(body: BodyModel, T_setup: np.ndarray, board: BoardPlate | None,
 
 def _board_plate_eye_in_hand(spec: BoardSpec, rng: np.random.Generator, print_scale: float,
                              T_base_body: np.ndarray, body: BodyModel) -> BoardPlate:
-    """Printed face up, on a stand on the couch 3 cm beyond the phantom's superior end."""
+    """Printed face up, on a stand on the couch 3 cm beyond the phantom's end nearer the arm
+    (along base y), 2 cm above the couch top, its centre 4 cm beyond the body's axis (low and far
+    enough that views tilted 10-40 deg all ways stay in the arm's reach: well-conditioned hand-eye)."""
     w, h = spec.squares[0] * spec.square_m, spec.squares[1] * spec.square_m
-    sup_end = apply_T(T_base_body, [[0.0, 0.0, body.half_length_m]])[0]
-    centre = np.array([0.22 + rng.uniform(-0.02, 0.02), 0.0, -0.20 + rng.uniform(-0.01, 0.01)])
-    centre[1] = sup_end[1] + T_base_body[1, 2] * (h / 2 + 0.03)
+    ends = apply_T(T_base_body, [[0.0, 0.0, body.half_length_m], [0.0, 0.0, -body.half_length_m]])
+    k = int(np.argmin(np.abs(ends[:, 1])))
+    away = np.sign(ends[k, 1] - T_base_body[1, 3])       # from the body's centre out past that end
+    couch_top_z = apply_T(T_base_body, [[0.0, body.back_y_m, 0.0]])[0, 2]
+    centre = np.array([T_base_body[0, 3] + 0.04 + rng.uniform(-0.02, 0.02), 0.0,
+                       couch_top_z + 0.02 + rng.uniform(0.0, 0.01)])
+    centre[1] = ends[k, 1] + away * (h / 2 + 0.03)
     R = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]) @ _small_rotation(rng, (4.0, 4.0, 10.0))
     half = np.array([w / 2, h / 2, 0.0]) * print_scale
     return BoardPlate(spec, make_T(R, centre - R @ half), print_scale)
@@ -341,8 +356,13 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     T_base_cam_static = None
     if cfg.n_stations > 0:
         if cfg.mount == "eye-in-hand":
+            def board_visible(T_base_cam, points):
+                rays = (inv_T(T_base_cam)[:3, :3] @ (points - T_base_cam[:3, 3]).T).T
+                hit = world.scene.cast(T_base_cam, (rays / rays[:, 2:3])[None])
+                return bool(np.all(hit.z_m[0] >= rays[:, 2] - 0.003))
+
             placements = calib_stations_eye_in_hand(cfg.n_stations, r_stations, true_intr, plate, T_flange_cam,
-                                                    world.obstacles)
+                                                    world.obstacles, visible=board_visible)
         else:
             w, h = plate.size_m
             R_fb = np.diag([1.0, -1.0, -1.0])

@@ -11,8 +11,8 @@ posteriorly where the phantom rests on the couch, with the paper's four regions 
 
   1 flat      a planar patch on the upper anterior surface
   2 concave   an inguinal-like depression, anterior left
-  3 convex    an iliac-crest-like bulge, anterior right
-  4 strongly curved  a tight ridge on the left flank
+  3 convex    a bulge low on the anterior right
+  4 strongly curved  a tight ridge antero-laterally on the left
 
 Regions 2 and 3 differ in sign, the taper differs superiorly and inferiorly, so neither the
 left-right nor the head-feet flip is a near-symmetry of the surface (a real pelvis breaks them
@@ -234,14 +234,21 @@ def _orient_outward(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 
 
 REGION_KINDS = {1: "flat", 2: "concave", 3: "convex", 4: "strongly curved"}
+# (phi deg, z m) of each region's centre. Chosen with the arm's closed-form IK and the exact
+# collision check (see phantom.py "Placement"): from BODY_CENTRE_BASE every skin point within 25 mm
+# of a region's markers should take the 160 mm probe perpendicular, with its 30 mm approach and
+# straight descent, inside the 3 deg joint margins. The RM65's wrist centre sits 0.33 m out along
+# the normal, so normals spanning more than ~90 deg cannot all be reached: the regions lie over the
+# anterior / antero-lateral pelvis (as in the paper's Figure 10), the convex one low on the right,
+# the strongly curved ridge antero-laterally on the left, clear of the skin above the tumour.
+REGION_PLACEMENT = {1: (0.0, 0.060), 2: (35.0, 0.030), 3: (-4.0, -0.100), 4: (70.0, -0.020)}
 
 
 def make_body(rng: np.random.Generator, markers_per_region: int = 3) -> BodyModel:
     """A pelvis with per-seed variation of a few per cent in shape and a few mm in the inner anatomy."""
     j = lambda scale: 1.0 + scale * rng.uniform(-1.0, 1.0)  # noqa: E731
     deg = np.pi / 180.0
-    regions = (Region(1, "flat", 0.0, 0.075), Region(2, "concave", 48 * deg, -0.075),
-               Region(3, "convex", -38 * deg, -0.05), Region(4, "strongly curved", 90 * deg, 0.07))
+    regions = tuple(Region(i, REGION_KINDS[i], phi_deg * deg, z_m) for i, (phi_deg, z_m) in REGION_PLACEMENT.items())
     bumps = (
         Bump(regions[1].phi_rad, regions[1].z_m, -0.014 * j(0.1), 0.035, 0.030),
         Bump(regions[2].phi_rad, regions[2].z_m, 0.016 * j(0.1), 0.040, 0.035),

@@ -8,8 +8,9 @@ marching-cubes mesh of that body at the CT's full resolution (sub-voxel, from th
 there are no labels), so the rendered skin is as fine as the data allows.
 
 Regions are found on that mesh the way the analytic body defines them: the skin point whose
-outward normal is nearest to the directions phi = 0 (1, anterior, upper half), +45 deg (2),
--40 deg (3) and +90 deg (4, left flank), each in its own band of z and near the band's middle; markers ring each centre at
+outward normal is nearest to the region directions of `phantom_body.REGION_PLACEMENT` (phi = 0
+for 1, anterior, upper half; 2 anterior left; 3 anterior; 4 antero-lateral left), each in its own
+band of z and near the band's middle; markers ring each centre at
 18 mm. The tumour is the centroid of the smallest non-body label when labels are given, else a
 point 6 cm under the region-1 centre. The couch of the room is a box under the body's back.
 """
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import FormatError, atomic_write_json
-from .phantom_body import Ellipsoid, Marker, Region, box_mesh
+from .phantom_body import REGION_PLACEMENT, Ellipsoid, Marker, Region, box_mesh
 from .phantom_ct import CTGrid, read_volume, write_nifti
 
 
@@ -115,8 +116,10 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
         F, N = F[:, ::-1], -N
     half_len = float((V[:, 2].max() - V[:, 2].min()) / 2)
     deg = np.pi / 180
-    specs = [(1, "flat", 0.0, (0.1, 0.5)), (2, "concave", 45 * deg, (-0.5, -0.1)),
-             (3, "convex", -40 * deg, (-0.5, -0.1)), (4, "strongly curved", 90 * deg, (0.1, 0.5))]
+    # the analytic phantom's region directions (phantom_body.REGION_PLACEMENT: within the arm's reach)
+    specs = [(1, "flat", REGION_PLACEMENT[1][0] * deg, (0.1, 0.5)), (2, "concave", REGION_PLACEMENT[2][0] * deg, (-0.5, -0.1)),
+             (3, "convex", REGION_PLACEMENT[3][0] * deg, (-0.5, -0.1)),
+             (4, "strongly curved", REGION_PLACEMENT[4][0] * deg, (0.1, 0.5))]
     regions, points, markers = [], {}, []
     for rid, kind, phi, (z0, z1) in specs:
         band = (V[:, 2] > z0 * half_len * 2 - 1e-9) & (V[:, 2] < z1 * half_len * 2 + 1e-9)

@@ -7,7 +7,7 @@ view is in view (the whole board inside the image with a 15 px margin; the regio
 visible and not occluded). Nothing is assumed reachable: a candidate that fails is redrawn.
 
 Calibration stations tilt the view by 10-40 deg from the board normal with evenly spread
-azimuths and a roll of up to +-25 deg about the optical axis, so the relative rotations span
+azimuths and a roll of up to +-35 deg about the optical axis, so the relative rotations span
 two axes by well over 30 deg (`rotation_spread_deg` checks it).
 """
 
@@ -94,11 +94,17 @@ def _with_roll(T: np.ndarray, roll_rad: float) -> np.ndarray:
 
 def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamIntrinsics, board: BoardPlate,
                                T_flange_cam: np.ndarray, obstacles: Obstacles, model: ArmModel = RM65_6F,
-                               max_tries: int = 4000) -> list[Placement]:
-    """Camera on the flange looks at the board on its stand from 0.33-0.46 m."""
+                               max_tries: int = 4000, visible: callable | None = None) -> list[Placement]:
+    """Camera on the flange looks at the board on its stand from 0.33-0.46 m.
+
+    `visible(T_base_cam, points_base)` (optional) says whether the body leaves those board points
+    in sight: the board sits low beside the body, and a tilted view can look across the body."""
     centre = apply_T(board.T_base_board, np.r_[np.array(board.size_m) / 2 * board.print_scale, 0.0][None])[0]
     face = -board.T_base_board[:3, 2]  # the printed face looks along -z_board
     outline = apply_T(board.T_base_board, board.outline_board())
+    w, h = np.array(board.size_m) * board.print_scale
+    probe_points = apply_T(board.T_base_board, np.array([[u * w, v * h, 0.0] for u in (0.05, 0.5, 0.95)
+                                                           for v in (0.05, 0.5, 0.95)]))
     out: list[Placement] = []
     prev = None
     tries = last_ok = 0
@@ -115,14 +121,14 @@ def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamInt
             az, tilt = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10.0, 40.0))
         eye = centre + rng.uniform(0.33, 0.46) * _tilted(face, tilt, az)
         T_base_cam = look_at(eye, centre + rng.uniform(-0.02, 0.02, 3), up=(0.0, 0.0, 1.0))
-        # roll so the board's long side runs along the image's, then up to +-25 deg off it
+        # roll so the board's long side runs along the image's, then up to +-35 deg off it
         x_in_cam = T_base_cam[:3, :3].T @ board.T_base_board[:3, 0]
-        T_base_cam = _with_roll(T_base_cam, np.arctan2(x_in_cam[1], x_in_cam[0]) + np.radians(rng.uniform(-25.0, 25.0)))
+        T_base_cam = _with_roll(T_base_cam, np.arctan2(x_in_cam[1], x_in_cam[0]) + np.radians(rng.uniform(-35.0, 35.0)))
         if not in_view(intr, T_base_cam, outline):
             continue
         T_base_flange = T_base_cam @ inv_T(T_flange_cam)
         q = reach(model, T_base_flange, obstacles, prev, T_base_cam[:3, 3])
-        if q is None:
+        if q is None or (visible is not None and not visible(T_base_cam, probe_points)):
             continue
         prev = q
         last_ok = tries
