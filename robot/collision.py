@@ -45,6 +45,7 @@ class CollisionModel:
 
 
 DEFAULT_FILE = "collision_rm65.yaml"
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml's safe loader: same result, ~10x faster
 
 
 def load_collision_model(path: Path | str | None = None) -> CollisionModel:
@@ -58,7 +59,7 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
             raise FormatError(where, None, "file not found")
         text = where.read_text()
     try:
-        doc = yaml.safe_load(text)
+        doc = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
         raise FormatError(where, None, f"not valid YAML ({e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("capsules"), list) or not doc["capsules"]:

@@ -12,8 +12,17 @@ capsule, so the tip is excepted.
 
 Starts: the closed-form RM65 IK (`analytic_ik`) gives up to 8 branches for each spin on a grid
 about the probe axis; branches inside the joint margins whose capsules clear the down-sampled
-scene are sorted by joint motion, and the best few start Ipopt (multi-start), so Ipopt always
-begins at a feasible point and only polishes: free spin, the axis cone, exact clearance.
+scene are sorted by joint motion.
+
+Closed form first: with the probe exactly on the normal the spin is the one free parameter, so
+the least-motion perpendicular pose on the best start's branch is a 1-D minimisation over the
+closed form (no Ipopt). When it passes the independent check, no constraint binds there and it
+is the answer (axis error 0; it gives up the joint motion that tilting the probe inside the
+axis cone would save: about 1 deg of |q - q_current| out of ~120, median over bench/ik.py's
+targets). When limits or clearance bind (or
+`IKConfig.closed_form_first` is off), Ipopt optimises from the best feasible start of that
+family and then from the other starts (multi-start), so it always begins at a feasible point
+and only polishes: free spin, the axis cone, exact clearance.
 
 The NLP is built once per (arm, tool, collision model) and solved with parameters: target,
 normal, reference joints and `slots` (point, capsule, required distance) holding the scene
@@ -56,6 +65,8 @@ class IKConfig:
     position_tol_m: float = 0.1e-3     # acceptance by the independent check
     joint_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     max_iter: int = 60
+    closed_form_first: bool = True     # take the least-motion exact perpendicular pose when it passes the check
+    spin_grid: int = 25                # spins of the least-motion search over +-1 start-grid step
 
 
 @dataclass
@@ -71,7 +82,8 @@ class ProbeIKResult:
     message: str
     starts: int = 0                    # feasible closed-form starts found
     solves: int = 0                    # Ipopt runs
-    polished: bool = False             # the answer came out of Ipopt (else: the best verified start)
+    polished: bool = False             # the answer came out of Ipopt
+    method: str = ""                   # closed-form | ipopt | start (a verified start Ipopt did not improve) | none
     time_s: float = 0.0
 
 
@@ -87,12 +99,19 @@ class _Check:
 
 def probe_frame(n_in: np.ndarray, spins: np.ndarray) -> np.ndarray:
     """Rotations (S,3,3) with z along n_in, spun by each angle about it."""
-    z = n_in / np.linalg.norm(n_in)
-    x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    x, y, z = _spin_basis(n_in)
     c, s = np.cos(spins)[:, None], np.sin(spins)[:, None]
     return np.stack([c * x + s * y, -s * x + c * y, np.broadcast_to(z, (len(spins), 3))], axis=-1)
+
+
+def _spin_basis(n_in: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The spin-0 probe axes (x, y, z) for an inward normal: z = n_in, x horizontal when it can be.
+    (Cross products written out: np.cross costs more than the arithmetic for one vector.)"""
+    z = n_in / np.linalg.norm(n_in)
+    x = np.array([-z[1], z[0], 0.0]) if abs(z[2]) < 0.9 else np.array([0.0, -z[2], z[1]])   # e_z x z, e_x x z
+    x /= np.linalg.norm(x)
+    y = np.array([z[1] * x[2] - z[2] * x[1], z[2] * x[0] - z[0] * x[2], z[0] * x[1] - z[1] * x[0]])
+    return x, y, z
 
 
 class ProbeIK:
@@ -188,12 +207,12 @@ class ProbeIK:
 
     def check(self, q: np.ndarray, p_target: np.ndarray, n_in: np.ndarray) -> _Check:
         c = self.config
-        T = fk(self.model, q, self.T_flange_probe)
+        F = link_frames(self.model, q[None])
+        T = F[0, -1] @ self.T_flange_probe
         pe = float(np.linalg.norm(T[:3, 3] - p_target))
         ae = float(np.arccos(np.clip(T[:3, 2] @ n_in, -1.0, 1.0)))
         lim = float(np.min(np.minimum(q - self.model.lower_rad, self.model.upper_rad - q)))
-        segs = capsule_segments(self.model, self.collision, q, self.T_flange_probe)
-        clr = self.scene.capsule_clearances(segs, self.radii)
+        clr = self.scene.capsule_clearances(self.segments_batch(q[None], F)[0], self.radii)
         why = []
         if pe > c.position_tol_m:
             why.append(f"tip {pe * 1e3:.2f} mm from the target")
@@ -209,9 +228,12 @@ class ProbeIK:
 
     # ---- starts ------------------------------------------------------------------------
 
-    def starts(self, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray) -> tuple[np.ndarray, str]:
-        """Feasible closed-form starts (S,6), best first, or none and the reason."""
+    def starts(self, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray,
+               n_starts: int | None = None) -> tuple[np.ndarray, str]:
+        """Feasible closed-form starts (S,6), best first (up to `n_starts`, default the config's),
+        or none and the reason."""
         c = self.config
+        n_starts = c.n_starts if n_starts is None else n_starts
         spins = np.linspace(0.0, 2 * np.pi, c.n_spins, endpoint=False)
         T = np.zeros((c.n_spins, 4, 4))
         T[:, :3, :3] = probe_frame(n_in, spins)
@@ -239,21 +261,23 @@ class ProbeIK:
                 # Distinct starts only: skip near-duplicates of one already taken.
                 if all(np.max(np.abs(q - k)) > np.radians(20) for k in keep):
                     keep.append(q)
-            if len(keep) >= c.n_starts:
+            if len(keep) >= n_starts:
                 break
         if not keep:
             return np.zeros((0, 6)), ("reachable only through the body or couch: every configuration "
                                       f"brings links, camera or tool body within {self.margin_m * 1e3:.0f} mm")
-        keep[0] = self._refine_spin(keep[0], p, n_in, q_ref, 2 * np.pi / c.n_spins)
-        return np.array(keep[: c.n_starts]), ""
+        return np.array(keep[:n_starts]), ""
 
-    def _refine_spin(self, q0: np.ndarray, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray,
-                     half_width: float) -> np.ndarray:
-        """Closer start for Ipopt: the same branch on a fine spin grid around q0's spin."""
-        T0 = fk(self.model, q0, self.T_flange_probe)
-        x0 = probe_frame(n_in, np.zeros(1))[0][:, 0]
-        spin0 = np.arctan2(T0[:3, 0] @ np.cross(n_in, x0), T0[:3, 0] @ x0)
-        spins = spin0 + np.linspace(-half_width, half_width, 11)
+    def _spin_of(self, q: np.ndarray, n_in: np.ndarray) -> float:
+        """The spin angle (probe_frame's convention) of configuration q's probe x axis."""
+        x0, y0, _ = _spin_basis(n_in)
+        x = fk(self.model, q, self.T_flange_probe)[:3, 0]
+        return float(np.arctan2(x @ y0, x @ x0))
+
+    def _spin_family(self, q0: np.ndarray, p: np.ndarray, n_in: np.ndarray, spins: np.ndarray,
+                     max_jump_rad: float) -> tuple[np.ndarray, np.ndarray]:
+        """q0's closed-form branch continued to the perpendicular poses at `spins`: joints (S,6)
+        and a mask of the spins where the branch continues (no joint jumps more than max_jump)."""
         T = np.zeros((len(spins), 4, 4))
         T[:, :3, :3] = probe_frame(n_in, spins)
         T[:, :3, 3] = p
@@ -262,19 +286,61 @@ class ProbeIK:
         Q = Q + 2 * np.pi * np.round((q0 - Q) / (2 * np.pi))     # the turn nearest q0, per joint
         jump = np.max(np.abs(Q - q0), axis=-1) + np.where(valid, 0.0, np.inf)
         branch = np.argmin(jump, axis=1)                          # per spin: the branch that continues q0
-        Qb = Q[np.arange(len(spins)), branch]
-        ok = (jump[np.arange(len(spins)), branch] < 0.5) & np.all((Qb >= self.lbx) & (Qb <= self.ubx), axis=1)
-        if not np.any(ok):
-            return q0
-        Qb = Qb[ok]
-        order = np.argsort(np.sum(self.w * (Qb - q_ref) ** 2, axis=1))
-        for q in Qb[order[:3]]:
-            if self.scene.quick_clearance(self.segments_batch(q[None]), self.need_m)[0]:
-                return q
+        rows = np.arange(len(spins))
+        return Q[rows, branch], jump[rows, branch] < max_jump_rad
+
+    def _least_motion_spin(self, q0: np.ndarray, p: np.ndarray, n_in: np.ndarray, q_ref: np.ndarray,
+                           ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """The exact perpendicular configuration with the least weighted joint motion on q0's branch.
+
+        The spin about the probe axis is the one free parameter of a perpendicular pose, so this
+        is a 1-D minimisation of |q(spin) - q_ref|_w^2 over the closed-form branch: a grid over
+        +-1 start-grid step (`spin_grid` points), a parabola through the best three, and the best
+        of the vertex and two close neighbours. Joint limits and clearance are ignored here; the
+        caller checks them. Returns (q, or None when the minimum is not interior, family joints,
+        family objective) so the Ipopt path can start from the best feasible family member.
+        """
+        c = self.config
+        step = 2 * np.pi / c.n_spins
+        # A continuous branch moves a joint by a few times the spin at most; more is another
+        # branch (or a wrist flip through the singularity).
+        max_jump = max(0.5, 2.5 * step)
+        spin0 = self._spin_of(q0, n_in)
+        spins = spin0 + np.linspace(-step, step, c.spin_grid)
+        Qb, ok = self._spin_family(q0, p, n_in, spins, max_jump)
+        phi = np.where(ok, np.sum(self.w * (Qb - q_ref) ** 2, axis=1), np.inf)
+        j = int(np.argmin(phi))
+        # Only an interior minimum is the branch's optimum; at the window's edge (or next to a
+        # spin where the branch breaks off) something binds, and that is Ipopt's job.
+        if not (0 < j < len(spins) - 1 and np.isfinite(phi[j - 1]) and np.isfinite(phi[j + 1])):
+            return None, Qb[ok], phi[ok]
+        q_best, phi_best = Qb[j], phi[j]
+        curv = phi[j - 1] - 2 * phi[j] + phi[j + 1]
+        if curv > 0:
+            h = spins[1] - spins[0]
+            vertex = spins[j] + 0.5 * h * (phi[j - 1] - phi[j + 1]) / curv
+            Q2, ok2 = self._spin_family(Qb[j], p, n_in, vertex + np.array([0.0, -0.1, 0.1]) * h, max_jump)
+            phi2 = np.where(ok2, np.sum(self.w * (Q2 - q_ref) ** 2, axis=1), np.inf)
+            k = int(np.argmin(phi2))
+            if phi2[k] < phi_best:
+                q_best = Q2[k]
+        return q_best, Qb[ok], phi[ok]
+
+    def _ipopt_start(self, q0: np.ndarray, family: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Closer start for Ipopt: the least-motion member of q0's spin family inside the joint
+        margins whose capsules clear the down-sampled scene (q0 itself when none does)."""
+        inside = np.all((family >= self.lbx) & (family <= self.ubx), axis=1)
+        Qb, phi = family[inside], phi[inside]
+        order = np.argsort(phi)[:8]
+        if len(order):
+            free = self.scene.quick_clearance(self.segments_batch(Qb[order]), self.need_m)
+            if np.any(free):
+                return Qb[order[np.argmax(free)]]
         return q0
 
-    def segments_batch(self, Q: np.ndarray) -> np.ndarray:
-        F = link_frames(self.model, Q)                       # (B,7,4,4)
+    def segments_batch(self, Q: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+        """(B,C,2,3) capsule axes for configurations Q (B,6) (`frames`: their link frames, if known)."""
+        F = link_frames(self.model, Q) if frames is None else frames      # (B,7,4,4)
         T_probe = F[:, -1] @ self.T_flange_probe
         out = np.empty((len(Q), self._C, 2, 3))
         for i, cap in enumerate(self.collision.capsules):
@@ -292,11 +358,24 @@ class ProbeIK:
         n = np.asarray(normal_out, dtype=float).reshape(3)
         n_in = -n / np.linalg.norm(n)
         q_ref = np.asarray(q_current, dtype=float).reshape(self.model.dof)
-        Q0, why = self.starts(p, n_in, q_ref)
+        # The closed-form path needs only the best start; the Ipopt path asks for more.
+        Q0, why = self.starts(p, n_in, q_ref, 1 if c.closed_form_first else c.n_starts)
         if len(Q0) == 0:
             chk = _Check(False, np.inf, np.inf, np.full(self._C, -np.inf), 0.0, why)
-            return self._result(False, q_ref, chk, why, 0, 0, False, t0)
+            return self._result(False, q_ref, chk, why, 0, 0, False, t0, "none")
         solves = 0
+        q_cf, family, phi = self._least_motion_spin(Q0[0], p, n_in, q_ref)
+        if c.closed_form_first and q_cf is not None:
+            # Constraints inactive at the least-motion spin: the closed form is the answer.
+            chk = self.check(q_cf, p, n_in)
+            if chk.ok:
+                return self._result(True, q_cf, chk, "ok", len(Q0), 0, False, t0, "closed-form")
+        # Limits or clearance bind (or the closed form is switched off): Ipopt optimises, from
+        # the best feasible member of the first start's spin family, then from the other starts.
+        if c.closed_form_first and c.n_starts > 1:
+            Q0, _ = self.starts(p, n_in, q_ref, c.n_starts)
+        Q0 = Q0.copy()
+        Q0[0] = self._ipopt_start(Q0[0], family, phi)
         fallback = None
         for q0 in Q0:
             x0 = q0
@@ -307,7 +386,7 @@ class ProbeIK:
                 q = np.asarray(sol["x"]).reshape(-1)
                 chk = self.check(q, p, n_in)
                 if chk.ok:
-                    return self._result(True, q, chk, "ok", len(Q0), solves, True, t0)
+                    return self._result(True, q, chk, "ok", len(Q0), solves, True, t0, "ipopt")
                 pose_ok = chk.position_error_m <= c.position_tol_m and chk.axis_error_rad <= np.radians(c.axis_tol_deg)
                 if not pose_ok:
                     break
@@ -318,12 +397,12 @@ class ProbeIK:
                     fallback = (q0, chk0)
         if fallback is not None:     # Ipopt did not improve on a verified start: keep the start
             return self._result(True, fallback[0], fallback[1], "ok (closed-form start, not polished)",
-                                len(Q0), solves, False, t0)
+                                len(Q0), solves, False, t0, "start")
         chk = self.check(Q0[0], p, n_in)
-        return self._result(False, Q0[0], chk, chk.why, len(Q0), solves, False, t0)
+        return self._result(False, Q0[0], chk, chk.why, len(Q0), solves, False, t0, "none")
 
     def _result(self, ok: bool, q: np.ndarray, chk: _Check, msg: str, starts: int, solves: int,
-                polished: bool, t0: float) -> ProbeIKResult:
+                polished: bool, t0: float, method: str = "none") -> ProbeIKResult:
         names = self.collision.names()
         return ProbeIKResult(
             success=ok, q=q, T_base_probe=fk(self.model, q, self.T_flange_probe),
@@ -331,4 +410,4 @@ class ProbeIK:
             min_clearance_m=float(chk.clearances.min()),
             clearance_by_capsule={k: float(v) for k, v in zip(names, chk.clearances)},
             limit_margin_rad=chk.limit_margin_rad, message=msg, starts=starts, solves=solves,
-            polished=polished, time_s=time.perf_counter() - t0)
+            polished=polished, method=method, time_s=time.perf_counter() - t0)

@@ -6,6 +6,12 @@ point set (`ik_points`); the independent check measures the full-resolution geom
 point-to-triangle distances (Open3D ray-casting scene) for a mesh, exact point-to-segment
 distances over every point for a cloud. A capsule point is inside the body when it lies behind
 the nearest surface element (its outward normal); inside counts as negative clearance.
+
+The check takes any number of capsules and configurations in one call (a whole descent at
+once) and spends exact distances only where a capsule comes within WATCH_M of the scene: a
+coarse pass against the down-sampled points (each full-resolution point lies within `cover` of
+one) bounds the rest, and the distance along a capsule axis is 1-Lipschitz, which lets the
+search skip every stretch of axis that provably cannot come nearer than what it already found.
 """
 
 from __future__ import annotations
@@ -19,7 +25,9 @@ from scipy.spatial import cKDTree
 from ..datasets.io import FormatError
 from .collision import point_segment_distance
 
-CHECK_STEP_M = 0.002      # capsule axis sampling of the mesh check (error << 0.1 mm at our radii)
+CHECK_STEP_M = 0.002      # capsule axis sampling of the one-segment reference check
+WATCH_M = 0.05            # capsules closer than this get exact clearances; farther ones may get a bound
+FAR_M = 0.3               # beyond this from the scene a capsule axis reports this distance (a bound)
 
 
 @dataclass
@@ -36,6 +44,7 @@ class Scene:
         self._ik_tree = cKDTree(self.ik_points_base)
         self._tree = cKDTree(self.points_base) if self.triangles is None else None
         self._raycast = None
+        self._vnormals = None          # a mesh's vertex normals, when a sign needs them
 
     # ---- construction ------------------------------------------------------------------
 
@@ -64,8 +73,10 @@ class Scene:
     def translated(self, d_m: np.ndarray) -> "Scene":
         """The same scene moved by d (a couch shift), without re-sampling."""
         d = np.asarray(d_m, dtype=float).reshape(3)
-        return Scene(self.points_base + d, self.normals_base, self.ik_points_base + d, self.triangles,
-                     self.source, self.ik_normals_base, self.ik_voxel_m)
+        moved = Scene(self.points_base + d, self.normals_base, self.ik_points_base + d, self.triangles,
+                      self.source, self.ik_normals_base, self.ik_voxel_m)
+        moved._vnormals = self._vnormals
+        return moved
 
     # ---- queries -----------------------------------------------------------------------
 
@@ -99,87 +110,240 @@ class Scene:
         No inside test here: the capsule chain is connected and starts outside at the base, so a
         chain entering the body passes within `step_m` of the surface, which this test catches.
         """
-        B, C = segments.shape[:2]
-        L = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1)
-        S = max(2, int(np.ceil(L.max() / step_m)) + 1)
-        t = np.linspace(0.0, 1.0, S)[None, None, :, None]
-        X = segments[:, :, None, 0] + t * (segments[:, :, None, 1] - segments[:, :, None, 0])   # (B,C,S,3)
+        X, cid, _ = _capsule_axis_samples(segments, step_m)
         d, _ = self._ik_tree.query(X.reshape(-1, 3), distance_upper_bound=float(need_m.max()))
-        return np.all(d.reshape(B, C, S) >= need_m[None, :, None], axis=(1, 2))
+        return np.all(d.reshape(len(segments), -1) >= need_m[cid][None], axis=1)
 
     def quick_distances(self, segments: np.ndarray, step_m: float = 0.01, upto_m: float = 0.3) -> np.ndarray:
         """(B,C,2,3) capsule axes -> (B,C) distance of each axis to the down-sampled points
         (sampled every `step_m`; values beyond `upto_m` come back as `upto_m`)."""
-        B, C = segments.shape[:2]
-        L = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1)
-        S = max(2, int(np.ceil(L.max() / step_m)) + 1)
-        t = np.linspace(0.0, 1.0, S)[None, None, :, None]
-        X = segments[:, :, None, 0] + t * (segments[:, :, None, 1] - segments[:, :, None, 0])
+        X, _, first = _capsule_axis_samples(segments, step_m)
         d, _ = self._ik_tree.query(X.reshape(-1, 3), distance_upper_bound=upto_m)
-        return np.minimum(d.reshape(B, C, S).min(axis=2), upto_m)
+        return np.minimum(np.minimum.reduceat(d.reshape(len(segments), -1), first, axis=1), upto_m)
 
     def capsule_clearances(self, segments: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
-        """Signed clearance of every capsule (C,2,3) with radii (C,): the independent check."""
-        if self.triangles is not None:
-            return self._mesh_clearances(segments, radii_m)
-        return np.array([self._cloud_clearance(s[0], s[1], r) for s, r in zip(segments, radii_m)])
+        """Signed clearance of every capsule: the independent check.
+
+        segments (C,2,3) with radii (C,) -> (C,), or many configurations at once: (B,C,2,3) -> (B,C)
+        (one batched pass, the cheap way to check a descent or a path). Exact (to float64) where
+        a capsule comes within WATCH_M of the scene; beyond that a lower bound may be returned
+        (the capsule is more than WATCH_M clear anyway).
+        """
+        S = np.asarray(segments, dtype=float)
+        batch = S.shape[:-2]
+        S = S.reshape(-1, 2, 3)
+        r = np.broadcast_to(np.asarray(radii_m, dtype=float), batch).reshape(-1)
+        if len(S) == 0:
+            return np.zeros(batch)
+        out = self._mesh_clearances(S, r) if self.triangles is not None else self._cloud_clearances(S, r)
+        return out.reshape(batch)
 
     def _mesh_clearances(self, segments: np.ndarray, radii_m: np.ndarray, coarse_m: float = 0.01,
-                         fine_m: float = 0.0005, watch_m: float = 0.05) -> np.ndarray:
+                         window_samples: int = 7, polish_steps: int = 1) -> np.ndarray:
         """Exact point-to-triangle distances where they matter, bounds elsewhere.
 
         Coarse pass: axis samples every `coarse_m` against the down-sampled points, which are
         within `cover` of every surface point, so the surface is no nearer than d - cover. The
         distance is 1-Lipschitz along the axis: around every coarse local minimum whose bound
-        comes within `watch_m` of the capsule radius, the axis is searched again at `fine_m`
-        with exact (Open3D) signed distances; so are samples that look inside. A capsule with no
-        such window reports its bound (it is more than `watch_m` clear anyway).
+        comes within WATCH_M of the capsule radius (and every sample that looks inside), the axis
+        is searched again with exact (Open3D) distances: `window_samples` across the window, then
+        `polish_steps` alternating projections from the best (axis point -> its closest surface
+        point -> that point's foot on the axis), which converge on the local minimum. The value is
+        the exact distance of the best surface point found to the axis segment. A second round
+        opens windows at every sample not yet searched whose bound still beats that value (a
+        capsule running parallel to the surface has many), so no loose bound undercuts an exact
+        value. A capsule with no window reports its bound (it is more than WATCH_M clear anyway).
+        A sample far from the surface (nearer than `cover` to no down-sampled point) is outside,
+        as its nearest down-sampled normal says.
         """
+        K = len(segments)
         cover = self.ik_voxel_m * np.sqrt(3.0)
-        L = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
-        n = np.maximum(2, np.ceil(L / coarse_m).astype(int) + 1)
-        ts = [np.linspace(0, 1, k) for k in n]
-        X = np.concatenate([s[0] + t[:, None] * (s[1] - s[0]) for s, t in zip(segments, ts)])
-        d_ik, idx = self._ik_tree.query(X)
+        A = segments[:, 0]
+        AB = segments[:, 1] - A
+        L = np.linalg.norm(AB, axis=1)
+        sid, t, n = _axis_samples(L, coarse_m)
+        X = A[sid] + t[:, None] * AB[sid]
+        # Nearest-point queries far from the surface are the slow ones, and a sample past `reach`
+        # opens no window: it only needs to know that it is at least that far.
+        reach = max(WATCH_M + float(radii_m.max()) + cover + coarse_m, FAR_M)
+        d_ik, idx = self._ik_tree.query(X, distance_upper_bound=reach)
+        found = np.isfinite(d_ik)
+        lb = np.maximum(np.where(found, d_ik, reach) - cover, 0.0)
         behind = np.zeros(len(X), bool)
         if self.ik_normals_base is not None:
-            behind = np.einsum("ij,ij->i", X - self.ik_points_base[idx], self.ik_normals_base[idx]) < 0
-        parts = np.split(d_ik - cover, np.cumsum(n)[:-1])
-        behind_parts = np.split(behind, np.cumsum(n)[:-1])
-        out = np.empty(len(segments))
-        rest = np.empty(len(segments))      # the bound over the samples no window covers
-        fine_X, fine_owner = [], []
-        for i, (seg, t, lb, bh, r) in enumerate(zip(segments, ts, parts, behind_parts, radii_m)):
-            out[i] = max(lb.min(), 0.0) - r
-            step = L[i] / (len(t) - 1)
-            local = (lb <= np.r_[np.inf, lb[:-1]]) & (lb <= np.r_[lb[1:], np.inf])
-            cand = (local & (lb - 0.5 * step - r < watch_m)) | bh
-            covered = cand | np.r_[cand[1:], False] | np.r_[False, cand[:-1]]
-            rest[i] = max(lb[~covered].min(), 0.0) if np.any(~covered) else np.inf
-            for k in np.nonzero(cand)[0]:
-                tf = np.linspace(max(t[k] - 1.0 / (len(t) - 1), 0), min(t[k] + 1.0 / (len(t) - 1), 1),
-                                 max(3, int(np.ceil(2 * step / fine_m)) + 1))
-                fine_X.append(seg[0] + tf[:, None] * (seg[1] - seg[0]))
-                fine_owner.append(np.full(len(tf), i))
-        if fine_X:
-            d_f = self._signed_distances(np.concatenate(fine_X))
-            owner = np.concatenate(fine_owner)
-            for i in np.unique(owner):
-                di = d_f[owner == i]
-                # Exact values replace the bound; inside (negative) wins outright.
-                out[i] = (di[di < 0].min() if np.any(di < 0) else min(di.min(), rest[i])) - radii_m[i]
+            i = idx[found]
+            behind[found] = np.einsum("ij,ij->i", X[found] - self.ik_points_base[i], self.ik_normals_base[i]) < 0
+        first = np.r_[True, sid[1:] != sid[:-1]]
+        last = np.r_[sid[1:] != sid[:-1], True]
+        prev = np.where(first, np.inf, np.r_[np.inf, lb[:-1]])
+        nxt = np.where(last, np.inf, np.r_[lb[1:], np.inf])
+        step = L / (n - 1)
+        watched = lb - 0.5 * step[sid] - radii_m[sid] < WATCH_M
+        bound = np.full(K, np.inf)
+        np.minimum.at(bound, sid, lb)
+        exact = np.full(K, np.inf)
+        inside = np.full(K, np.inf)
+        covered = np.zeros(len(X), bool)
+        cand = ((lb <= prev) & (lb <= nxt) & watched) | behind
+        for _ in range(2):
+            w = np.nonzero(cand)[0]
+            if len(w) == 0:
+                break
+            covered |= cand | (np.r_[cand[1:], False] & ~last) | (np.r_[False, cand[:-1]] & ~first)
+            best, neg = self._search_windows(A, AB, L, sid[w], t[w], 1.0 / (n[sid[w]] - 1),
+                                             window_samples, polish_steps)
+            np.minimum.at(exact, sid[w], best)
+            np.minimum.at(inside, sid[w], neg)
+            cand = ~covered & watched & (lb < exact[sid])
+        rest = np.full(K, np.inf)               # the bound over the samples no window covers
+        np.minimum.at(rest, sid[~covered], lb[~covered])
+        out = bound - radii_m
+        has = np.isfinite(exact)
+        # Exact values replace the bound; inside (negative) wins outright.
+        out[has] = np.where(np.isfinite(inside[has]), inside[has], np.minimum(exact[has], rest[has])) - radii_m[has]
         return out
 
-    def _signed_distances(self, X: np.ndarray) -> np.ndarray:
+    def _search_windows(self, A, AB, L, ws, tc, dt, window_samples: int, polish_steps: int):
+        """Exact search of the axis windows [tc - dt, tc + dt] of segments ws: per window, the
+        smallest exact point-to-segment distance found and the deepest signed distance behind
+        the surface (inf when none)."""
+        lo, hi = np.maximum(tc - dt, 0.0), np.minimum(tc + dt, 1.0)
+        tw = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, window_samples)[None]    # (W,S)
+        closest, signed = self._closest(A[ws, None] + tw[..., None] * AB[ws, None])
+        dist = _point_segment_distances(closest, A[ws, None], AB[ws, None])                    # (W,S)
+        neg = np.where(signed < 0, signed, np.inf).min(axis=1)
+        best = dist.min(axis=1)
+        c_best = closest[np.arange(len(ws)), np.argmin(dist, axis=1)]
+        for _ in range(polish_steps):
+            tf = np.clip(np.einsum("ij,ij->i", c_best - A[ws], AB[ws]) / np.maximum(L[ws] ** 2, 1e-18), lo, hi)
+            c_new, sg = self._closest(A[ws] + tf[:, None] * AB[ws])
+            neg = np.minimum(neg, np.where(sg < 0, sg, np.inf))
+            dn = _point_segment_distances(c_new, A[ws], AB[ws])
+            better = dn < best
+            best, c_best = np.where(better, dn, best), np.where(better[:, None], c_new, c_best)
+        return best, neg
+
+    def _closest(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest surface points (...,3) of a mesh scene and the signed distances (...): negative
+        behind the surface.
+
+        Behind means against the outward normal at the closest point: the face normal when that
+        point is inside a triangle; on an edge or a vertex (a rim, a box corner) the face that
+        Open3D happens to name may face away from the query, so the sign comes from the vertex
+        normals interpolated there, which point out of every face around the edge or vertex.
+        """
         import open3d as o3d
-        ans = self._scene().compute_closest_points(o3d.core.Tensor(X.astype(np.float32)))
+        flat = X.reshape(-1, 3)
+        ans = self._scene().compute_closest_points(o3d.core.Tensor(flat.astype(np.float32)), nthreads=1)
         closest = ans["points"].numpy().astype(float)
         normals = ans["primitive_normals"].numpy().astype(float)
-        d = np.linalg.norm(X - closest, axis=1)
-        return np.where(np.einsum("ij,ij->i", X - closest, normals) < -1e-6, -d, d)
+        uv = ans["primitive_uvs"].numpy().astype(float)
+        bary = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+        rim = bary.min(axis=1) < 1e-4
+        if np.any(rim):
+            tri = self.triangles[ans["primitive_ids"].numpy()[rim].astype(np.int64)]
+            normals[rim] = np.einsum("ik,ikj->ij", bary[rim], self._vertex_normals()[tri])
+        d = np.linalg.norm(flat - closest, axis=1)
+        signed = np.where(np.einsum("ij,ij->i", flat - closest, normals) < -1e-6, -d, d)
+        return closest.reshape(X.shape), signed.reshape(X.shape[:-1])
+
+    def _vertex_normals(self) -> np.ndarray:
+        if self._vnormals is None:
+            self._vnormals = vertex_normals(self.points_base, self.triangles)
+        return self._vnormals
+
+    def _cloud_clearances(self, segments: np.ndarray, radii_m: np.ndarray, step_m: float = 0.005,
+                          ball_m: float = 0.0015) -> np.ndarray:
+        """Exact capsule-to-cloud clearances, batched over any number of capsules.
+
+        The distance from the axis to the cloud is 1-Lipschitz along the axis, so between two
+        samples a, b at spacing h it is at least (f(a) + f(b) - h) / 2. Branch and bound: sample
+        every `step_m`, keep every interval whose bound beats the best exact point-to-segment
+        distance found so far (from the samples' nearest points), halve the kept intervals until
+        they are shorter than `ball_m`, then take every point within reach of those intervals
+        (a small ball each) and their exact distances to the segment. Intervals more than
+        WATCH_M clear of the capsule are dropped early and report their bound.
+
+        Nearest-point queries far from a thin shell of points are slow, so the samples first ask
+        the down-sampled points (every cloud point lies within `cover` of one): only samples that
+        may come within WATCH_M of the capsule, or that lie behind the down-sampled surface (with
+        normals), ask the full cloud. Every f used is a lower bound of the true distance, so the
+        bounds stay valid.
+        """
+        K = len(segments)
+        A = segments[:, 0]
+        AB = segments[:, 1] - A
+        L = np.linalg.norm(AB, axis=1)
+        P = self.points_base
+        cover = self.ik_voxel_m * np.sqrt(3.0)
+        reach = WATCH_M + float(radii_m.max()) + step_m      # farther samples need no exact distance
+        sid, t, _ = _axis_samples(L, step_m)
+        X = A[sid] + t[:, None] * AB[sid]
+        screen = max(reach, FAR_M) + cover
+        d_ik, i_ik = self._ik_tree.query(X, distance_upper_bound=screen)
+        found = np.isfinite(d_ik)
+        f = np.where(found, d_ik, screen) - cover              # lower bounds of the distance
+        ask = f <= reach
+        if self.ik_normals_base is not None:
+            i = i_ik[found]
+            ask[found] |= np.einsum("ij,ij->i", X[found] - self.ik_points_base[i], self.ik_normals_base[i]) < 0
+        best = np.full(K, np.inf)
+        depth = np.full(K, -np.inf)                      # deepest sample behind the surface
+        q = np.nonzero(ask)[0]
+        if len(q):
+            d, idx = self._tree.query(X[q], distance_upper_bound=reach)
+            if self.normals_base is not None:
+                # A sample behind the surface needs its nearest point however far it is.
+                miss = ~np.isfinite(d)
+                if np.any(miss):
+                    d[miss], idx[miss] = self._tree.query(X[q[miss]])
+            hit = np.isfinite(d)
+            qh, ih = q[hit], idx[hit]
+            f[q] = np.where(hit, d, reach)
+            np.minimum.at(best, sid[qh], _point_segment_distances(P[ih], A[sid[qh]], AB[sid[qh]]))
+            if self.normals_base is not None:
+                behind = np.einsum("ij,ij->i", X[qh] - P[ih], self.normals_base[ih]) < -1e-6
+                np.maximum.at(depth, sid[qh[behind]], d[hit][behind])
+        pair = np.nonzero(sid[1:] == sid[:-1])[0]
+        iv, t0, t1, f0, f1 = sid[pair], t[pair], t[pair + 1], f[pair], f[pair + 1]
+        far = np.full(K, np.inf)                          # bound over the intervals dropped as far
+        h = np.zeros(0)
+        while len(iv):
+            h = (t1 - t0) * L[iv]
+            lb = 0.5 * (f0 + f1 - h)
+            gone = lb - radii_m[iv] > WATCH_M
+            np.minimum.at(far, iv[gone], lb[gone])
+            keep = ~gone & (lb < best[iv])
+            iv, t0, t1, f0, f1, h = iv[keep], t0[keep], t1[keep], f0[keep], f1[keep], h[keep]
+            if len(iv) == 0 or h.max() <= ball_m:
+                break
+            tm = 0.5 * (t0 + t1)
+            dm, im = self._tree.query(A[iv] + tm[:, None] * AB[iv], distance_upper_bound=reach)
+            hit = np.isfinite(dm)
+            np.minimum.at(best, iv[hit], _point_segment_distances(P[im[hit]], A[iv[hit]], AB[iv[hit]]))
+            dm = np.where(hit, dm, reach)
+            iv, t0, t1 = np.r_[iv, iv], np.r_[t0, tm], np.r_[tm, t1]
+            f0, f1 = np.r_[f0, dm], np.r_[dm, f1]
+        if len(iv):
+            # A point nearer than `best` to some axis point of an interval lies within best + h/2
+            # of the interval's midpoint. (A kept interval has an end within `reach`: best is finite.)
+            mid = A[iv] + (0.5 * (t0 + t1))[:, None] * AB[iv]
+            balls = self._tree.query_ball_point(mid, np.minimum(best[iv], reach) + 0.5 * h + 1e-12,
+                                                return_sorted=False)
+            counts = np.array([len(b) for b in balls])
+            if counts.sum():
+                owner = np.repeat(iv, counts)
+                cand = np.concatenate([np.asarray(b, dtype=np.int64) for b in balls if len(b)])
+                np.minimum.at(best, owner, _point_segment_distances(P[cand], A[owner], AB[owner]))
+        out = np.minimum(best, far) - radii_m
+        inside = depth > -np.inf
+        out[inside] = -depth[inside] - radii_m[inside]
+        return out
 
     def segment_clearance(self, a: np.ndarray, b: np.ndarray, radius_m: float) -> float:
-        """Signed clearance (m) of a capsule from the scene surface: negative when touching or inside."""
+        """Signed clearance (m) of one capsule, the slow reference for `capsule_clearances`: dense
+        axis samples (every CHECK_STEP_M) with exact mesh distances, or every cloud point near
+        the axis. Negative when touching or inside."""
         if self.triangles is not None:
             return self._mesh_clearance(a, b, radius_m)
         return self._cloud_clearance(a, b, radius_m)
@@ -211,23 +375,47 @@ class Scene:
         return self._raycast
 
     def _mesh_clearance(self, a: np.ndarray, b: np.ndarray, radius_m: float) -> float:
-        import open3d as o3d
         n = max(2, int(np.ceil(np.linalg.norm(b - a) / CHECK_STEP_M)) + 1)
-        samples = (a + np.linspace(0, 1, n)[:, None] * (b - a)).astype(np.float32)
-        ans = self._scene().compute_closest_points(o3d.core.Tensor(samples))
-        closest = ans["points"].numpy().astype(float)
-        normals = ans["primitive_normals"].numpy().astype(float)
-        d = np.linalg.norm(samples - closest, axis=1)
-        behind = np.einsum("ij,ij->i", samples - closest, normals) < -1e-6
-        if np.any(behind):
-            return -float(d[behind].max()) - radius_m
-        return float(d.min()) - radius_m
+        _, signed = self._closest(a + np.linspace(0, 1, n)[:, None] * (b - a))
+        return float(signed.min()) - radius_m      # inside: the deepest sample
+
+
+def _axis_samples(L: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples every <= step_m along segments of lengths L (K,), ends included: the owning segment
+    (S,), the parameter in [0,1] (S,), and the count per segment (K,)."""
+    n = np.maximum(2, np.ceil(L / step_m).astype(int) + 1)
+    sid = np.repeat(np.arange(len(L)), n)
+    start = np.cumsum(n) - n
+    t = (np.arange(len(sid)) - start[sid]) / (n[sid] - 1)
+    return sid, t, n
+
+
+def _capsule_axis_samples(segments: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples every <= step_m along each capsule axis of (B,C,2,3) configurations: points
+    (B,S,3), the capsule of each sample (S,), and where each capsule's samples start (C,).
+    Capsules are rigid, so one sample count per capsule (its longest axis over B) serves all B."""
+    L = np.linalg.norm(segments[:, :, 1] - segments[:, :, 0], axis=-1).max(axis=0)
+    cid, t, n = _axis_samples(L, step_m)
+    a, b = segments[:, cid, 0], segments[:, cid, 1]
+    return a + t[None, :, None] * (b - a), cid, np.cumsum(n) - n
+
+
+def _point_segment_distances(P: np.ndarray, A: np.ndarray, AB: np.ndarray) -> np.ndarray:
+    """Distances of points P (...,3) to segments A + [0,1] AB (broadcast), elementwise."""
+    L2 = np.einsum("...j,...j->...", AB, AB)
+    t = np.clip(np.einsum("...j,...j->...", P - A, AB) / np.maximum(L2, 1e-300), 0.0, 1.0)
+    return np.linalg.norm(P - (A + t[..., None] * AB), axis=-1)
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float, normals: np.ndarray | None = None):
     """One point per occupied voxel: the centroid of the points in it (and their mean normal)."""
     keys = np.floor(points / voxel_m).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    # One integer per voxel (mixed radix keeps the row order of np.unique(keys, axis=0), which is
+    # many times slower).
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     out = np.zeros((counts.size, 3))
     np.add.at(out, inv, points)

@@ -113,3 +113,49 @@ def test_planner_marks_or_raises_and_names_each_refused_target(scene):
     assert np.allclose(t.T_base_probe[:3, :3], t.approach_T_base_probe[:3, :3])
     assert t.descent_min_clearance_m >= 0.02 and t.min_clearance_m >= 0.02
     assert np.allclose(t.transit_joints_rad[-1], t.approach_joints_rad)
+
+
+def _cube(centre, half):
+    V = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)]) + centre
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    F = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))])
+    tri = V[F]
+    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri.mean(axis=1) - centre) < 0
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return V, F
+
+
+def test_closed_form_answer_is_exactly_perpendicular_and_ipopt_only_gains_the_cone(ik, scene):
+    ipopt = ProbeIK(RM65_6F, TOOL, load_collision_model(), scene, IKConfig(closed_form_first=False))
+    P, N = _targets(6, seed=4)
+    for p, n in zip(P, N):
+        a, b = ik.solve(p, n, DEFAULT_HOME_RAD), ipopt.solve(p, n, DEFAULT_HOME_RAD)
+        assert a.success and b.success
+        assert a.method == "closed-form" and a.solves == 0
+        assert b.method == "ipopt" and b.solves >= 1
+        assert a.position_error_m < 1e-9 and a.axis_error_rad < 1e-7
+        f_a, f_b = np.sum((a.q - DEFAULT_HOME_RAD) ** 2), np.sum((b.q - DEFAULT_HOME_RAD) ** 2)
+        # Ipopt tilts inside the 0.5 deg cone for a little less motion; the closed form's spin
+        # is the least-motion one on its branch, so nothing else separates them.
+        assert f_b <= f_a + 1e-9
+        assert f_a - f_b < 0.05 * f_a
+
+
+def test_an_obstacle_at_the_least_motion_pose_hands_over_to_ipopt(ik):
+    p, n = BODY.surface(0.3, 0.0)
+    first = ik.solve(p, n, DEFAULT_HOME_RAD)
+    assert first.success and first.method == "closed-form"
+    # A 20 mm cube 10 mm from the camera at that pose, on the side away from the probe axis.
+    cam = ik.segments_batch(first.q[None])[0, ik.collision.names().index("camera")].mean(axis=0)
+    z = first.T_base_probe[:3, 2]
+    away = cam - first.T_base_probe[:3, 3]
+    away -= (away @ z) * z
+    Vc, Fc = _cube(cam + (0.022 + 0.010 + 0.010) * away / np.linalg.norm(away), 0.010)
+    V, F = BODY.mesh()
+    blocked = ProbeIK(RM65_6F, TOOL, load_collision_model(), Scene.from_mesh(np.vstack([V, Vc]), np.vstack([F, Fc + len(V)])))
+    assert not blocked.check(first.q, p, -n).ok          # the closed-form answer now collides
+    r = blocked.solve(p, n, DEFAULT_HOME_RAD)
+    assert r.success and r.method == "ipopt", r.message
+    chk = blocked.check(r.q, p, -n)                       # the independent check, once more
+    assert chk.ok and r.min_clearance_m >= blocked.margin_m
+    assert np.linalg.norm(r.T_base_probe[:3, 3] - p) < 0.1e-3
