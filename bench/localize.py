@@ -127,7 +127,7 @@ def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) 
     return out
 
 
-def run_case(case: Case, n_repeat: int, save=lambda partial: None) -> dict:
+def run_case(case: Case, n_repeat: int, save=lambda partial: None, n_repeat_paper: int | None = None) -> dict:
     """Both pipelines on one session; `save(partial)` after each, so a long run shows results early."""
     session = read_session(case.session_dir)        # the pipelines see the session folder only
     truth = read_truth(case.truth_dir)              # the benchmark scores against the truth
@@ -145,10 +145,11 @@ def run_case(case: Case, n_repeat: int, save=lambda partial: None) -> dict:
     cal_paper = solve_observations(run.observations, run.calibration.intrinsics, run.calibration.mount, best,
                                    CalibConfig()).calibration
     res["pipelines"] = {}
-    for name, cal, graph in (("ugrt", run.calibration, run.graph), ("paper", cal_paper, None)):
+    for name, cal, graph, n in (("ugrt", run.calibration, run.graph, n_repeat),
+                                ("paper", cal_paper, None, n_repeat_paper or n_repeat)):
         t = time.perf_counter()
         try:
-            res["pipelines"][name] = _pipeline(name, case, session, truth, cal, graph, n_repeat)
+            res["pipelines"][name] = _pipeline(name, case, session, truth, cal, graph, n)
         except Exception as e:
             res["pipelines"][name] = {"pipeline": name, "failed": f"{type(e).__name__}: {e}",
                                       "traceback": traceback.format_exc(limit=4)}
@@ -269,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=None, help="seeds per profile (full: 10, quick: 2)")
     ap.add_argument("--profiles", default=None, help="comma list (full: d435i,hard; quick: d435i)")
     ap.add_argument("--repeats", type=int, default=10, help="repeat-positioning localisations per session (paper: >= 10)")
+    ap.add_argument("--paper-repeats", type=int, default=None,
+                    help="repeats for the paper's pipeline (default: --repeats; its FPFH stitching takes ~40 s a run)")
     ap.add_argument("--cached-only", action="store_true", help="skip sessions not in the cache instead of generating them")
     ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
     ap.add_argument("-o", "--output", type=Path, default=RESULTS)
@@ -282,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
         for p, s in order:
             make_case(p, s)
         return 0
-    meta = {"mode": "quick" if quick else "full", "seeds": n_seeds, "profiles": profiles, "repeats": a.repeats}
+    meta = {"mode": "quick" if quick else "full", "seeds": n_seeds, "profiles": profiles, "repeats": a.repeats,
+            "paper_repeats": a.paper_repeats or a.repeats}
     cases: list[dict] = []
     t0 = time.perf_counter()
     for p, s in order:
@@ -290,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {p} seed {s}: not cached, skipped", file=sys.stderr)
             continue
         cases.append(run_case(make_case(p, s), a.repeats,
-                              save=lambda partial: atomic_write_json(a.output, summarize(cases + [partial], meta))))
+                              save=lambda partial: atomic_write_json(a.output, summarize(cases + [partial], meta)),
+                              n_repeat_paper=a.paper_repeats))
         meta["elapsed_s"] = time.perf_counter() - t0
         atomic_write_json(a.output, summarize(cases, meta))   # after every case: a partial run keeps its results
     summary = summarize(cases, meta)

@@ -27,10 +27,12 @@ class DepthFit:
     rms_m: float
     per_station_rms_m: dict[int, float]
     n_pixels: int
+    weights: np.ndarray | None = None   # the final robust weights (to re-solve linearly, fit_sensitivity)
 
 
 def fit_depth(observations: list[StationObservation], T_board_cam: dict[int, np.ndarray],
-              huber_k: float = 3.0, iterations: int = 8) -> DepthFit | None:
+              huber_k: float = 3.0, iterations: int = 8, weights: np.ndarray | None = None) -> DepthFit | None:
+    """The Huber IRLS fit; with `weights` one weighted solve with those weights (no reweighting)."""
     rows, rhs, w0, sid = [], [], [], []
     for o in observations:
         if o.depth is None or o.station_id not in T_board_cam or not o.depth.depth_m.size:
@@ -46,8 +48,8 @@ def fit_depth(observations: list[StationObservation], T_board_cam: dict[int, np.
     if not rows:
         return None
     A, y, w0, sid = np.vstack(rows), np.concatenate(rhs), np.concatenate(w0), np.concatenate(sid)
-    w = w0.copy()
-    for _ in range(iterations):
+    w = w0.copy() if weights is None else weights
+    for _ in range(iterations if weights is None else 0):
         Aw = A * w[:, None]
         x = np.linalg.lstsq(Aw, y * w, rcond=None)[0]
         e = (A @ x - y) * w0
@@ -55,11 +57,38 @@ def fit_depth(observations: list[StationObservation], T_board_cam: dict[int, np.
         # Huber weights on the whitened residual (in units of the robust scale)
         u = np.abs(e) / max(s, 1e-12)
         w = w0 * np.sqrt(np.where(u <= huber_k, 1.0, huber_k / np.maximum(u, 1e-12)))
+    if weights is not None:
+        x = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+        s = 1.4826 * np.median(np.abs((A @ x - y) * w0))
     r = A @ x - y
     Aw = A * w[:, None]
     cov = np.linalg.inv(Aw.T @ Aw) * s ** 2
     per = {int(i): float(np.sqrt(np.mean(r[sid == i] ** 2))) for i in np.unique(sid)}
-    return DepthFit(float(x[0]), float(x[1]), cov, float(np.sqrt(np.mean(r ** 2))), per, int(len(y)))
+    return DepthFit(float(x[0]), float(x[1]), cov, float(np.sqrt(np.mean(r ** 2))), per, int(len(y)), w)
+
+
+def fit_sensitivity(observations: list[StationObservation], mount: str, X: np.ndarray, W: np.ndarray,
+                    T_base_flange: dict[int, np.ndarray], fit: DepthFit, eps: float = 1e-6) -> np.ndarray:
+    """d(scale, offset) / d(X, W) (2 x 12), for right perturbations X Exp(xi), W Exp(xi) ([rot, trans]).
+
+    The fit holds the poses fixed, so its own covariance ignores theirs; this Jacobian carries the
+    graph's pose covariance into it. Numerical, with the fit's final weights held (a linear solve).
+    """
+    import gtsam
+
+    def solve(Xp, Wp):
+        f = fit_depth(observations, {i: camera_in_board(mount, Xp, Wp, F) for i, F in T_base_flange.items()},
+                      weights=fit.weights)
+        return np.array([f.scale, f.offset_m])
+
+    x0 = solve(X, W)
+    J = np.zeros((2, 12))
+    for i in range(12):
+        d = np.zeros(6)
+        d[i % 6] = eps
+        E = gtsam.Pose3.Expmap(d).matrix()
+        J[:, i] = (solve(X @ E, W) if i < 6 else solve(X, W @ E)) - x0
+    return J / eps
 
 
 def camera_in_board(mount: str, X: np.ndarray, W: np.ndarray, T_base_flange: np.ndarray) -> np.ndarray:

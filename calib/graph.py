@@ -24,6 +24,7 @@ import numpy as np
 from ..datasets.session import StreamIntrinsics
 from ..robot.errors import DegenerateError
 from . import keys as K
+from .arm_noise import FLANGE_SIGMA_M, FLANGE_SIGMA_RAD
 from .classical import ClassicalRun, best_classical, run_all_classical
 from .factors import FactorKeys, depth_factor, reprojection_factor
 from .observations import StationObservation
@@ -116,8 +117,8 @@ class GraphConfig:
     noise_iterations: int = 2
     estimate_flange_noise: bool = True    # rescale the flange prior from the corrections (variance component)
     refine_flange: bool = True            # per-station flange poses under the repeatability prior
-    flange_sigma_m: float = 0.025e-3      # RM65 repeatability +-0.05 mm as a 2-sigma bound
-    flange_sigma_rad: float = np.deg2rad(0.005)
+    flange_sigma_m: float = FLANGE_SIGMA_M      # RM65 repeatability +-0.05 mm as a 2-sigma bound
+    flange_sigma_rad: float = FLANGE_SIGMA_RAD
     refine_intrinsics: bool = True        # factory intrinsics are never exact (the `hard` phantom: 0.4 % off)
     intrinsics_sigma_px: tuple[float, float, float, float] = (3.0, 3.0, 3.0, 3.0)
     estimate_board_scale: bool = True     # printers scale by a fraction of a percent

@@ -15,11 +15,13 @@ import numpy as np
 from ..datasets.io import FormatError
 from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics
 from ..robot.errors import DegenerateError, NotConvergedError
-from ..robot.kinematics import MODELS, jacobian
+from ..robot.kinematics import MODELS
 from ..robot.transforms import inv_T, pose_error
 from . import keys as K
+from .arm_noise import ENCODER_SIGMA_RAD
+from .arm_noise import flange_prior_cov as arm_flange_prior_cov
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
-from .depth_fit import camera_in_board, fit_depth
+from .depth_fit import camera_in_board, fit_depth, fit_sensitivity
 from .detection import Detection, DetectionConfig, detect
 from .graph import CalibrationGraph, GraphConfig, GraphSolution, build_calibration_graph, depth_residuals_sigma, residuals_px
 from .intrinsics import IntrinsicsResult, calibrate, from_camera
@@ -43,7 +45,7 @@ class CalibConfig:
     depth_subpixel: float = 0.08          # D435i disparity noise (px), for the a-priori depth sigma
     depth_baseline_m: float = 0.050
     correlation_threshold: float = 0.8
-    encoder_sigma_rad: float = np.deg2rad(0.005)   # a-priori joint noise; the graph rescales it from the data
+    encoder_sigma_rad: float = ENCODER_SIGMA_RAD   # a-priori joint noise; the graph rescales it from the data
     intrinsics_refinement: str = "auto"   # "auto" (a residual test), or "config" (graph.refine_intrinsics decides)
     intrinsics_min_variance_gain: float = 0.05
 
@@ -117,16 +119,9 @@ def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.n
 
 
 def flange_prior_cov(model, joints_rad: np.ndarray, T_base_flange: np.ndarray, cfg: CalibConfig) -> np.ndarray:
-    """Covariance of the reported flange pose from joint noise: J_body diag(sigma_q^2) J_body^T + repeatability.
-
-    `kinematics.jacobian` rows are [v; w] in the base frame; the graph's tangent is [rot, trans]
-    in the flange (body) frame, hence the reorder and the rotation by R^T.
-    """
-    J = jacobian(model, joints_rad)
-    Rt = T_base_flange[:3, :3].T
-    Jb = np.vstack([Rt @ J[3:], Rt @ J[:3]])
-    floor = np.diag([cfg.graph.flange_sigma_rad ** 2 * 0.04] * 3 + [cfg.graph.flange_sigma_m ** 2] * 3)
-    return Jb @ Jb.T * cfg.encoder_sigma_rad ** 2 + floor
+    """The stations' flange prior (arm_noise.flange_prior_cov) with this configuration's sigmas."""
+    return arm_flange_prior_cov(model, joints_rad, T_base_flange, cfg.encoder_sigma_rad,
+                                cfg.graph.flange_sigma_rad, cfg.graph.flange_sigma_m)
 
 
 def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings: list[str]) -> tuple[list[Detection], dict[int, np.ndarray]]:
@@ -330,8 +325,17 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
             fit = fit_depth(obs, {i: camera_in_board(mount, X, W, F) for i, F in flange.items()})
             if fit is not None:
                 cal.depth_scale, cal.depth_offset_m = fit.scale, fit.offset_m
-                cal.extra["depth_sigma"] = {"scale": float(np.sqrt(fit.cov[0, 0])), "offset_m": float(np.sqrt(fit.cov[1, 1]))}
-                cal.extra["depth_method"] = "fit after the graph (poses fixed)"
+                # The poses the fit held fixed are uncertain too: their covariance enters through
+                # the fit's sensitivity to them. The hand-eye's share is kept apart: in a scan it
+                # cancels (the depth was made to agree with that hand-eye), the board's does not.
+                Jd = fit_sensitivity(obs, mount, X, W, flange, fit)
+                S = sol.joint_covariance([cg.hand_eye_key, cg.target_key])
+                cov_board = Jd[:, 6:] @ S[6:, 6:] @ Jd[:, 6:].T
+                cov_all = fit.cov + Jd @ S @ Jd.T
+                cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cov_all[0, 0])), "offset_m": float(np.sqrt(cov_all[1, 1]))}
+                cal.extra["depth_cov"] = cov_all.tolist()
+                cal.extra["depth_cov_given_hand_eye"] = (fit.cov + cov_board).tolist()
+                cal.extra["depth_method"] = "fit after the graph (poses fixed; their covariance propagated)"
                 for row in per_station:
                     if row["id"] in fit.per_station_rms_m:
                         row["depth_rms_m"] = fit.per_station_rms_m[row["id"]]

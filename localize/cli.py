@@ -7,7 +7,14 @@ with no traceback: the user must act on the message, not debug our stack.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+# Before numpy and Open3D load: their OpenMP / BLAS threads only ever see tiny products here
+# (N x 3 @ 3 x 3, 6-column Gram matrices), and on the shared 2-core machine their spinning made
+# the registration's ICP twice as slow in wall time. ugrt runs its own worker threads where they
+# pay (image decoding, the CT surface). An explicit setting in the environment wins.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from ..robot.errors import UgrtError
 from .cli_app import app, err_console

@@ -8,13 +8,11 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from ..calib.pipeline import CalibConfig, calibrate_pose_pairs, calibrate_session
-from ..calib.poses_io import read_pose_pairs
-from ..calib.report import method_table, write_residual_png, write_ros_yaml
-from ..calib.result import write_calibration
 from ..datasets.io import FormatError
-from ..datasets.session import MOUNTS, read_session
 from .cli_app import calib_app, console, err_console
+
+# The calibration stack (OpenCV, GTSAM, SciPy) loads inside the commands: every `ugrt` command
+# imports this module to register its commands, and `ugrt localize` should not pay for calib's.
 
 
 @calib_app.command("solve")
@@ -27,6 +25,12 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
           refine_intrinsics: str = typer.Option("auto", "--refine-intrinsics", help="auto (when the corners say so) | yes | no"),
           no_depth: bool = typer.Option(False, "--no-depth", help="ignore depth images (no depth scale/offset)")) -> None:
     """Hand-eye calibration from ChArUco stations (or precomputed target poses), with covariance."""
+    from ..calib.pipeline import CalibConfig, calibrate_pose_pairs, calibrate_session
+    from ..calib.poses_io import read_pose_pairs
+    from ..calib.report import method_table, write_residual_png, write_ros_yaml
+    from ..calib.result import write_calibration
+    from ..datasets.session import MOUNTS, read_session
+
     if mount is not None and mount not in MOUNTS:
         raise FormatError("--mount", None, f"expected one of {MOUNTS}, got {mount!r}")
     if intrinsics not in ("camera", "calibrate"):
@@ -88,7 +92,7 @@ def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="
     from ..calib.result import read_calibration
     from ..calib.targets import make_target
     from ..datasets.io import atomic_write_json
-    from ..datasets.session import BoardSpec
+    from ..datasets.session import BoardSpec, read_session
     try:
         xyz = [float(v) for v in board_xyz.split(",")]
         assert len(xyz) == 3

@@ -45,6 +45,8 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
              output: Path = typer.Option(Path("plan.json"), "-o", "--output"),
              gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
              no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`"),
+             no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract the CT surface afresh instead of "
+                                              "using the per-CT cache ($UGRT_CACHE_DIR or ~/.cache/ugrt/ct)"),
              rrd: Optional[Path] = typer.Option(None, "--rrd", help="also write a rerun recording (.rrd) of the run "
                                                                    "(needs the viz extra: rerun-sdk)")) -> None:
     """Tumour and skin targets in the base frame with covariances, probe poses and the IK plan -> plan.json."""
@@ -64,6 +66,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
     cal = read_calibration(calibration)
     s = read_session(session)
     cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
+    cfg.registration.ct_cache = not no_ct_cache
     gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
     t0 = time.perf_counter()
     with _stages("localising") as stage:

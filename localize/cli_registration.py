@@ -50,17 +50,24 @@ def register(session: Path = typer.Argument(..., help="session folder with scan/
 def ct_extract(ct: Path = typer.Argument(..., help="CT volume (NIfTI, NRRD, MHA) or DICOM series folder"),
                labels: Optional[Path] = typer.Option(None, "--labels", "-l", help="label map (.nii.gz, .nrrd, .seg.nrrd)"),
                targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
-               out: Path = typer.Option(Path("ct_model"), "-o", "--out")) -> None:
-    """Body surface (PLY), tumour and skin targets (JSON) from a planning CT."""
-    from ..registration.ct_surface import extract_ct_model, write_ct_model
+               out: Path = typer.Option(Path("ct_model"), "-o", "--out"),
+               no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract afresh; neither read nor fill "
+                                                "the per-CT cache ($UGRT_CACHE_DIR or ~/.cache/ugrt/ct)")) -> None:
+    """Body surface (PLY), tumour and skin targets (JSON) from a planning CT; also fills the per-CT cache."""
+    from ..registration.ct_cache import cached_ct_model
+    from ..registration.ct_surface import write_ct_model
 
     names = None
     if labels is not None and (labels.parent / "labels.json").exists():
         from ..datasets.io import read_json
 
         names = {int(k): str(v) for k, v in read_json(labels.parent / "labels.json").items()}
-    model = extract_ct_model(ct, labels, names, targets=targets)
+    # the same arguments as register_session's lookup, so a later localisation of this CT is a hit
+    found = cached_ct_model(ct, labels, names, targets, use_cache=not no_ct_cache)
+    model = found.model
     ply, js = write_ct_model(out, model)
+    if found.path is not None:
+        console.print(f"CT cache {'hit' if found.hit else 'filled'}: {found.path}")
     console.print(f"{len(model.vertices_ct)} vertices, {len(model.targets)} targets -> {ply}, {js}")
     if model.tumour_centroid_ct is not None:
         c = model.tumour_centroid_ct * 1e3

@@ -164,13 +164,21 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
 
 
 def _depth_term(calibration: Calibration, reg: RegistrationResult, T_base_cams: list[np.ndarray]) -> np.ndarray:
-    """What the depth calibration's uncertainty adds to T_base_ct (zero when it was not estimated)."""
-    sig = calibration.extra.get("depth_sigma") or {}
-    s_scale, s_off = float(sig.get("scale", 0.0) or 0.0), float(sig.get("offset_m", 0.0) or 0.0)
-    if s_scale == 0.0 and s_off == 0.0:
+    """What the depth calibration's uncertainty adds to T_base_ct (zero when it was not estimated).
+
+    The share that came from the hand-eye's own error is left out: the depth was fitted to agree
+    with that hand-eye, so in a scan the two errors cancel, and the hand-eye's covariance is in
+    the joint graph already. Older calibration files have only the two sigmas (no correlation).
+    """
+    cov = calibration.extra.get("depth_cov_given_hand_eye")
+    if cov is None:
+        sig = calibration.extra.get("depth_sigma") or {}
+        cov = np.diag([float(sig.get("scale", 0.0) or 0.0) ** 2, float(sig.get("offset_m", 0.0) or 0.0) ** 2])
+    cov = np.asarray(cov, float)
+    if cov.shape != (2, 2) or not np.any(cov):
         return np.zeros((6, 6))
     centre = reg.body_cloud_base.mean(axis=0)
-    return depth_calibration_covariance(reg.T_base_ct, T_base_cams, centre, s_scale, s_off)
+    return depth_calibration_covariance(reg.T_base_ct, T_base_cams, centre, cov)
 
 
 def _ct_normal(ct: CTModel, p_ct: np.ndarray, radius_m: float = 0.005) -> np.ndarray:

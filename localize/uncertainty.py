@@ -8,12 +8,13 @@ so to first order `d p_a = R [-skew(p_b), I] xi`.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from ..robot.safety import radius95_m
 from ..robot.transforms import apply_T, skew
 
-CHI2_3_95 = float(chi2.ppf(0.95, 3))
+# chi2.ppf(0.95, 3) = 2 * gammaincinv(3 / 2, 0.95); scipy.stats itself costs ~2 s of CLI start-up
+CHI2_3_95 = float(2.0 * gammaincinv(1.5, 0.95))
 
 
 def point_jacobian(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
@@ -50,13 +51,14 @@ def sigma_mm(cov_m2: np.ndarray) -> np.ndarray:
 
 
 def depth_calibration_covariance(T_base_ct: np.ndarray, T_base_cams: list[np.ndarray], target_base: np.ndarray,
-                                 sigma_scale: float, sigma_offset_m: float) -> np.ndarray:
+                                 cov_scale_offset: np.ndarray) -> np.ndarray:
     """6x6 tangent covariance that the depth calibration's own uncertainty adds to `T_base_ct`.
 
     Every view shares the depth correction `z_true = s z + o`, so an error (ds, do) moves the whole
     scanned surface by about `mean_v (ds z_v + do) u_v` (u_v the view's optical axis, z_v its range
     to the body): a common translation the surface factors cannot see, because they trust the
-    corrected depths. Scale and offset are taken as uncorrelated.
+    corrected depths. `cov_scale_offset` is the 2x2 covariance of (s, o); the two are strongly
+    anti-correlated (fitted over a range of distances), which shrinks the error at working range.
     """
     A = np.zeros((3, 2))
     for T in T_base_cams:
@@ -64,7 +66,7 @@ def depth_calibration_covariance(T_base_ct: np.ndarray, T_base_cams: list[np.nda
         z = float(np.dot(np.asarray(target_base, float) - T[:3, 3], u))
         A += np.column_stack([z * u, u])
     A /= max(len(T_base_cams), 1)
-    cov_t_base = A @ np.diag([sigma_scale ** 2, sigma_offset_m ** 2]) @ A.T
+    cov_t_base = A @ np.asarray(cov_scale_offset, float) @ A.T
     R = np.asarray(T_base_ct, float)[:3, :3]
     out = np.zeros((6, 6))
     out[3:, 3:] = R.T @ cov_t_base @ R   # GTSAM's translation tangent is in the body (CT) frame

@@ -10,6 +10,11 @@ the vertical (+-30, +-60 deg) refined by coarse ICP; the best-scoring candidate 
 symmetric under 180 deg turns: an unbounded RANSAC, the paper's choice, can land there). A
 result that turned more than `max_rotation_from_start_deg` from the start, or whose CT anterior
 does not face up, is a flip and is reported as failed, as is low fitness, high RMSE or low overlap.
+
+Speed: point-to-plane ICP runs on KD-trees built once per CT (icp.py), the widest stage on a
+12 mm scan sample against a nearest-point lookup grid of the 8 mm CT; `align_multistart` runs
+the coarse stages from every set-up start and the fine ICP once per distinct, plausible answer.
+The paper's point-to-point baseline stays on Open3D, as a user would run it.
 """
 
 from __future__ import annotations
@@ -18,15 +23,14 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
-
-o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
 from scipy.spatial import cKDTree
 
 from ..robot.errors import NotConvergedError
-from ..robot.transforms import inv_T, make_T, rotation_angle
+from ..robot.transforms import inv_T, make_T, pose_error, rotation_angle
+from ._o3d import o3d
 from .ct_surface import ANTERIOR_CT, CTModel
-from .filters import to_o3d
+from .filters import to_o3d, voxel_centroids
+from .icp import GridNearest, PlaneTarget, point_to_plane
 
 reg = o3d.pipelines.registration
 
@@ -41,6 +45,7 @@ class AlignConfig:
     multistart_yaw_deg: tuple[float, ...] = (0.0, -30.0, 30.0, -60.0, 60.0)
     icp_schedule_m: tuple[float, ...] = (0.04, 0.015, 0.006, 0.003)
     icp_iterations: int = 15
+    rank_voxel_m: float = 0.012          # scan sampling for ranking the multistarts (widest ICP stage)
     huber_m: float = 0.0015              # robust kernel width of the fine ICP
     fine_voxel_m: float = 0.004
     inlier_m: float = 0.003              # fitness / rmse threshold
@@ -94,13 +99,20 @@ def _with_normals(points: np.ndarray, radius: float, normals: np.ndarray | None 
 
 
 def _ct_clouds(ct: CTModel, cfg: AlignConfig) -> dict:
-    """Down-sampled CT clouds, FPFH and KD-tree, cached on the model (a CT is registered many times)."""
+    """Down-sampled CT clouds, KD-trees and FPFH, cached on the model (a CT is registered many times)."""
     key = ("align", cfg.voxel_m, cfg.fpfh_radius_m)
     cache = ct.cache.get(key)
     if cache is None:
         full = to_o3d(ct.points_ct, ct.normals_ct)
         coarse = full.voxel_down_sample(cfg.voxel_m)
-        cache = {"full": full, "coarse": coarse, "tree": cKDTree(ct.points_ct), "fpfh": None}
+        n = np.asarray(coarse.normals)
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        tree = cKDTree(ct.points_ct)
+        cache = {"full": full, "coarse": coarse, "tree": tree, "fpfh": None,
+                 "plane_full": PlaneTarget(np.ascontiguousarray(ct.points_ct, float),
+                                           np.ascontiguousarray(ct.normals_ct, float), tree),
+                 "plane_coarse": PlaneTarget(np.asarray(coarse.points), n, GridNearest(np.asarray(coarse.points),
+                                                                                        0.6 * cfg.voxel_m))}
         ct.cache[key] = cache
     if cfg.coarse == "fpfh" and cache["fpfh"] is None:
         cache["fpfh"] = _fpfh(cache["coarse"], cfg.fpfh_radius_m)
@@ -124,20 +136,26 @@ def score(scan_base: np.ndarray, ct_tree: cKDTree, ct_normals: np.ndarray, ct_po
     return float(ok.mean()), float(np.sqrt(np.mean(r ** 2)))
 
 
-def icp(src: o3d.geometry.PointCloud, tgt: o3d.geometry.PointCloud, T_init: np.ndarray,
-        schedule_m: tuple[float, ...], iterations: int, huber_m: float | None, point_to_point: bool = False) -> np.ndarray:
-    """Coarse-to-fine point-to-plane ICP (target normals), Huber-weighted at the fine end."""
+def icp(src: np.ndarray, tgt: dict, T_init: np.ndarray, schedule_m: tuple[float, ...], iterations: int,
+        huber_m: float | None, point_to_point: bool = False, level: str = "coarse") -> np.ndarray:
+    """Coarse-to-fine ICP of scan points onto the cached CT clouds (`level` "coarse" or "full").
+
+    Point-to-plane (target normals), Huber-weighted at the fine end, on the CT's cached KD-tree;
+    point-to-point (the paper's baseline) through Open3D as a user would run it.
+    """
     T = T_init
     if point_to_point:
+        pc = to_o3d(src)
         for dist in schedule_m:
-            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPoint(),
+            T = reg.registration_icp(pc, tgt[level], dist, T, reg.TransformationEstimationPointToPoint(),
                                      reg.ICPConvergenceCriteria(1e-7, 1e-7, iterations)).transformation
         return T
-    for dist in schedule_m:
-        kernel = reg.HuberLoss(k=max(huber_m, dist / 3)) if huber_m else None
-        est = reg.TransformationEstimationPointToPlane(kernel) if kernel else reg.TransformationEstimationPointToPlane()
-        T = reg.registration_icp(src, tgt, dist, T, est,
-                                 reg.ICPConvergenceCriteria(1e-7, 1e-7, iterations)).transformation
+    target = tgt[f"plane_{level}"]
+    for n, dist in enumerate(schedule_m):
+        # Coarse stages, and fine ones before the last, only hand on a start inside the next one's
+        # reach: 10 um will do.
+        tol = 1e-6 if level == "full" and n == len(schedule_m) - 1 else 1e-5
+        T = point_to_plane(src, target, T, dist, iterations, max(huber_m, dist / 3) if huber_m else None, tol).T
     return T
 
 
@@ -152,12 +170,11 @@ def setup_start(scan_base: np.ndarray, ct: CTModel, head_base: np.ndarray, up_ba
     head /= np.linalg.norm(head)
     left = np.cross(head, up)  # LPS: x = y x z = (-up) x head = head x up
     R = np.column_stack([left, -up, head])  # columns: CT x, y, z in base
-    ct_b = ct.points_ct @ R.T
-    n_b = ct.normals_ct @ R.T
-    top = ct_b[n_b @ up > 0.3]
-    t_h = scan_base.mean(axis=0) - top.mean(axis=0)
+    up_ct = R.T @ up
+    top_ct = ct.points_ct[ct.normals_ct @ up_ct > 0.3]
+    t_h = scan_base.mean(axis=0) - R @ top_ct.mean(axis=0)
     t_h -= (t_h @ up) * up
-    dz = np.percentile(scan_base @ up, 98) - np.percentile(top @ up, 98)
+    dz = np.percentile(scan_base @ up, 98) - np.percentile(top_ct @ up_ct, 98)
     return make_T(R, t_h + dz * up)
 
 
@@ -166,12 +183,13 @@ def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nd
     up = np.asarray(cfg.up_base, float)
     c = scan_base.mean(axis=0)
     # Re-centre the start: the CT's upward-facing skin over the scan (a set-up can be 10 cm off).
-    R0 = T_base_ct_start[:3, :3]
-    top = ct.points_ct[(ct.normals_ct @ R0.T) @ up > 0.3] @ R0.T + T_base_ct_start[:3, 3]
-    if len(top) > 10:
-        shift = c - top.mean(axis=0)
+    R0, t0 = T_base_ct_start[:3, :3], T_base_ct_start[:3, 3]
+    up_ct = R0.T @ up   # "up" in the CT: one 3-vector product per point instead of mapping the whole CT
+    top_ct = ct.points_ct[ct.normals_ct @ up_ct > 0.3]
+    if len(top_ct) > 10:
+        shift = c - (R0 @ top_ct.mean(axis=0) + t0)
         shift -= (shift @ up) * up
-        shift += (np.percentile(scan_base @ up, 98) - np.percentile(top @ up, 98)) * up
+        shift += (np.percentile(scan_base @ up, 98) - (np.percentile(top_ct @ up_ct, 98) + t0 @ up)) * up
         T_base_ct_start = make_T(R0, T_base_ct_start[:3, 3] + shift)
     T_ct_base0 = inv_T(T_base_ct_start)
     cands = []
@@ -217,51 +235,96 @@ def overlap_fraction(scan_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, 
     return float(np.isfinite(d).mean())
 
 
-def align_ct_to_scan(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.ndarray,
-                     config: AlignConfig | None = None) -> AlignResult:
-    """Register the CT skin to the stitched scan; failures come back with `converged=False` and a reason."""
-    cfg = config or AlignConfig()
-    t0 = time.perf_counter()
-    up = np.asarray(cfg.up_base, float)
-    scan = to_o3d(scan_base).voxel_down_sample(cfg.voxel_m)
-    scan_pts = np.asarray(scan.points)
+def _coarse_samples(scan_base: np.ndarray, cfg: AlignConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The scan at the coarse voxel, and sparser for ranking the multistarts."""
+    scan_pts = voxel_centroids(scan_base, cfg.voxel_m)[0]
+    rank_pts = voxel_centroids(scan_base, cfg.rank_voxel_m)[0] if cfg.rank_voxel_m > cfg.voxel_m else scan_pts
+    return scan_pts, rank_pts
+
+
+class _StageMemo:
+    """Results of a coarse ICP stage by its start pose, shared between the set-up starts.
+
+    The four quarter-turn starts with yaw multistarts of +-30 / +-60 deg meet on the same poses
+    (a quarter turn minus 60 deg is another start plus 30): 12 distinct candidates of 20. Poses
+    within 1e-7 (rad, m) are the same start; the stage is deterministic, so its answer is reused.
+    """
+
+    def __init__(self):
+        self._rows: dict[str, list[tuple[np.ndarray, object]]] = {}
+
+    def get(self, stage: str, T: np.ndarray, run):
+        rows = self._rows.setdefault(stage, [])
+        for T0, out in rows:
+            if np.abs(T0 - T).max() < 1e-7:
+                return out
+        out = run()
+        rows.append((T.copy(), out))
+        return out
+
+
+def _coarse(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.ndarray, cfg: AlignConfig,
+            samples: tuple[np.ndarray, np.ndarray] | None = None, memo: _StageMemo | None = None) -> np.ndarray:
+    """Best T_ct_base of the multistart candidates after the coarse ICP stages."""
+    scan_pts, rank_pts = samples or _coarse_samples(scan_base, cfg)
+    memo = memo or _StageMemo()
     cc = _ct_clouds(ct, cfg)
-    tgt, tree = cc["full"], cc["tree"]
-    cands = coarse_candidates(scan_base, ct, T_base_ct_start, cfg)
-    t1 = time.perf_counter()
-    # Every candidate gets the widest ICP stage; the two best go on (cheap pruning of multistarts).
+    tree = cc["tree"]
+    # Every candidate gets the widest ICP stage on a sparse scan; the two best go on (cheap pruning of multistarts).
     sched = cfg.icp_schedule_m[:-2]
-    stage1 = []
-    for T in cands:
-        T = icp(scan, cc["coarse"], T, sched[:1], cfg.icp_iterations, None, cfg.point_to_point)
-        fit, rmse = score(scan_pts, tree, ct.normals_ct, ct.points_ct, T, 4 * cfg.inlier_m)
-        stage1.append(((round(fit, 2), -rmse), T))
+    pc = cc["plane_coarse"]   # ranking needs no exact nearest points: the coarse CT's lookup grid
+
+    def rank(T0):
+        T = icp(rank_pts, cc, T0, sched[:1], cfg.icp_iterations, None, cfg.point_to_point)
+        fit, rmse = score(rank_pts, pc.tree, pc.normals, pc.points, T, 4 * cfg.inlier_m)
+        return (round(fit, 2), -rmse), T
+
+    def refine(T0):
+        T = icp(scan_pts, cc, T0, sched[1:], cfg.icp_iterations, None, cfg.point_to_point)
+        fit, rmse = score(scan_pts, tree, ct.normals_ct, ct.points_ct, T, 2 * cfg.inlier_m)
+        return (round(fit, 2), -rmse), T
+
+    stage1 = [memo.get("rank", T0, lambda: rank(T0)) for T0 in coarse_candidates(scan_base, ct, T_base_ct_start, cfg)]
     stage1.sort(key=lambda kv: kv[0], reverse=True)
     best, best_key = None, None
-    for _, T in stage1[:2]:
-        T = icp(scan, cc["coarse"], T, sched[1:], cfg.icp_iterations, None, cfg.point_to_point)
-        fit, rmse = score(scan_pts, tree, ct.normals_ct, ct.points_ct, T, 2 * cfg.inlier_m)
-        key = (round(fit, 2), -rmse)
+    for _, T0 in stage1[:2]:
+        key, T = memo.get("refine", T0, lambda: refine(T0))
         if best_key is None or key > best_key:
             best, best_key = T, key
-    t2 = time.perf_counter()
+    return best
+
+
+def _fine_points(scan_base: np.ndarray, ct: CTModel, T_ct_base: np.ndarray, cfg: AlignConfig) -> np.ndarray:
     # Only the part of the scan inside the CT's S-I range can match (the CT ends, the camera does not).
-    p_ct = scan_base @ best[:3, :3].T + best[:3, 3]
+    p_ct = scan_base @ T_ct_base[:3, :3].T + T_ct_base[:3, 3]
     z = ct.points_ct[:, 2]
     in_range = (p_ct[:, 2] >= z.min() + 0.005) & (p_ct[:, 2] <= z.max() - 0.005)
     if in_range.sum() > 100:
         scan_base = scan_base[in_range]
-    fine = to_o3d(scan_base).voxel_down_sample(cfg.fine_voxel_m)
-    T_ct_base = icp(fine, tgt, best, cfg.icp_schedule_m[-2:], cfg.icp_iterations, cfg.huber_m, cfg.point_to_point)
-    t3 = time.perf_counter()
-    fine_pts = np.asarray(fine.points)
-    fitness, rmse = score(fine_pts, tree, ct.normals_ct, ct.points_ct, T_ct_base, cfg.inlier_m)
+    return voxel_centroids(scan_base, cfg.fine_voxel_m)[0]
+
+
+def _flip(T_base_ct: np.ndarray, T_base_ct_start: np.ndarray, cfg: AlignConfig) -> tuple[float, float]:
+    """(degrees turned from the start, cos of CT anterior to up)."""
+    rot = float(np.degrees(rotation_angle(T_base_ct_start[:3, :3].T @ T_base_ct[:3, :3])))
+    return rot, float((T_base_ct[:3, :3] @ ANTERIOR_CT) @ np.asarray(cfg.up_base, float))
+
+
+def _quality(fine_pts: np.ndarray, ct: CTModel, T_ct_base: np.ndarray, cfg: AlignConfig,
+             with_overlap: bool = True) -> tuple[float, float, float]:
+    """(fitness, RMSE, overlap) of an answer; overlap NaN when not asked for (a rejected answer)."""
+    fitness, rmse = score(fine_pts, _ct_clouds(ct, cfg)["tree"], ct.normals_ct, ct.points_ct, T_ct_base, cfg.inlier_m)
+    overlap = overlap_fraction(fine_pts, ct, inv_T(T_ct_base), np.asarray(cfg.up_base, float), cfg.overlap_m) \
+        if with_overlap else float("nan")
+    return fitness, rmse, overlap
+
+
+def _verdict(quality: tuple[float, float, float], T_ct_base: np.ndarray, T_ct_base_coarse: np.ndarray,
+             T_base_ct_start: np.ndarray, cfg: AlignConfig, timing: dict[str, float]) -> AlignResult:
+    fitness, rmse, overlap = quality
     T_base_ct = inv_T(T_ct_base)
-    overlap = overlap_fraction(fine_pts, ct, T_base_ct, up, cfg.overlap_m)
-    out = AlignResult(T_base_ct, fitness, rmse, overlap, True, T_base_ct_coarse=inv_T(best),
-                      timing_s={"coarse": t1 - t0, "multistart_icp": t2 - t1, "fine_icp": t3 - t2})
-    rot_from_start = float(np.degrees(rotation_angle(T_base_ct_start[:3, :3].T @ T_base_ct[:3, :3])))
-    anterior_up = float((T_base_ct[:3, :3] @ ANTERIOR_CT) @ up)
+    out = AlignResult(T_base_ct, fitness, rmse, overlap, True, T_base_ct_coarse=inv_T(T_ct_base_coarse), timing_s=timing)
+    rot_from_start, anterior_up = _flip(T_base_ct, T_base_ct_start, cfg)
     reasons = []
     if cfg.flip_checks and (rot_from_start > cfg.max_rotation_from_start_deg or anterior_up < cfg.min_anterior_up_cos):
         reasons.append(f"flipped solution (turned {rot_from_start:.0f} deg from the set-up start, "
@@ -276,3 +339,73 @@ def align_ct_to_scan(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nda
         out.converged = False
         out.failure = "; ".join(reasons)
     return out
+
+
+def _clearly_flipped(T_ct_base: np.ndarray, T_base_ct_start: np.ndarray, cfg: AlignConfig) -> bool:
+    """A coarse answer the fine ICP (millimetres, a degree or two) cannot bring back within the flip bounds."""
+    rot, ant = _flip(inv_T(T_ct_base), T_base_ct_start, cfg)
+    return cfg.flip_checks and (rot > cfg.max_rotation_from_start_deg + 20.0 or ant < cfg.min_anterior_up_cos - 0.3)
+
+
+def align_ct_to_scan(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.ndarray,
+                     config: AlignConfig | None = None) -> AlignResult:
+    """Register the CT skin to the stitched scan; failures come back with `converged=False` and a reason."""
+    return align_multistart(scan_base, ct, [T_base_ct_start], config)[0]
+
+
+def align_multistart(scan_base: np.ndarray, ct: CTModel, starts: list[np.ndarray],
+                     config: AlignConfig | None = None, same_deg: float = 3.0, same_m: float = 0.005,
+                     prune_fitness: float = 0.15) -> list[AlignResult]:
+    """`align_ct_to_scan` from each set-up start, with the (costly) fine ICP only where it can matter.
+
+    The coarse stages run from every start; then a coarse answer gets the fine ICP unless
+    - it agrees with one already refined (within `same_deg` / `same_m`): same pose, shared result;
+    - it is already clearly flipped against its own start (the fine ICP moves a degree or two);
+    - its fitness at twice the inlier distance trails the best start's by more than `prune_fitness`:
+      a fine ICP of millimetres cannot make it fit "about as well" (what the ambiguity test asks).
+    Each start still gets its own verdict, judged against its own start.
+    """
+    cfg = config or AlignConfig()
+    starts = [np.asarray(S, float) for S in starts]
+    centre = np.asarray(scan_base, float).mean(axis=0)   # where the poses are compared
+    tree = _ct_clouds(ct, cfg)["tree"]
+    coarse, fit2, pts, t_coarse = [], [], [], []
+    samples = _coarse_samples(scan_base, cfg)
+    memo = _StageMemo()
+    for S in starts:
+        t0 = time.perf_counter()
+        best = _coarse(scan_base, ct, S, cfg, samples, memo)
+        fp = _fine_points(scan_base, ct, best, cfg)
+        coarse.append(best)
+        pts.append(fp)
+        fit2.append(score(fp, tree, ct.normals_ct, ct.points_ct, best, 2 * cfg.inlier_m)[0])
+        t_coarse.append(time.perf_counter() - t0)
+    refined: list[tuple[np.ndarray, np.ndarray, tuple]] = []   # (coarse, fine, its quality)
+    out: list[AlignResult] = []
+    for k in sorted(range(len(starts)), key=lambda k: -fit2[k]):
+        S, best = starts[k], coarse[k]
+        t1 = time.perf_counter()
+        hit, note = None, ""
+        for Tc, Tf, q in refined:
+            dr = pose_error(Tc, best)[0]
+            dt = float(np.linalg.norm((Tc[:3, :3] - best[:3, :3]) @ centre + Tc[:3, 3] - best[:3, 3]))
+            if np.degrees(dr) < same_deg and dt < same_m:
+                hit = (Tf, q)
+                break
+        if hit is None and (_clearly_flipped(best, S, cfg) or fit2[k] < max(fit2) - prune_fitness):
+            # rejected whatever its overlap: that query (a quarter of the coarse stage) is skipped
+            hit, note = (best, _quality(pts[k], ct, best, cfg, with_overlap=False)), \
+                "coarse answer not refined (clearly flipped or fits worse than another start)"
+        elif hit is None:
+            Tf = icp(pts[k], _ct_clouds(ct, cfg), best, cfg.icp_schedule_m[-2:], cfg.icp_iterations, cfg.huber_m,
+                     cfg.point_to_point, level="full")
+            hit = (Tf, _quality(pts[k], ct, Tf, cfg))
+            refined.append((best, *hit))
+        res = _verdict(hit[1], hit[0], best, S, cfg, {"coarse": 0.0, "multistart_icp": t_coarse[k],
+                                                      "fine_icp": time.perf_counter() - t1})
+        if note and not res.converged:
+            res.failure += f" ({note})"
+        elif note:   # cannot happen for a clearly worse fit, but never hand on an unrefined pose as converged
+            res.converged, res.failure = False, note
+        out.append((k, res))
+    return [r for _, r in sorted(out, key=lambda kr: kr[0])]

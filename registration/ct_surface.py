@@ -55,7 +55,8 @@ class CTModel:
 @dataclass
 class CTSurfaceConfig:
     hu_threshold: float = -300.0   # air/tissue (fat is ~ -100 HU)
-    iso_hu: float = -500.0         # surface level: midpoint of air (-1000) and soft tissue (~0)
+    iso_hu: float | None = None    # surface level in HU; None: half-way between the tissue under the skin
+                                   # and the air outside, measured on this CT (half_max_level)
     opening_mm: float = 0.0        # > 0: an opening cuts thin contacts before the largest component (slow)
     sample_m: float = 0.002        # voxel size for the surface point sample
     smooth_label_vox: float = 0.7  # Gaussian sigma on a label-only mask before marching cubes
@@ -107,13 +108,18 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
         st = np.ones(tuple(2 * r_vox + 1), bool)
         opened = ndimage.binary_opening(raw, structure=st)
         raw = ndimage.binary_dilation(opened, structure=st) & raw if opened.any() else raw
-    lab, n = ndimage.label(raw)
+    # Label and fill inside the bounding box only (often half the volume): every voxel of `raw` is
+    # in it, and its one-voxel background rim is connected to the slice edges, as the outside is.
+    box = _mask_box(raw, margin=1)
+    lab, n = ndimage.label(raw[box])
     if n == 0:
         raise DegenerateError(f"{ref.path}: no body component found")
     sizes = np.bincount(lab.ravel())[1:]
     main = lab == (1 + int(np.argmax(sizes)))
     del lab
-    return fill_holes_in_slices(main, ref)
+    out = np.zeros(raw.shape, bool)
+    out[box] = fill_holes_in_slices(main, ref)
+    return out
 
 
 def fill_holes_in_slices(mask: np.ndarray, ref: Volume) -> np.ndarray:
@@ -145,38 +151,98 @@ def fill_holes_in_slices(mask: np.ndarray, ref: Volume) -> np.ndarray:
     return mask | ~edge[bg]
 
 
-def _marching(vol: Volume, field_kji: np.ndarray, level: float) -> tuple[np.ndarray, np.ndarray]:
+def _marching(vol: Volume, field_kji: np.ndarray, level: float,
+              offset_kji: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     from skimage import measure
 
     verts_kji, faces, _, _ = measure.marching_cubes(field_kji, level=level, allow_degenerate=False)
+    if offset_kji is not None:
+        verts_kji = verts_kji + offset_kji
     verts_ct = vol.ijk_to_ct(verts_kji[:, ::-1])
     return verts_ct, faces.astype(np.int64)
+
+
+def _mask_box(mask: np.ndarray, margin: int) -> tuple[slice, ...]:
+    """Slices of the mask's bounding box grown by `margin` voxels (clipped to the volume)."""
+    box = []
+    for ax in range(mask.ndim):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != ax)))
+        lo, hi = (int(hit[0]), int(hit[-1]) + 1) if hit.size else (0, mask.shape[ax])
+        box.append(slice(max(lo - margin, 0), min(hi + margin, mask.shape[ax])))
+    return tuple(box)
 
 
 def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v0, v1, v2 = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     fn = np.cross(v1 - v0, v2 - v0)
-    vn = np.zeros_like(verts)
-    for c in range(3):
-        np.add.at(vn, faces[:, c], fn)
+    # area-weighted sum of the face normals at each vertex (bincount: ~10x faster than np.add.at)
+    idx = faces.ravel()
+    fn3 = np.repeat(fn, 3, axis=0)
+    vn = np.stack([np.bincount(idx, weights=fn3[:, c], minlength=len(verts)) for c in range(3)], axis=1)
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+
+
+def half_max_level(ct: Volume, mask: np.ndarray, first_level: float = -500.0, inside_m: float = 0.003,
+                   outside_m: float = 0.004, n_max: int = 4000) -> float:
+    """The skin's iso-level on this CT: half-way between the HU just inside and just outside it.
+
+    With partial volume (and any symmetric blur) a surface sits where a voxel is half tissue, half
+    air: at the mean of the two HU, not at a fixed -500. For fat under the skin (-90 HU) the
+    half-way level is -545; marching at -500 puts the skin about 0.1 mm inside, and the joint
+    registration then shrinks the scan to match it (through the hand-eye translation). A coarse
+    surface (every 2nd voxel) gives sample lines along its normals; on each line the crossing of
+    `first_level` is found and the HU read `inside_m` in and `outside_m` out from it (clear of
+    the partial-volume ramp, up to a 2.5 mm slice wide); medians ignore the couch contact and air
+    inside the body.
+    """
+    from skimage import measure
+
+    sub = (slice(None, None, 2),) * 3
+    field_ = np.where(mask[sub], np.maximum(ct.array[sub], first_level + 1.0), -1000.0).astype(np.float32)
+    try:
+        v_kji, f, _, _ = measure.marching_cubes(np.pad(field_, 1, constant_values=-1000.0), level=first_level)
+    except (ValueError, RuntimeError):
+        return first_level
+    v_ct = ct.ijk_to_ct(((v_kji - 1.0) * 2.0)[:, ::-1])
+    n = _vertex_normals(v_ct, f.astype(np.int64))
+    idx = np.random.default_rng(0).permutation(len(v_ct))[:n_max]
+    step = 0.00025
+    t = np.arange(-0.008, 0.008 + step / 2, step)                      # along the outward normal
+    P = v_ct[idx, None, :] + t[None, :, None] * n[idx, None, :]
+    kji = ct.ct_to_ijk(P.reshape(-1, 3))[:, ::-1].T
+    H = ndimage.map_coordinates(ct.array, kji, order=1, output=np.float32, mode="nearest").reshape(P.shape[:2])
+    centre = np.abs(t) <= 0.005
+    j = np.flatnonzero(centre)[np.argmin(np.abs(H[:, centre] - first_level), axis=1)]
+    ji, jo = j - int(round(inside_m / step)), j + int(round(outside_m / step))
+    ok = (ji >= 0) & (jo < len(t))
+    rows = np.flatnonzero(ok)
+    if len(rows) < 50:
+        return first_level
+    hu_in, hu_out = float(np.median(H[rows, ji[ok]])), float(np.median(H[rows, jo[ok]]))
+    if hu_in - hu_out < 200.0:   # no clear tissue/air step: keep the textbook level
+        return first_level
+    return 0.5 * (hu_in + hu_out)
 
 
 def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg: CTSurfaceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ref = ct if ct is not None else labels
+    # March only the mask's bounding box (about half of a typical CT): faces farther than a voxel
+    # from the mask are dropped by _near_mask anyway, and the margin covers the label smoothing.
+    crop = _mask_box(mask, margin=4)
+    m = mask[crop]
     if ct is not None:
         # Voxels inside the mask are lifted above the iso level (no internal surfaces at air in the
         # bowel); tissue outside the mask (the couch) is pushed to air; partial-volume voxels stay.
-        hu = ct.array
-        field_ = np.where(mask, np.maximum(hu, cfg.iso_hu + 1.0),
+        hu = ct.array[crop]
+        level = cfg.iso_hu if cfg.iso_hu is not None else half_max_level(ct, mask)
+        field_ = np.where(m, np.maximum(hu, level + 1.0),
                           np.where(hu <= cfg.hu_threshold, hu, -1000.0)).astype(np.float32)
-        level = cfg.iso_hu
     else:
-        field_ = ndimage.gaussian_filter(mask.astype(np.float32), cfg.smooth_label_vox)
+        field_ = ndimage.gaussian_filter(m.astype(np.float32), cfg.smooth_label_vox)
         level = 0.5
     field_ = np.pad(field_, 1, constant_values=field_.min())
-    verts, faces = _marching(ref, field_, level)
-    verts = verts - ref.direction @ (ref.spacing_m * 1.0)  # undo the one-voxel pad
+    # vertex index in the full volume = index in the padded crop + crop start - the one-voxel pad
+    verts, faces = _marching(ref, field_, level, offset_kji=np.array([c.start - 1 for c in crop], float))
     verts, faces = _near_mask(verts, faces, mask, ref)
     normals = _vertex_normals(verts, faces)
     # Marching-cubes winding depends on the index-to-LPS handedness: fix the sign globally.
@@ -190,15 +256,22 @@ def surface_mesh(ct: Volume | None, labels: Volume | None, mask: np.ndarray, cfg
 def _near_mask(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, ref: Volume) -> tuple[np.ndarray, np.ndarray]:
     """Keep the faces whose vertices touch the body mask (drops iso-surfaces of pads, couch edges)."""
     kji_f = ref.ct_to_ijk(verts)[:, ::-1]
-    kji = np.round(kji_f).astype(np.int64)
-    near = np.zeros(len(verts), bool)
     shape = np.array(mask.shape)
-    for d in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T:
-        q = np.clip(kji + d, 0, shape - 1)
-        near |= mask[q[:, 0], q[:, 1], q[:, 2]]
     # The volume's own faces close a body cut by the scan range with flat caps: not skin.
-    inside = np.all((kji_f > 0.75) & (kji_f < np.array(mask.shape) - 1.75), axis=1)
-    keep_f = (near & inside)[faces].all(axis=1)
+    inside = np.all((kji_f > 0.75) & (kji_f < shape - 1.75), axis=1)
+    # Inside vertices round to 1..shape-2, so their 3x3x3 neighbourhood never leaves the volume:
+    # flat indices and one offset per neighbour, no clipping.
+    idx = np.flatnonzero(inside)
+    flat = np.round(kji_f[idx]).astype(np.int64) @ np.array([shape[1] * shape[2], shape[2], 1])
+    flat_mask = mask.ravel()
+    offsets = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T \
+        @ np.array([shape[1] * shape[2], shape[2], 1])
+    near_in = np.zeros(len(idx), bool)
+    for o in offsets:
+        near_in |= flat_mask[flat + o]
+    near = np.zeros(len(verts), bool)
+    near[idx] = near_in
+    keep_f = near[faces].all(axis=1)
     used = np.zeros(len(verts), bool)
     used[faces[keep_f].ravel()] = True
     remap = np.cumsum(used) - 1
@@ -206,7 +279,7 @@ def _near_mask(verts: np.ndarray, faces: np.ndarray, mask: np.ndarray, ref: Volu
 
 
 def _sample(verts: np.ndarray, normals: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
+    from ._o3d import o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(verts))
     pc.normals = o3d.utility.Vector3dVector(normals)
@@ -232,11 +305,27 @@ def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
                direction_ct: np.ndarray = ANTERIOR_CT) -> np.ndarray | None:
     """Where the ray from `origin_ct` along `direction_ct` leaves the body surface (last hit)."""
-    import open3d as o3d
+    from ._o3d import o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
     d = direction_ct / np.linalg.norm(direction_ct)
+    # Only faces near the line can be hit: a face the line crosses has every vertex within its
+    # longest edge of the crossing. Building the scene of those few is ~100x cheaper than of all.
+    rel = verts - np.asarray(origin_ct, float)
+    off = rel - np.outer(rel @ d, d)
+    dist2 = np.einsum("ij,ij->i", off, off)
+    edge2 = 0.0
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        e = verts[faces[:, a]] - verts[faces[:, b]]
+        edge2 = max(edge2, float(np.einsum("ij,ij->i", e, e).max(initial=0.0)))
+    near = (dist2 <= edge2 * (1 + 1e-9) + 1e-18)[faces].any(axis=1)
+    if not near.any():
+        return None
+    used = np.unique(faces[near])
+    remap = np.full(len(verts), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts[used].astype(np.float32)),
+                        o3d.core.Tensor(remap[faces[near]].astype(np.uint32)))
     hits, t0 = [], 0.0
     o = np.asarray(origin_ct, float)
     for _ in range(8):  # walk through nested crossings; the last one is the skin
@@ -288,7 +377,7 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
 
 def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
     """`surface.ply` (mesh with normals) and `ct_model.json` (tumour, targets) into out_dir."""
-    import open3d as o3d
+    from ._o3d import o3d
 
     from ..datasets.io import atomic_write_json, atomic_write_with
 

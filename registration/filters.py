@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 
 from ..robot.errors import DegenerateError
+from ._o3d import o3d
 from .rgbd import Cloud
 
 
@@ -37,12 +37,44 @@ def gaussian_depth(depth_m: np.ndarray, sigma_px: float = 1.0, max_jump_m: float
     return np.where(valid > 0, out, 0.0).astype(np.float32)
 
 
+def voxel_centroids(points: np.ndarray, voxel_m: float, colors: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Centroid (and mean colour) per occupied voxel, on Open3D's grid (origin half a voxel below the minimum).
+
+    One int64 key per point, one sort and weighted bincounts: no copies into and out of Open3D,
+    and the output order is deterministic (by voxel key).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0:
+        return p.reshape(0, 3), None if colors is None else np.asarray(colors, np.float64).reshape(0, 3)
+    k = ((p - (p.min(axis=0) - 0.5 * voxel_m)) / voxel_m).astype(np.int64)   # >= 0: truncation is floor
+    span = k.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
+        key = (k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2]
+    else:  # a cloud kilometres wide: rank each axis first so the product fits
+        key = np.unique(k, axis=0, return_inverse=True)[1].ravel()
+    order = np.argsort(key)  # order inside a voxel does not matter for its mean
+    ks = key[order]
+    new = np.empty(len(ks), bool)
+    new[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=new[1:])
+    inv = np.cumsum(new) - 1
+    m = int(inv[-1]) + 1
+    n = np.bincount(inv, minlength=m).astype(np.float64)
+    src = p if colors is None else np.hstack([p, np.asarray(colors, np.float64)])
+    src = src[order]
+    mean = np.stack([np.bincount(inv, src[:, d], m) for d in range(src.shape[1])], axis=1) / n[:, None]
+    out = np.ascontiguousarray(mean[:, :3])
+    col = np.ascontiguousarray(mean[:, 3:]) if colors is not None else None
+    return out, col
+
+
 def voxel_down(cloud: Cloud, voxel_m: float) -> Cloud:
     """Voxel-grid down-sampling (centroid per voxel), keeping colours."""
     if len(cloud) == 0:
         return cloud
-    pc = to_o3d(cloud.points, colors=cloud.colors).voxel_down_sample(voxel_m)
-    return Cloud(np.asarray(pc.points), np.asarray(pc.colors) if cloud.colors is not None else None)
+    pts, col = voxel_centroids(cloud.points, voxel_m, cloud.colors)
+    return Cloud(pts, col)
 
 
 def dbscan_largest(cloud: Cloud, eps_m: float = 0.01, min_points: int = 10, keep_fraction: float = 0.05) -> Cloud:

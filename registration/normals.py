@@ -27,6 +27,23 @@ class NormalEstimate:
     n_neighbors: np.ndarray  # N neighbours used
 
 
+_LAST_TREE: list = []   # [points, fingerprint, tree] of the last cloud: callers often ask one target at a time
+
+
+def _tree_for(pts: np.ndarray) -> cKDTree:
+    """A KD-tree of `pts`, reused while the same memory with the same sampled rows comes back.
+
+    The held reference keeps that memory from being reused for another cloud while cached.
+    """
+    fp = (pts.__array_interface__["data"][0], pts.shape, pts.strides,
+          pts[0].tobytes(), pts[-1].tobytes(), pts[len(pts) // 2].tobytes(), pts[len(pts) // 3].tobytes())
+    if _LAST_TREE and _LAST_TREE[1] == fp:
+        return _LAST_TREE[2]
+    tree = cKDTree(pts)
+    _LAST_TREE[:] = [pts, fp, tree]
+    return tree
+
+
 def _pca_normal(nbrs: np.ndarray) -> tuple[np.ndarray, float, float]:
     c = nbrs.mean(axis=0)
     C = (nbrs - c).T @ (nbrs - c) / max(len(nbrs), 1)
@@ -52,7 +69,7 @@ def estimate_normals(points: np.ndarray, query: np.ndarray | None = None, *, met
     q = pts if query is None else np.atleast_2d(np.asarray(query, dtype=float))
     if len(pts) < 3:
         raise ValueError("need at least 3 points to estimate normals")
-    tree = tree or cKDTree(pts)
+    tree = tree or _tree_for(pts)
     M = len(q)
     normals = np.zeros((M, 3))
     curv = np.zeros(M)

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -19,8 +20,9 @@ from ..calib.result import Calibration
 from ..datasets.session import Session
 from ..robot.errors import DegenerateError, NotConvergedError
 from ..robot.transforms import inv_T, pose_error
-from .alignment import AlignConfig, align_ct_to_scan, overlap_fraction, prepare_ct, score, setup_start
-from .ct_surface import CTModel, CTSurfaceConfig, extract_ct_model
+from .alignment import AlignConfig, align_ct_to_scan, align_multistart, overlap_fraction, prepare_ct, score, setup_start
+from .ct_cache import cached_ct_model
+from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import JointConfig, JointSolution, ViewPoints, solve_joint
 from .result import RegistrationRecord
@@ -53,6 +55,9 @@ class RegistrationConfig:
     head_base: tuple[float, float, float] | None = None  # patient superior direction in base, if known
     max_joint_vs_icp_mm: float = 5.0
     raise_on_failure: bool = True
+    ct_cache: bool = True                # the CTModel from the per-CT cache (ct_cache.py) when no ct_model is given
+    ct_cache_dir: str | None = None      # None: $UGRT_CACHE_DIR or ~/.cache/ugrt/ct
+    threads: int = 2                     # > 1: decode PNGs and extract the CT in worker threads (cv2, numpy release the GIL)
 
     @classmethod
     def paper(cls) -> "RegistrationConfig":
@@ -136,8 +141,8 @@ class _Timer:
 
 
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
-                timer: _Timer | None = None) -> list[Cloud]:
-    """One filtered cloud per scan view in the depth camera frame."""
+                timer: _Timer | None = None, pool: ThreadPoolExecutor | None = None) -> list[Cloud]:
+    """One filtered cloud per scan view in the depth camera frame; `pool` decodes the images ahead."""
     if not session.views:
         raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
     intr_all = calibration.intrinsics or session.intrinsics
@@ -145,12 +150,21 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     intr = intr_all.color if intr_all.aligned else intr_all.depth
     T_depth_grid = inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
+
+    def load(v):
+        return ([session.load_depth_m(f.depth)[::k, ::k] for f in v.frames],
+                session.load_color(v.frames[0].color)[::k, ::k])
+
+    # PNG decoding is most of the loading and cv2 releases the GIL: the pool decodes the next
+    # views while this thread fuses the current one.
+    pending = [pool.submit(load, v) for v in session.views] if pool is not None else None
     out = []
-    for v in session.views:
+    for n, v in enumerate(session.views):
         if timer:
             timer.stage("load")
-        depths = [session.load_depth_m(f.depth)[::k, ::k] for f in v.frames]
-        color = session.load_color(v.frames[0].color)[::k, ::k]
+        depths, color = pending[n].result() if pending is not None else load(v)
+        if pending is not None:
+            pending[n] = None
         if timer:
             timer.stage("fuse")
         try:
@@ -171,6 +185,15 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             c = dbscan_largest(c, cfg.dbscan_eps_m, 8)
         out.append(c)
     return out
+
+
+def _ct_model(session: Session, cfg: RegistrationConfig, warnings: list[str]) -> CTModel:
+    found = cached_ct_model(session.ct.volume, session.ct.labels, session.ct.labels_names, session.ct.targets, cfg.ct,
+                            cache_dir=cfg.ct_cache_dir, use_cache=cfg.ct_cache)
+    if found.warning:
+        warnings.append(found.warning)
+    prepare_ct(found.model, cfg.align)
+    return found.model
 
 
 def depth_to_cloud_strided(d_small: np.ndarray, intr, k: int, color, scale: float, offset: float, z_range) -> Cloud:
@@ -213,11 +236,20 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     up = np.asarray(cfg.up_base, float)
     warnings: list[str] = []
 
-    clouds = view_clouds(session, calibration, cfg, timer)
-    timer.stage("ct_surface")
-    ct = ct_model or extract_ct_model(session.ct.volume, session.ct.labels, session.ct.labels_names,
-                                      session.ct.targets, cfg.ct)
-    prepare_ct(ct, cfg.align)  # CT features: once per CT (cached on the model), not per registration
+    pool = ThreadPoolExecutor(max_workers=cfg.threads, thread_name_prefix="ugrt-reg") if cfg.threads > 1 else None
+    try:
+        # The CT surface does not depend on the scan: it is extracted while the views load.
+        ct_job = pool.submit(_ct_model, session, cfg, warnings) if pool is not None and ct_model is None else None
+        clouds = view_clouds(session, calibration, cfg, timer, pool)
+        timer.stage("ct_surface")
+        if ct_model is not None:
+            ct = ct_model
+            prepare_ct(ct, cfg.align)  # CT features: once per CT (cached on the model), not per registration
+        else:
+            ct = ct_job.result() if ct_job is not None else _ct_model(session, cfg, warnings)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
     timer.stage("stitch")
     T_fk = [v.T_base_flange @ Y0 for v in session.views]
     st: StitchResult = stitch(clouds, T_fk, cfg.stitch)
@@ -234,19 +266,21 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     if cfg.dbscan and len(body) > 50:
         coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5)
         from scipy.spatial import cKDTree
-        body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006)[0]))
+        body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006,
+                                                                       workers=max(1, cfg.threads))[0]))
     clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
     if cfg.dbscan:
         from scipy.spatial import cKDTree
         tree = cKDTree(voxel_down(body, 0.004).points)
-        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.006)[0]))
+        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.006,
+                                                  workers=max(1, cfg.threads))[0]))
                   for c, T in zip(clouds, st.T_base_cam)]
     if len(body) < 200:
         raise DegenerateError(f"only {len(body)} body points after filtering: is the body in view?")
 
     timer.stage("coarse")
     starts = _starts(body.points, ct, cfg)
-    results = [align_ct_to_scan(body.points, ct, S, cfg.align) for S in starts]
+    results = align_multistart(body.points, ct, starts, cfg.align)
     ranked = sorted(results, key=lambda r: (r.converged, round(r.fitness, 3), -r.rmse_m), reverse=True)
     best = ranked[0]
     for other in ranked[1:]:
@@ -274,9 +308,10 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     joint = None
     if cfg.use_joint and al.converged:
         timer.stage("joint")
-        views = [ViewPoints(c.points, v.T_base_flange) for c, v in zip(clouds, session.views)]
+        views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v)) for c, v in zip(clouds, session.views)]
+        flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
-                            cfg.joint, graph=graph)
+                            cfg.joint, graph=graph, flange_sigma_scale=flange_scale)
         dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)
         if dt * 1e3 > cfg.max_joint_vs_icp_mm:
             warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")
@@ -286,7 +321,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
 
     timer.stage("score")
     # Final quality on the cloud the final answer implies (FK views with the refined hand-eye).
-    final_cloud = merge(clouds, [v.T_base_flange @ Y for v in session.views], cfg.stitch.output_voxel_m) \
+    final_cloud = merge(clouds, [F @ Y for F in joint.T_base_flange_views], cfg.stitch.output_voxel_m) \
         if cfg.use_joint and joint is not None else body
     from scipy.spatial import cKDTree
     fitness, rmse = score(final_cloud.points, cKDTree(ct.points_ct), ct.normals_ct, ct.points_ct, inv_T(T_bc), cfg.align.inlier_m)
@@ -307,15 +342,29 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     return res
 
 
+def _view_flange_cov(session: Session, view) -> np.ndarray | None:
+    """The reported flange pose's prior from joint noise, as the calibration models its stations."""
+    from ..calib.arm_noise import flange_prior_cov
+    from ..robot.kinematics import MODELS
+
+    model = MODELS.get(session.info.robot)
+    if model is None or view.joints_rad is None:
+        return None
+    return flange_prior_cov(model, view.joints_rad, view.T_base_flange)
+
+
 def target_normals(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, up: np.ndarray) -> list[TargetNormal]:
     """Surface normal of the scan at each CT skin target (hybrid radius/KNN plane fit), and the angle to the CT's."""
+    from scipy.spatial import cKDTree
+
     from .normals import angle_deg, estimate_normals
 
     if not ct.targets or len(body_base) < 10:
         return []
     p = np.array([T_base_ct[:3, :3] @ t.ct_m + T_base_ct[:3, 3] for t in ct.targets])
     inside = p - 0.1 * up  # a point under the skin: the camera looks down at a supine patient
-    n_scan = np.array([estimate_normals(body_base, p[i:i + 1], method="hybrid", outward_from=inside[i])[0]
+    tree = cKDTree(body_base)
+    n_scan = np.array([estimate_normals(body_base, p[i:i + 1], method="hybrid", outward_from=inside[i], tree=tree)[0]
                        for i in range(len(p))])
     out = []
     for t, pb, ns in zip(ct.targets, p, n_scan):

@@ -16,10 +16,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
 
 from ..robot.transforms import inv_T, rotation_angle
-from .filters import to_o3d
+from ._o3d import o3d
+from .filters import to_o3d, voxel_centroids
 from .rgbd import Cloud
 
 reg = o3d.pipelines.registration
@@ -75,10 +75,9 @@ def merge(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float)
     cols = None
     if all(c.colors is not None for c in clouds_cam):
         cols = np.vstack([c.colors for c in clouds_cam])
-    pc = to_o3d(pts, colors=cols)
     if voxel_m > 0:
-        pc = pc.voxel_down_sample(voxel_m)
-    return Cloud(np.asarray(pc.points), np.asarray(pc.colors) if cols is not None else None)
+        pts, cols = voxel_centroids(pts, voxel_m, cols)
+    return Cloud(pts, cols)
 
 
 def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None) -> StitchResult:
@@ -96,7 +95,7 @@ def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: S
     est: dict[int, np.ndarray] = {}
     warnings: list[str] = []
     for n, v in enumerate(order):
-        src = np.asarray(to_o3d(clouds_cam[v].points).voxel_down_sample(cfg.source_voxel_m).points)
+        src = voxel_centroids(clouds_cam[v].points, cfg.source_voxel_m)[0]
         T_fk = np.asarray(T_base_cam_fk[v], float)
         if n == 0:
             T = T_fk

@@ -64,9 +64,13 @@ def test_depth_calibration_term_moves_the_surface_along_the_optical_axes():
     target = np.array([0.3, 0.0, -0.2])
     cams = [look_at(target + [dx, 0.0, 0.4], target + [dx, 0.0, 0.0], up=(1.0, 0.0, 0.0)) for dx in (-0.01, 0.01)]
     T_base_ct = make_T(rot_z(0.3), [0.1, 0.2, 0.0])
-    C = depth_calibration_covariance(T_base_ct, cams, target, sigma_scale=2e-4, sigma_offset_m=5e-5)
+    s_s, s_o, rho = 2e-4, 5e-5, -0.9
+    cov_so = np.array([[s_s ** 2, rho * s_s * s_o], [rho * s_s * s_o, s_o ** 2]])
+    C = depth_calibration_covariance(T_base_ct, cams, target, cov_so)
     R = T_base_ct[:3, :3]
     C_base = R @ C[3:, 3:] @ R.T
     assert np.allclose(C[:3, :], 0) and np.allclose(C[:, :3], 0)
-    assert np.isclose(C_base[2, 2], (0.4 * 2e-4) ** 2 + 5e-5 ** 2, rtol=1e-6)
+    # var(0.4 ds + do), with the anti-correlation shrinking it
+    assert np.isclose(C_base[2, 2], (0.4 * s_s) ** 2 + s_o ** 2 + 2 * 0.4 * rho * s_s * s_o, rtol=1e-6)
+    assert C_base[2, 2] < (0.4 * s_s) ** 2 + s_o ** 2
     assert np.allclose(C_base[:2, :2], 0, atol=1e-14)

@@ -81,8 +81,8 @@ def test_surface_factor_jacobians_match_numerical():
     q = rng.normal(0, 0.1, (20, 3))
     n = rng.normal(size=(20, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    eX, eY = numerical_check(X, Y, F, p, q, n)
-    assert eX < 1e-5 and eY < 1e-5
+    eX, eY, eF = numerical_check(X, Y, F, p, q, n)
+    assert eX < 1e-5 and eY < 1e-5 and eF < 1e-5
 
 
 def test_flipped_start_is_refused_and_unknown_setup_recovered(world, result):
