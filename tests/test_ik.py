@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from ugrt.datasets.phantom_body import box_mesh
 from ugrt.robot.collision import load_collision_model
 from ugrt.robot.demo_scene import TorsoOnCouch
 from ugrt.robot.errors import SafetyError
@@ -116,13 +117,8 @@ def test_planner_marks_or_raises_and_names_each_refused_target(scene):
 
 
 def _cube(centre, half):
-    V = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)]) + centre
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    F = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))])
-    tri = V[F]
-    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri.mean(axis=1) - centre) < 0
-    F[flip] = F[flip][:, [0, 2, 1]]
-    return V, F
+    c = np.asarray(centre, float)
+    return box_mesh(c - half, c + half)
 
 
 def test_closed_form_answer_is_exactly_perpendicular_and_ipopt_only_gains_the_cone(ik, scene):

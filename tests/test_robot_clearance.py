@@ -4,6 +4,7 @@ the right sign at mesh rims, and the batched descent check against the one-confi
 import numpy as np
 import pytest
 
+from ugrt.datasets.phantom_body import box_mesh
 from ugrt.robot.approach import clearance_at, plan_approach
 from ugrt.robot.collision import capsule_segments, load_collision_model, point_segment_distance
 from ugrt.robot.demo_scene import TorsoOnCouch
@@ -76,13 +77,8 @@ def test_mesh_clearances_match_dense_exact_sampling():
 
 
 def _cube(centre, half):
-    V = np.array([[x, y, z] for x in (-half, half) for y in (-half, half) for z in (-half, half)]) + centre
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    F = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))])
-    tri = V[F]
-    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), tri.mean(axis=1) - centre) < 0
-    F[flip] = F[flip][:, [0, 2, 1]]
-    return V, F
+    c = np.asarray(centre, float)
+    return box_mesh(c - half, c + half)
 
 
 def test_mesh_sign_is_right_next_to_edges_and_corners():
