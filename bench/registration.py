@@ -186,8 +186,9 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def print_table(summary: dict) -> None:
-    print("\nRegistration benchmark (phantom). Times are CPU seconds (single-threaded, OMP_NUM_THREADS=1):\n"
-          "the shared 2-core machine ran at load 10-14, so wall times were 3-6x longer and mean little.\n")
+    load = os.getloadavg()[1]
+    print("\nRegistration benchmark (phantom). Times are CPU seconds (OMP_NUM_THREADS=1); wall times on this\n"
+          f"shared 2-core machine depend on its load (5-minute load average now {load:.1f}).\n")
     hdr = f"{'profile':8} {'pipeline':7} {'TRE tumour med/max mm':>22} {'TRE targets med/p95 mm':>23} {'conv':>5} " \
           f"{'stitch err mm':>13} {'stitch s':>8} {'reg s':>6}"
     print(hdr)
@@ -225,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [r for f in a.merge for r in json.loads(Path(f).read_text())["rows"]]
         summary = summarise(rows)
         atomic_write_json(OUT, {"benchmark": "registration", "merged": a.merge, "summary": summary, "rows": rows,
-                                "note": "times are CPU seconds; the shared machine was heavily loaded"})
+                                "note": f"times are CPU seconds; 5-minute load average at the end {os.getloadavg()[1]:.1f}"})
         print_table(summary)
         print(f"wrote {OUT}")
         return 0
@@ -247,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(rows)
     atomic_write_json(OUT, {"benchmark": "registration", "quick": a.quick, "seeds": seeds, "profiles": profiles,
                             "starts_per_session": per_session, "summary": summary, "rows": rows,
-                            "note": "timing on a shared 2-core machine is noisy; ratios matter"})
+                            "note": f"times are CPU seconds; 5-minute load average at the end {os.getloadavg()[1]:.1f}"})
     print_table(summary)
     print(f"wrote {OUT}")
     return 0
