@@ -119,7 +119,7 @@ def _drive_simulated_arm(plan, gates: SafetyGates, say: Say) -> int:
     from ..robot.simulator import ArmSimulator
 
     # A faster-than-real-time clock keeps the demo short; the motion profile is the real one.
-    with ArmSimulator(host="127.0.0.1", port=0, q0_rad=plan.start_joints_rad, time_scale=0.05) as sim:
+    with ArmSimulator(host="127.0.0.1", port=0, q0_rad=plan.start_joints_rad, time_scale=0.02) as sim:
         arm = RealmanArm.connect(sim.uri)
         try:
             steps = execute_plan(plan, arm, gates, execute=True, out=lambda m: None)
