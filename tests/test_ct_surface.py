@@ -85,3 +85,33 @@ def test_cli_ct_extract(ct_files, tmp_path):
     import open3d as o3d
     mesh = o3d.io.read_triangle_mesh(str(tmp_path / "out" / "surface.ply"))
     assert len(mesh.triangles) > 1000
+
+
+def _fat_sphere_ct(radius_m: float, spacing=(0.001, 0.001, 0.0025), hu_in: float = -90.0) -> Volume:
+    """A sphere of fat (-90 HU) in air at clinical spacing, edges as box-filter partial volume."""
+    sp = np.asarray(spacing, float)
+    n = np.ceil(2 * (radius_m + 0.012) / sp).astype(int)
+    axes = [(np.arange(k) - (k - 1) / 2) * s for k, s in zip(n, sp)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    r = np.sqrt(X ** 2 + Y ** 2 + Z ** 2)
+    nrm = np.stack([X, Y, Z]) / np.maximum(r, 1e-12)
+    w = np.abs(nrm[0]) * sp[0] + np.abs(nrm[1]) * sp[1] + np.abs(nrm[2]) * sp[2]   # voxel extent along the normal
+    frac = np.clip(0.5 - (r - radius_m) / w, 0.0, 1.0)
+    hu = (-1000.0 + (hu_in + 1000.0) * frac).transpose(2, 1, 0).astype(np.float32)  # [k, j, i]
+    origin = np.array([a[0] for a in axes])
+    return Volume(hu, sp, origin, np.eye(3))
+
+
+def test_skin_level_is_half_way_between_tissue_and_air(tmp_path):
+    # Fat under the skin puts the half-way level at -545 HU; a fixed -500 puts the surface inside.
+    from ugrt.registration.ct_surface import CTSurfaceConfig
+
+    R = 0.05
+    write_volume(tmp_path / "sphere.nii.gz", _fat_sphere_ct(R))
+    bias = {}
+    for name, cfg in (("measured", CTSurfaceConfig()), ("fixed -500", CTSurfaceConfig(iso_hu=-500.0))):
+        m = extract_ct_model(tmp_path / "sphere.nii.gz", config=cfg)
+        c = m.vertices_ct.mean(axis=0)
+        bias[name] = float(np.mean(np.linalg.norm(m.vertices_ct - c, axis=1)) - R)
+    assert abs(bias["measured"]) < 0.01e-3, bias
+    assert bias["fixed -500"] < -0.03e-3, bias        # the old level: tens of microns inside
