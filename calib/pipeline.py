@@ -18,8 +18,7 @@ from ..robot.errors import DegenerateError, NotConvergedError
 from ..robot.kinematics import MODELS
 from ..robot.transforms import inv_T, pose_error
 from . import keys as K
-from .arm_noise import ENCODER_SIGMA_RAD
-from .arm_noise import flange_prior_cov as arm_flange_prior_cov
+from .arm_noise import ENCODER_SIGMA_RAD, flange_prior_cov as arm_flange_prior_cov
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
 from .depth_fit import camera_in_board, fit_depth, fit_sensitivity
 from .detection import Detection, DetectionConfig, detect
