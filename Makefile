@@ -25,7 +25,10 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet -e '.[test,bench]'
 	touch $(STAMP)
 
+# Byte-compile the package once: with PYTHONDONTWRITEBYTECODE set (as on CI) every command would
+# otherwise compile ugrt's sources at start-up (~0.1-0.2 s of each `ugrt` call).
 setup: libusb $(STAMP)
+	@$(PY) -m compileall -q calib registration localize robot datasets >/dev/null
 
 demo: setup
 	$(VENV)/bin/ugrt demo --out demo-out

@@ -1,4 +1,8 @@
-"""Open3D, imported without loading its Dash web viewer (about half of Open3D's import time).
+"""Open3D, imported on first use and without loading its Dash web viewer.
+
+`from ._o3d import o3d` inside a function loads Open3D then (PEP 562 module `__getattr__`): the
+default pipeline needs no Open3D at all (0.4 s of `ugrt localize`'s start-up), the paper's
+baseline, CT extraction and PLY output do.
 
 `import open3d` imports `open3d.visualization.draw_plotly`, which does `from dash import html,
 dcc, Dash` at module level: Dash pulls in Flask and IPython, ~1.5 s on the 2-core machine, and
@@ -45,5 +49,20 @@ def _load_open3d():
     return open3d
 
 
-o3d = _load_open3d()
-o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+_loaded = None
+
+
+def open3d():
+    """The open3d module (loaded once, warnings silenced)."""
+    global _loaded
+    if _loaded is None:
+        mod = _load_open3d()
+        mod.utility.set_verbosity_level(mod.utility.VerbosityLevel.Error)
+        _loaded = mod
+    return _loaded
+
+
+def __getattr__(name: str):
+    if name == "o3d":
+        return open3d()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -27,12 +27,9 @@ from scipy.spatial import cKDTree
 
 from ..robot.errors import NotConvergedError
 from ..robot.transforms import inv_T, make_T, pose_error, rotation_angle
-from ._o3d import o3d
 from .ct_surface import ANTERIOR_CT, CTModel
 from .filters import to_o3d, voxel_centroids
 from .icp import GridNearest, PlaneTarget, point_to_plane
-
-reg = o3d.pipelines.registration
 
 
 @dataclass
@@ -85,11 +82,16 @@ class AlignResult:
         return self
 
 
-def _fpfh(pc: o3d.geometry.PointCloud, radius: float) -> reg.Feature:
-    return reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=100))
+def _fpfh(pc, radius: float):
+    """Open3D's FPFH feature of an open3d PointCloud with normals (the paper's coarse step)."""
+    from ._o3d import o3d
+
+    return o3d.pipelines.registration.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=100))
 
 
-def _with_normals(points: np.ndarray, radius: float, normals: np.ndarray | None = None, towards=None) -> o3d.geometry.PointCloud:
+def _with_normals(points: np.ndarray, radius: float, normals: np.ndarray | None = None, towards=None):
+    from ._o3d import o3d
+
     pc = to_o3d(points, normals)
     if normals is None:
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
@@ -103,17 +105,19 @@ def _ct_clouds(ct: CTModel, cfg: AlignConfig) -> dict:
     key = ("align", cfg.voxel_m, cfg.fpfh_radius_m)
     cache = ct.cache.get(key)
     if cache is None:
-        full = to_o3d(ct.points_ct, ct.normals_ct)
-        coarse = full.voxel_down_sample(cfg.voxel_m)
-        n = np.asarray(coarse.normals)
+        # the voxel centroids and mean normals Open3D's voxel_down_sample gives, without Open3D
+        pts, n = voxel_centroids(ct.points_ct, cfg.voxel_m, ct.normals_ct)
         n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
         tree = cKDTree(ct.points_ct)
-        cache = {"full": full, "coarse": coarse, "tree": tree, "fpfh": None,
+        cache = {"tree": tree, "fpfh": None,
                  "plane_full": PlaneTarget(np.ascontiguousarray(ct.points_ct, float),
                                            np.ascontiguousarray(ct.normals_ct, float), tree),
-                 "plane_coarse": PlaneTarget(np.asarray(coarse.points), n, GridNearest(np.asarray(coarse.points),
-                                                                                        0.6 * cfg.voxel_m))}
+                 "plane_coarse": PlaneTarget(pts, n, GridNearest(pts, 0.6 * cfg.voxel_m))}
         ct.cache[key] = cache
+    if (cfg.coarse == "fpfh" or cfg.point_to_point) and "full" not in cache:
+        # Open3D clouds only for the paper's FPFH and point-to-point ICP
+        cache["full"] = to_o3d(ct.points_ct, ct.normals_ct)
+        cache["coarse"] = to_o3d(cache["plane_coarse"].points, cache["plane_coarse"].normals)
     if cfg.coarse == "fpfh" and cache["fpfh"] is None:
         cache["fpfh"] = _fpfh(cache["coarse"], cfg.fpfh_radius_m)
     return cache
@@ -145,6 +149,9 @@ def icp(src: np.ndarray, tgt: dict, T_init: np.ndarray, schedule_m: tuple[float,
     """
     T = T_init
     if point_to_point:
+        from ._o3d import o3d
+
+        reg = o3d.pipelines.registration
         pc = to_o3d(src)
         for dist in schedule_m:
             T = reg.registration_icp(pc, tgt[level], dist, T, reg.TransformationEstimationPointToPoint(),
@@ -198,6 +205,9 @@ def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nd
         Ry = _axis_angle(up, np.radians(yaw))
         cands.append(T_ct_base0 @ make_T(Ry, c - Ry @ c))
     if cfg.coarse == "fpfh":
+        from ._o3d import o3d
+
+        reg = o3d.pipelines.registration
         vs = cfg.voxel_m
         src = to_o3d(scan_base @ T_ct_base0[:3, :3].T + T_ct_base0[:3, 3]).voxel_down_sample(vs)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * vs, max_nn=30))

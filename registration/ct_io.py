@@ -4,6 +4,8 @@ ITK reads NIfTI (RAS on disk) into LPS itself, and NRRD / MHA / DICOM are LPS al
 index-to-physical map serves every format: p_lps_mm = origin + D @ (spacing * ijk).
 3D Slicer `.seg.nrrd` files carry segment names and label values in `SegmentN_*` header keys and
 may stack overlapping segments as layers (a vector image); both are flattened into one label map.
+SimpleITK is imported by the readers and writers, not by this module: a localisation that the CT
+cache serves reads no volume and need not load it.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import SimpleITK as sitk
 
 from ..datasets.io import FormatError
 
@@ -52,6 +53,8 @@ class Volume:
 
 
 def _read_image(path: Path) -> sitk.Image:
+    import SimpleITK as sitk
+
     if not path.exists():
         raise FormatError(path, None, "CT file or folder not found")
     try:
@@ -74,6 +77,8 @@ def _read_image(path: Path) -> sitk.Image:
 
 
 def _to_volume(img: sitk.Image, path: Path) -> Volume:
+    import SimpleITK as sitk
+
     if img.GetDimension() != 3:
         raise FormatError(path, None, f"expected a 3-D volume, got {img.GetDimension()}-D")
     D = np.array(img.GetDirection(), dtype=float).reshape(3, 3)
@@ -83,6 +88,8 @@ def _to_volume(img: sitk.Image, path: Path) -> Volume:
 
 def read_volume(path: Path | str) -> Volume:
     """A CT in HU (NIfTI, NRRD, MHA/MHD, or a DICOM series folder) as a float32 Volume."""
+    import SimpleITK as sitk
+
     path = Path(path)
     img = _read_image(path)
     if img.GetNumberOfComponentsPerPixel() != 1:
@@ -109,6 +116,8 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
 
     With `reference`, a label map on another grid is resampled onto it (nearest neighbour).
     """
+    import SimpleITK as sitk
+
     path = Path(path)
     img = _read_image(path)
     segs = _segment_meta(img)
@@ -150,6 +159,8 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
 
 def write_volume(path: Path | str, vol: Volume) -> Path:
     """Write a Volume (any SimpleITK format, by suffix) atomically; used by tools and tests."""
+    import SimpleITK as sitk
+
     from ..datasets.io import atomic_write_with
 
     img = sitk.GetImageFromArray(vol.array)

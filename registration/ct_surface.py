@@ -305,12 +305,11 @@ def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
                direction_ct: np.ndarray = ANTERIOR_CT) -> np.ndarray | None:
     """Where the ray from `origin_ct` along `direction_ct` leaves the body surface (last hit)."""
-    from ._o3d import o3d
-
-    d = direction_ct / np.linalg.norm(direction_ct)
+    d = np.asarray(direction_ct, float) / np.linalg.norm(direction_ct)
+    o = np.asarray(origin_ct, float)
     # Only faces near the line can be hit: a face the line crosses has every vertex within its
-    # longest edge of the crossing. Building the scene of those few is ~100x cheaper than of all.
-    rel = verts - np.asarray(origin_ct, float)
+    # longest edge of the crossing. Intersecting those few (Moeller-Trumbore) is exact and cheap.
+    rel = verts - o
     off = rel - np.outer(rel @ d, d)
     dist2 = np.einsum("ij,ij->i", off, off)
     edge2 = 0.0
@@ -320,22 +319,21 @@ def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
     near = (dist2 <= edge2 * (1 + 1e-9) + 1e-18)[faces].any(axis=1)
     if not near.any():
         return None
-    used = np.unique(faces[near])
-    remap = np.full(len(verts), -1, np.int64)
-    remap[used] = np.arange(len(used))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts[used].astype(np.float32)),
-                        o3d.core.Tensor(remap[faces[near]].astype(np.uint32)))
-    hits, t0 = [], 0.0
-    o = np.asarray(origin_ct, float)
-    for _ in range(8):  # walk through nested crossings; the last one is the skin
-        ray = o3d.core.Tensor([[*(o + (t0 + 1e-5) * d), *d]], dtype=o3d.core.Dtype.Float32)
-        t = float(scene.cast_rays(ray)["t_hit"].numpy()[0])
-        if not np.isfinite(t):
-            break
-        t0 += 1e-5 + t
-        hits.append(o + t0 * d)
-    return hits[-1] if hits else None
+    v0, v1, v2 = (np.asarray(verts[faces[near, i]], float) for i in range(3))
+    e1, e2 = v1 - v0, v2 - v0
+    pv = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    ok = np.abs(det) > 1e-18
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o - v0
+    u = np.einsum("ij,ij->i", tv, pv) * inv
+    qv = np.cross(tv, e1)
+    v = (qv @ d) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    if not hit.any():
+        return None
+    return o + float(t[hit].max()) * d
 
 
 def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None,

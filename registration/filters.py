@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..robot.errors import DegenerateError
-from ._o3d import o3d
 from .rgbd import Cloud
 
 
-def to_o3d(points: np.ndarray, normals: np.ndarray | None = None, colors: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+def to_o3d(points: np.ndarray, normals: np.ndarray | None = None, colors: np.ndarray | None = None):
+    """An open3d.geometry.PointCloud (loads Open3D)."""
+    from ._o3d import o3d
+
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
     if normals is not None:
         pc.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
@@ -77,11 +79,59 @@ def voxel_down(cloud: Cloud, voxel_m: float) -> Cloud:
     return Cloud(pts, col)
 
 
-def dbscan_largest(cloud: Cloud, eps_m: float = 0.01, min_points: int = 10, keep_fraction: float = 0.05) -> Cloud:
-    """DBSCAN; keep every cluster at least `keep_fraction` of the largest (drops floating noise)."""
+def dbscan_labels(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
+    """DBSCAN cluster label per point (-1: noise), Open3D's convention: a point's neighbourhood
+    (radius `eps_m`) includes the point itself, and a core point has >= `min_points` of them.
+
+    Clusters are the connected components of the core points (edges shorter than eps); a border
+    point joins the cluster of one core point within eps (DBSCAN leaves that choice open).
+    Labels are numbered by each cluster's first point. One pair query serves the counts, the
+    core graph and the border points.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    labels = np.full(len(p), -1, np.int64)
+    if len(p) == 0:
+        return labels
+    pairs = cKDTree(p).query_pairs(eps_m, output_type="ndarray")
+    counts = 1 + np.bincount(pairs.ravel(), minlength=len(p))
+    core = counts >= min_points
+    if not core.any():
+        return labels
+    both = core[pairs[:, 0]] & core[pairs[:, 1]]
+    n = len(p)
+    graph = coo_matrix((np.ones(int(both.sum()), np.int8), (pairs[both, 0], pairs[both, 1])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    idx = np.flatnonzero(core)
+    _, first = np.unique(comp[idx], return_index=True)
+    order = np.argsort(idx[first])                       # clusters in order of their first point
+    rank = np.full(comp.max() + 1, -1, np.int64)
+    rank[comp[idx[first[order]]]] = np.arange(len(first))
+    labels[core] = rank[comp[core]]
+    one = core[pairs[:, 0]] ^ core[pairs[:, 1]]           # a core point and a border point
+    a, b = pairs[one, 0], pairs[one, 1]
+    border, anchor = np.where(core[a], b, a), np.where(core[a], a, b)
+    labels[border] = labels[anchor]                       # any core neighbour will do
+    return labels
+
+
+def dbscan_largest(cloud: Cloud, eps_m: float = 0.01, min_points: int = 10, keep_fraction: float = 0.05,
+                   backend: str = "scipy") -> Cloud:
+    """DBSCAN; keep every cluster at least `keep_fraction` of the largest (drops floating noise).
+
+    `backend` "scipy" (ours, `dbscan_labels`) or "open3d" (`cluster_dbscan`, the paper's tool).
+    """
     if len(cloud) == 0:
         raise DegenerateError("DBSCAN: empty cloud")
-    labels = np.asarray(to_o3d(cloud.points).cluster_dbscan(eps=eps_m, min_points=min_points, print_progress=False))
+    if backend == "open3d":
+        labels = np.asarray(to_o3d(cloud.points).cluster_dbscan(eps=eps_m, min_points=min_points, print_progress=False))
+    elif backend == "scipy":
+        labels = dbscan_labels(cloud.points, eps_m, min_points)
+    else:
+        raise ValueError(f"DBSCAN backend must be 'scipy' or 'open3d', got {backend!r}")
     if labels.max() < 0:
         raise DegenerateError(f"DBSCAN found no cluster (eps {eps_m} m, min_points {min_points})")
     sizes = np.bincount(labels[labels >= 0])
@@ -103,6 +153,34 @@ def crop_box(cloud: Cloud, lo: np.ndarray, hi: np.ndarray) -> Cloud:
     return cloud.select(m)
 
 
+def ransac_plane(points: np.ndarray, distance_m: float, iterations: int, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, float, np.ndarray]:
+    """The plane n.p + d = 0 (unit n) with the most points within `distance_m`: RANSAC over point
+    triples, all hypotheses scored at once, then a least-squares refit on the winner's inliers.
+    Returns (n, d, inlier indices)."""
+    p = np.asarray(points, dtype=np.float64)
+    tri = p[rng.integers(0, len(p), size=(iterations, 3))]
+    # hypotheses are ranked on a random subset (the winner's inliers are then found on all points)
+    sub = p[rng.choice(len(p), 4000, replace=False)] if len(p) > 4000 else p
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12                      # collinear triples say nothing
+    if not ok.any():
+        raise DegenerateError("plane fit: every sampled point triple is collinear")
+    n = n[ok] / norm[ok, None]
+    d = -np.einsum("ij,ij->i", n, tri[ok, 0])
+    score = (np.abs(sub @ n.T + d) < distance_m).sum(axis=0)
+    best = int(np.argmax(score))
+    inl = np.flatnonzero(np.abs(p @ n[best] + d[best]) < distance_m)
+    c = p[inl].mean(axis=0)
+    nb = np.linalg.svd(p[inl] - c, full_matrices=False)[2][2]
+    db = -float(nb @ c)
+    refit = np.flatnonzero(np.abs(p @ nb + db) < distance_m)
+    if len(refit) >= len(inl):
+        return nb, db, refit
+    return n[best], float(d[best]), inl
+
+
 def remove_couch(cloud: Cloud, up: np.ndarray = np.array([0.0, 0.0, 1.0]), distance_m: float = 0.006,
                  max_tilt_deg: float = 20.0, margin_m: float = 0.004, max_planes: int = 3,
                  seed: int = 0) -> tuple[Cloud, np.ndarray | None]:
@@ -114,15 +192,12 @@ def remove_couch(cloud: Cloud, up: np.ndarray = np.array([0.0, 0.0, 1.0]), dista
     up = np.asarray(up, dtype=float) / np.linalg.norm(up)
     pts = cloud.points
     rest = np.ones(len(pts), bool)
-    o3d.utility.random.seed(seed)
+    rng = np.random.default_rng(seed)
     for _ in range(max_planes):
         idx = np.flatnonzero(rest)
         if idx.size < 100:
             break
-        plane, inl = to_o3d(pts[idx]).segment_plane(distance_m, 3, 200)
-        n, d = np.asarray(plane[:3]), float(plane[3])
-        s = np.linalg.norm(n)
-        n, d = n / s, d / s
+        n, d, inl = ransac_plane(pts[idx], distance_m, 200, rng)
         if n @ up < 0:
             n, d = -n, -d
         if np.degrees(np.arccos(np.clip(n @ up, -1, 1))) > max_tilt_deg or len(inl) < 0.05 * len(pts):

@@ -39,6 +39,7 @@ class RegistrationConfig:
     dbscan: bool = True                  # on the stitched body cloud (cheap: once)
     dbscan_per_view: bool = False        # the paper filters every view
     dbscan_eps_m: float = 0.008
+    dbscan_backend: str = "scipy"        # "scipy" (ours) or "open3d" (the paper's tool): the same clusters
     view_voxel_m: float = 0.002
     pixel_stride: int = 2                # every 2nd pixel: 0.6 mm at 0.4 m is finer than the voxels anyway
     z_range_m: tuple[float, float] = (0.15, 0.9)    # the body is at 0.3-0.6 m; drops the floor
@@ -58,12 +59,13 @@ class RegistrationConfig:
     ct_cache: bool = True                # the CTModel from the per-CT cache (ct_cache.py) when no ct_model is given
     ct_cache_dir: str | None = None      # None: $UGRT_CACHE_DIR or ~/.cache/ugrt/ct
     threads: int = 2                     # > 1: decode PNGs and extract the CT in worker threads (cv2, numpy release the GIL)
+    colors: bool = False                 # decode each view's colour image and carry colours (for viewing only)
 
     @classmethod
     def paper(cls) -> "RegistrationConfig":
         """The paper's pipeline: best frame, Gaussian, DBSCAN, voxel, pairwise FPFH+ICP stitching, FPFH+ICP alignment."""
-        return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, dbscan_per_view=True, view_voxel_m=0.003,
-                   stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
+        return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, dbscan_per_view=True, dbscan_backend="open3d",
+                   view_voxel_m=0.003, stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
 
 
 @dataclass
@@ -152,8 +154,9 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
 
     def load(v):
-        return ([session.load_depth_m(f.depth)[::k, ::k] for f in v.frames],
-                session.load_color(v.frames[0].color)[::k, ::k])
+        # registration uses no colour: decoding it would be a tenth of the loading for nothing
+        color = session.load_color(v.frames[0].color)[::k, ::k] if cfg.colors else None
+        return [session.load_depth_m(f.depth)[::k, ::k] for f in v.frames], color
 
     # PNG decoding is most of the loading and cv2 releases the GIL: the pool decodes the next
     # views while this thread fuses the current one.
@@ -182,7 +185,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
         if cfg.view_voxel_m > 0:
             c = voxel_down(c, cfg.view_voxel_m)
         if cfg.dbscan_per_view and len(c) > 50:
-            c = dbscan_largest(c, cfg.dbscan_eps_m, 8)
+            c = dbscan_largest(c, cfg.dbscan_eps_m, 8, backend=cfg.dbscan_backend)
         out.append(c)
     return out
 
@@ -264,7 +267,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
             warnings.append("no couch plane found: kept every point")
     body = _cut(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
     if cfg.dbscan and len(body) > 50:
-        coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5)
+        coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5, backend=cfg.dbscan_backend)
         from scipy.spatial import cKDTree
         body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006,
                                                                        workers=max(1, cfg.threads))[0]))

@@ -18,11 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..robot.transforms import inv_T, rotation_angle
-from ._o3d import o3d
 from .filters import to_o3d, voxel_centroids
 from .rgbd import Cloud
-
-reg = o3d.pipelines.registration
 
 
 @dataclass
@@ -120,6 +117,9 @@ def _order_by_centrality(T_list: list[np.ndarray]) -> list[int]:
 def stitch_pairwise_fpfh(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,
                          seed: int = 0) -> StitchResult:
     """The paper's stitching: each view to the previous ones by FPFH + RANSAC, then point-to-plane ICP."""
+    from ._o3d import o3d
+
+    reg = o3d.pipelines.registration
     cfg = cfg or StitchConfig(method="fpfh")
     t0 = time.perf_counter()
     vs = cfg.fpfh_voxel_m

@@ -171,3 +171,48 @@ def test_multistart_shares_coarse_stages_between_quarter_turn_starts(monkeypatch
         np.testing.assert_allclose(a.T_base_ct, b.T_base_ct, atol=1e-9)
         assert a.converged == b.converged
     assert any(r.converged and pose_error(r.T_base_ct, T_true)[1] < 1e-3 for r in shared)
+
+
+def test_dbscan_labels_partition_like_open3d():
+    from ugrt.registration.filters import dbscan_labels, to_o3d
+
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-0.15, 0.15, (6000, 2))
+    sheet = np.c_[u, 0.05 * np.cos(8 * u[:, 0])]
+    blob = rng.normal([0.3, 0.0, 0.0], 0.01, (300, 3))
+    stray = rng.uniform(-0.3, 0.4, (200, 3))
+    p = np.vstack([sheet, blob, stray])
+    ours = dbscan_labels(p, 0.01, 6)
+    theirs = np.asarray(to_o3d(p).cluster_dbscan(eps=0.01, min_points=6))
+    assert ours.max() >= 1                                  # the sheet and the blob at least
+    np.testing.assert_array_equal(ours < 0, theirs < 0)     # the same noise points
+    pairs = set(zip(ours[ours >= 0].tolist(), theirs[theirs >= 0].tolist()))
+    assert len(pairs) == len(set(ours[ours >= 0].tolist())) == len(set(theirs[theirs >= 0].tolist()))
+
+
+def test_ransac_plane_finds_the_dominant_plane():
+    from ugrt.registration.filters import ransac_plane
+
+    rng = np.random.default_rng(2)
+    n_true = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
+    a = np.cross(n_true, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n_true, a)
+    uv = rng.uniform(-0.3, 0.3, (9000, 2))
+    plane = uv[:, :1] * a + uv[:, 1:] * b + 0.7 * n_true + rng.normal(0, 0.001, (9000, 1)) * n_true
+    clutter = rng.uniform(-0.3, 0.3, (6000, 3)) + 0.9 * n_true
+    n, d, inl = ransac_plane(np.vstack([plane, clutter]), 0.004, 200, np.random.default_rng(0))
+    n, d = (n, d) if n @ n_true > 0 else (-n, -d)
+    assert np.degrees(np.arccos(min(1.0, n @ n_true))) < 0.2 and abs(d + 0.7) < 5e-4
+    assert np.isin(np.arange(9000), inl).mean() > 0.99 and np.isin(np.arange(9000, 15000), inl).mean() < 0.05
+
+
+def test_default_pipeline_imports_neither_open3d_nor_simpleitk():
+    """Both cost ~0.6 s of `ugrt localize`'s start-up; the cached default path needs neither."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ugrt.localize.cli, ugrt.localize.pipeline, ugrt.localize.planning; "
+            "print(sorted(m for m in ('open3d', 'SimpleITK') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
