@@ -193,6 +193,7 @@ class Session:
     stations: list[Station] = field(default_factory=list)
     views: list[ScanView] = field(default_factory=list)
     ct: CTFiles | None = None
+    _prefetched: dict = field(default_factory=dict, repr=False, compare=False)   # rel path -> Future
 
     def path(self, rel: str) -> Path:
         return resolve_inside(self.root, rel, self.root / "session.json", "path")
@@ -203,7 +204,22 @@ class Session:
 
     def load_depth_m(self, rel: str) -> np.ndarray:
         """Depth in metres (float32), 0 where the camera gave no data."""
+        pending = self._prefetched.pop(rel, None)
+        if pending is not None:
+            return pending.result()      # a bad file raises here, as it would have when read now
         return read_depth_png(self.path(rel), self.info.depth_units_m)
+
+    def prefetch_scan_depth(self, executor) -> None:
+        """Start decoding every scan view's depth frames in `executor` (a concurrent.futures pool).
+
+        PNG decoding is most of a scan's loading and releases the GIL: a command can import the
+        pipeline meanwhile. Each image is handed over once, by `load_depth_m`.
+        """
+        for v in self.views:
+            for f in v.frames:
+                if f.depth not in self._prefetched:
+                    self._prefetched[f.depth] = executor.submit(
+                        lambda rel: read_depth_png(self.path(rel), self.info.depth_units_m), f.depth)
 
 
 # ---- path safety -----------------------------------------------------------------------

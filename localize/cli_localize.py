@@ -51,13 +51,10 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
                                                                    "(needs the viz extra: rerun-sdk)")) -> None:
     """Tumour and skin targets in the base frame with covariances, probe poses and the IK plan -> plan.json."""
     import time
+    from concurrent.futures import ThreadPoolExecutor
 
     from ..calib.result import read_calibration
     from ..datasets.session import read_session
-    from ..robot.plan import write_plan
-    from ..robot.safety import SafetyGates
-    from .pipeline import LocalizeConfig, localize_session
-    from .planning import localization_to_plan, plan_localization
 
     if rrd is not None:
         from .visualize import INSTALL_HINT, VisualizationUnavailable, rerun_available
@@ -65,18 +62,29 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             raise VisualizationUnavailable(f"--rrd: {INSTALL_HINT}")
     cal = read_calibration(calibration)
     s = read_session(session)
-    cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
-    cfg.registration.ct_cache = not no_ct_cache
-    gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
-    t0 = time.perf_counter()
-    with _stages("localising") as stage:
-        loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
-        stage("IK plan")
-        if no_ik:
-            plan = localization_to_plan(loc, cfg.T_flange_probe)
-        else:
-            plan = plan_localization(loc, cfg.T_flange_probe, gates)
-    plan.timing_s["total"] = time.perf_counter() - t0
+    # The scan's depth images decode in the background while the pipeline's modules load.
+    decoder = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ugrt-decode")
+    try:
+        s.prefetch_scan_depth(decoder)
+        from ..robot.plan import write_plan
+        from ..robot.safety import SafetyGates
+        from .pipeline import LocalizeConfig, localize_session
+        from .planning import localization_to_plan, plan_localization
+
+        cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
+        cfg.registration.ct_cache = not no_ct_cache
+        gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
+        t0 = time.perf_counter()
+        with _stages("localising") as stage:
+            loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
+            stage("IK plan")
+            if no_ik:
+                plan = localization_to_plan(loc, cfg.T_flange_probe)
+            else:
+                plan = plan_localization(loc, cfg.T_flange_probe, gates)
+        plan.timing_s["total"] = time.perf_counter() - t0
+    finally:
+        decoder.shutdown(wait=False, cancel_futures=True)
     if no_ik:
         # Still refuse to hand on targets whose uncertainty fails the gate.
         bad = [t.name for t in loc.targets if t.radius95_m > gates.max_target_radius95_m]

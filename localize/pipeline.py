@@ -107,7 +107,9 @@ def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
     else:
         out = list(ct.targets)
     if ct.tumour_centroid_ct is not None and not any(t.source == "above-tumour" for t in out):
-        p = skin_above(ct.vertices_ct, ct.triangles, ct.tumour_centroid_ct)
+        p = ct.skin_above_tumour_ct    # found once per CT (and cached with it)
+        if p is None:
+            p = skin_above(ct.vertices_ct, ct.triangles, ct.tumour_centroid_ct)
         if p is not None:
             out.insert(0, CTTarget("above-tumour", p, None, "above-tumour"))
     return out

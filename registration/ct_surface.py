@@ -45,6 +45,7 @@ class CTModel:
     targets: list[CTTarget] = field(default_factory=list)
     body_volume_m3: float = 0.0
     source: dict[str, str] = field(default_factory=dict)
+    skin_above_tumour_ct: np.ndarray | None = None   # skin_above(tumour centroid): the probe's own target
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived clouds/trees
 
     @property
@@ -359,14 +360,15 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
         st = tumour_stats(lab)
         if st is not None:
             model.tumour_centroid_ct, model.tumour_extent_m, model.tumour_axes_ct, model.tumour_std_m = st
+            model.skin_above_tumour_ct = skin_above(verts, faces, model.tumour_centroid_ct)
     from scipy.spatial import cKDTree
     tree = cKDTree(verts)
     if targets is not None:
         for m in read_markups(targets):
             _, i = tree.query(m.lps_m)
             model.targets.append(CTTarget(m.name, np.asarray(m.lps_m, float), vnormals[i], "markups"))
-    elif model.tumour_centroid_ct is not None:
-        p = skin_above(verts, faces, model.tumour_centroid_ct)
+    elif model.skin_above_tumour_ct is not None:
+        p = model.skin_above_tumour_ct
         if p is not None:
             _, i = tree.query(p)
             model.targets.append(CTTarget("above-tumour", p, vnormals[i], "above-tumour"))

@@ -70,6 +70,25 @@ def test_session_round_trip(session):
     assert check_session(root)["frames"] == 2
 
 
+def test_prefetched_depth_equals_a_direct_read_and_keeps_its_errors(session):
+    from concurrent.futures import ThreadPoolExecutor
+
+    root, _ = session
+    s = read_session(root)
+    rels = [f.depth for f in s.views[0].frames]
+    direct = [s.load_depth_m(r) for r in rels]
+    (root / rels[1]).write_bytes(b"not a png")
+    with ThreadPoolExecutor(2) as pool:
+        s.prefetch_scan_depth(pool)
+        assert set(s._prefetched) == set(rels)
+        np.testing.assert_array_equal(s.load_depth_m(rels[0]), direct[0])
+        with pytest.raises(FormatError, match="depth_01.png"):
+            s.load_depth_m(rels[1])
+    assert not s._prefetched                      # each image is handed over once
+    with pytest.raises(FormatError):
+        s.load_depth_m(rels[1])                   # and later reads go to the file again
+
+
 def _edit_jsonl(path: Path, line: int, fn) -> None:
     rows = [json.loads(r) for r in path.read_text().splitlines()]
     fn(rows[line])
