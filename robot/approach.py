@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .analytic_ik import ik_all
-from .collision import capsule_segments
 from .ik import ProbeIK
 
 
@@ -31,13 +30,15 @@ class ApproachResult:
 
 
 def clearance_at(ik: ProbeIK, q: np.ndarray) -> float:
-    segs = capsule_segments(ik.model, ik.collision, q, ik.T_flange_probe)
-    return float(ik.scene.capsule_clearances(segs, ik.radii).min())
+    """Smallest exact clearance of configuration q (a lower bound beyond the scene's watch distance)."""
+    return float(ik.scene.min_clearances(ik.segments_batch(np.atleast_2d(q)), ik.radii)[0])
 
 
-def clearances_at(ik: ProbeIK, Q: np.ndarray) -> np.ndarray:
-    """Smallest exact clearance of each configuration Q (K,6), in one batched check."""
-    return ik.scene.capsule_clearances(ik.segments_batch(np.atleast_2d(Q)), ik.radii).min(axis=1)
+def clearances_at(ik: ProbeIK, Q: np.ndarray, joint: bool = False) -> np.ndarray:
+    """Smallest exact clearance of each configuration Q (K,6), in one batched check (exact within
+    the scene's watch distance, a lower bound beyond; `joint`: only the smallest over all K is
+    exact, the others are bounds no smaller than it)."""
+    return ik.scene.min_clearances(ik.segments_batch(np.atleast_2d(Q)), ik.radii, joint)
 
 
 def plan_approach(ik: ProbeIK, q_contact: np.ndarray, T_base_probe: np.ndarray, standoff_m: float = 0.03,
@@ -51,23 +52,16 @@ def plan_approach(ik: ProbeIK, q_contact: np.ndarray, T_base_probe: np.ndarray, 
     T_all = np.broadcast_to(T_c, (len(heights), 4, 4)).copy()
     T_all[:, :3, 3] = T_c[:3, 3] - heights[:, None] * z
     Q_all, valid_all = ik_all(ik.model, T_all @ ik.T_probe_flange)
-    qs = [q_contact]
-    fail = None                      # (T, q, message) of the first joint-space failure
-    for i, s in enumerate(heights):
-        Q = Q_all[i] + 2 * np.pi * np.round((qs[-1] - Q_all[i]) / (2 * np.pi))
-        jump = np.max(np.abs(Q - qs[-1]), axis=1) + np.where(valid_all[i], 0.0, np.inf)
-        k = int(np.argmin(jump))
-        q = Q[k]
-        where = f"{s * 1e3:.0f} mm above the contact"
-        if not np.isfinite(jump[k]) or jump[k] > max_joint_step_rad:
-            fail = (T_all[i], qs[-1], f"the straight descent is not continuously reachable ({where})")
-            break
-        if np.any(q < ik.lbx) or np.any(q > ik.ubx):
-            fail = (T_all[i], q, f"the straight descent leaves the joint-limit margins ({where})")
-            break
-        qs.append(q)
+    qs, fail = _descent_joints(ik, q_contact, Q_all, valid_all, max_joint_step_rad)
+    if fail is not None:
+        i, q, why = fail
+        fail = (T_all[i], q, f"{why} ({heights[i] * 1e3:.0f} mm above the contact)")
     steps = np.array(qs[1:])
-    clr = clearances_at(ik, steps) if len(steps) else np.zeros(0)
+    # The whole descent in one check where only its smallest clearance is exact: when that one
+    # keeps the margin, so does every step; otherwise every step is measured to name the first.
+    clr = clearances_at(ik, steps, joint=True) if len(steps) else np.zeros(0)
+    if len(clr) and clr.min() < ik.margin_m:
+        clr = clearances_at(ik, steps)
     low = np.nonzero(clr < ik.margin_m)[0]
     if len(low):                     # the first step (from the contact up) too close to the body
         i = int(low[0])
@@ -81,6 +75,50 @@ def plan_approach(ik: ProbeIK, q_contact: np.ndarray, T_base_probe: np.ndarray, 
     return ApproachResult(True, T_all[-1], qs[-1], np.array(qs[::-1]), min_clr, "ok")
 
 
+def _descent_joints(ik: ProbeIK, q_contact: np.ndarray, Q_all: np.ndarray, valid_all: np.ndarray,
+                    max_step_rad: float) -> tuple[list[np.ndarray], tuple | None]:
+    """Follow the contact's branch up the descent: step i takes the closed-form branch (and turn)
+    nearest step i-1. Returns the joints from the contact up to the first failure and the
+    failure (step index, joints to report, reason) or None.
+
+    Every step at once, assuming the previous steps; the guess is right when recomputing from it
+    reproduces it (the branch and turn rarely change along 30 mm), which then equals the
+    step-by-step walk exactly. Otherwise the walk itself.
+    """
+    n = len(Q_all)
+    rows = np.arange(n)
+    guess = np.broadcast_to(q_contact, (n, len(q_contact)))
+    for _ in range(3):
+        prev = np.concatenate([q_contact[None], guess[:-1]])
+        Q = Q_all + 2 * np.pi * np.round((prev[:, None] - Q_all) / (2 * np.pi))
+        jump = np.max(np.abs(Q - prev[:, None]), axis=2) + np.where(valid_all, 0.0, np.inf)
+        k = np.argmin(jump, axis=1)
+        q, jk = Q[rows, k], jump[rows, k]
+        bad_jump = ~np.isfinite(jk) | (jk > max_step_rad)
+        bad = bad_jump | np.any(q < ik.lbx, axis=1) | np.any(q > ik.ubx, axis=1)
+        f = int(np.argmax(bad)) if bad.any() else n
+        if np.array_equal(q[:f], guess[:f]):
+            qs = [q_contact] + list(q[:f])
+            if f == n:
+                return qs, None
+            if bad_jump[f]:
+                return qs, (f, qs[-1], "the straight descent is not continuously reachable")
+            return qs, (f, q[f], "the straight descent leaves the joint-limit margins")
+        guess = q
+    qs = [q_contact]
+    for i in range(n):
+        Q = Q_all[i] + 2 * np.pi * np.round((qs[-1] - Q_all[i]) / (2 * np.pi))
+        jump = np.max(np.abs(Q - qs[-1]), axis=1) + np.where(valid_all[i], 0.0, np.inf)
+        k = int(np.argmin(jump))
+        q = Q[k]
+        if not np.isfinite(jump[k]) or jump[k] > max_step_rad:
+            return qs, (i, qs[-1], "the straight descent is not continuously reachable")
+        if np.any(q < ik.lbx) or np.any(q > ik.ubx):
+            return qs, (i, q, "the straight descent leaves the joint-limit margins")
+        qs.append(q)
+    return qs, None
+
+
 def joint_path_clearance(ik: ProbeIK, q_a: np.ndarray, q_b: np.ndarray, step_rad: float = np.radians(2.0)) -> float:
     """Smallest clearance along the joint-space line q_a -> q_b (what `movej` follows).
 
@@ -90,6 +128,7 @@ def joint_path_clearance(ik: ProbeIK, q_a: np.ndarray, q_b: np.ndarray, step_rad
     q_a, q_b = np.asarray(q_a, dtype=float), np.asarray(q_b, dtype=float)
     n = max(2, int(np.ceil(np.max(np.abs(q_b - q_a)) / step_rad)) + 1)
     Q = q_a + np.linspace(0.0, 1.0, n)[:, None] * (q_b - q_a)
-    clr = ik.scene.quick_distances(ik.segments_batch(Q)) - ik.radii[None, :]
-    worst = int(np.argmin(clr.min(axis=1)))
-    return float(min(clr.min() - ik.config.allowance_m, clearance_at(ik, Q[worst])))
+    segs = ik.segments_batch(Q)
+    quick, worst = ik.scene.quick_min_clearance(segs, ik.radii)
+    exact = float(ik.scene.min_clearances(segs[worst:worst + 1], ik.radii)[0])     # = clearance_at(Q[worst])
+    return float(min(quick - ik.config.allowance_m, exact))

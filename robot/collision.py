@@ -12,13 +12,11 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import yaml
 
 from ..datasets.io import FormatError
 from .kinematics import ArmModel, link_frames
-from .symbolic import link_frames_sx
 
 KINDS = ("link", "tool", "camera")
 PROBE_FRAME = "probe"
@@ -104,6 +102,9 @@ def capsule_segments(model: ArmModel, cm: CollisionModel, q: np.ndarray, T_flang
 
 def capsule_segments_sx(model: ArmModel, cm: CollisionModel, q, T_flange_probe: np.ndarray) -> list:
     """The same end points as casadi 3-vectors: list of (a, b) pairs."""
+    import casadi as ca     # only the Ipopt path needs casadi (0.2 s to import)
+
+    from .symbolic import link_frames_sx
     frames = link_frames_sx(model, q)
     T_probe = frames[-1] @ ca.DM(np.asarray(T_flange_probe, dtype=float))
     out = []

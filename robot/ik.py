@@ -24,7 +24,8 @@ targets). When limits or clearance bind (or
 family and then from the other starts (multi-start), so it always begins at a feasible point
 and only polishes: free spin, the axis cone, exact clearance.
 
-The NLP is built once per (arm, tool, collision model) and solved with parameters: target,
+The NLP is built once per (arm, tool, collision model), when the first target needs Ipopt
+(casadi itself is imported only then: most plans never need it), and solved with parameters: target,
 normal, reference joints and `slots` (point, capsule, required distance) holding the scene
 points nearest the capsules that are close to the scene at the start. After a solve the
 independent check (numpy FK, full-resolution scene distances) decides; when a capsule got too
@@ -38,14 +39,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from .collision import CollisionModel, capsule_segments, capsule_segments_sx, point_segment_distance
 from .analytic_ik import ik_all
 from .kinematics import ArmModel, fk, link_frames
 from .scene import Scene
-from .symbolic import fk_sx
 
 FAR_M = 100.0   # padding for unused point slots: a point this far never binds
 _SOLVERS: dict = {}
@@ -95,6 +94,7 @@ class _Check:
     clearances: np.ndarray
     limit_margin_rad: float
     why: str
+    T_base_probe: np.ndarray | None = None   # the checked configuration's probe pose
 
 
 def probe_frame(n_in: np.ndarray, spins: np.ndarray) -> np.ndarray:
@@ -132,11 +132,17 @@ class ProbeIK:
         jm = np.radians(c.joint_margin_deg)
         self.lbx, self.ubx = model.lower_rad + jm, model.upper_rad - jm
         self.w = np.asarray(c.joint_weights, dtype=float)
-        self._build()
+        self._C, self._M = len(collision.capsules), c.slots
+        self._cap_frame = np.array([model.dof + 1 if cap.frame == "probe" else cap.frame for cap in collision.capsules])
+        self._cap_a = np.array([cap.a for cap in collision.capsules])[:, :, None]       # (C,3,1)
+        self._cap_b = np.array([cap.b for cap in collision.capsules])[:, :, None]
+        self._solver = None            # the Ipopt NLP, built when a target first needs it
+        self._grids: dict = {}         # `prepare`d closed-form spin grids, by target
 
     # ---- the NLP -----------------------------------------------------------------------
 
     def _build(self) -> None:
+        # casadi is imported and the NLP built only here: the closed form answers most targets.
         # The NLP depends on the arm, tool, capsules, margins and solver settings, not on the scene:
         # one build serves every ProbeIK with the same key (a couch shift, another patient).
         key = (tuple((d.a_prev_m, d.alpha_prev_rad, d.d_m, d.offset_rad) for d in self.model.dh),
@@ -149,6 +155,10 @@ class ProbeIK:
         self._solver, self._lbg, self._ubg, self._C, self._M, self._slot_w = _SOLVERS[key]
 
     def _build_new(self) -> None:
+        import casadi as ca
+
+        from .symbolic import fk_sx
+
         c, m = self.config, self.model
         C, M = len(self.collision.capsules), c.slots
         q = ca.SX.sym("q", m.dof)
@@ -224,7 +234,7 @@ class ProbeIK:
         if np.any(bad):
             names = [self.collision.capsules[i].name for i in np.nonzero(bad)[0]]
             why.append(f"clearance {clr.min() * 1e3:.1f} mm < {self.margin_m * 1e3:.0f} mm ({', '.join(names)})")
-        return _Check(not why, pe, ae, clr, lim, "; ".join(why))
+        return _Check(not why, pe, ae, clr, lim, "; ".join(why), T)
 
     # ---- starts ------------------------------------------------------------------------
 
@@ -234,13 +244,7 @@ class ProbeIK:
         or none and the reason."""
         c = self.config
         n_starts = c.n_starts if n_starts is None else n_starts
-        spins = np.linspace(0.0, 2 * np.pi, c.n_spins, endpoint=False)
-        T = np.zeros((c.n_spins, 4, 4))
-        T[:, :3, :3] = probe_frame(n_in, spins)
-        T[:, :3, 3] = p
-        T[:, 3, 3] = 1.0
-        Q, valid = ik_all(self.model, T @ self.T_probe_flange)
-        Q, valid = Q.reshape(-1, 6), valid.reshape(-1)
+        Q, valid = self._spin_grid(p, n_in)
         if not np.any(valid):
             return np.zeros((0, 6)), "out of reach: no arm configuration puts the probe on this target"
         # Joint 6 (and any joint with a range beyond +-pi) may take the turn nearest q_ref.
@@ -267,6 +271,45 @@ class ProbeIK:
             return np.zeros((0, 6)), ("reachable only through the body or couch: every configuration "
                                       f"brings links, camera or tool body within {self.margin_m * 1e3:.0f} mm")
         return np.array(keep[:n_starts]), ""
+
+    def prepare(self, targets: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Solve the closed form of every (point, outward normal) target's spin grid in one call,
+        for `starts` to look up: the grid does not depend on the reference joints, and one call
+        for all targets spares the per-call overhead."""
+        keys, poses = [], []
+        for p_target, normal_out in targets:
+            p, n_in = self._target(p_target, normal_out)
+            keys.append((p.tobytes(), n_in.tobytes()))
+            poses.append(self._grid_poses(p, n_in))
+        if not poses:
+            return
+        Q, valid = ik_all(self.model, np.concatenate(poses) @ self.T_probe_flange)
+        S = self.config.n_spins
+        self._grids.update({k: (Q[i * S:(i + 1) * S].reshape(-1, 6), valid[i * S:(i + 1) * S].reshape(-1))
+                            for i, k in enumerate(keys)})
+
+    @staticmethod
+    def _target(p_target: np.ndarray, normal_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(p_target, dtype=float).reshape(3)
+        n = np.asarray(normal_out, dtype=float).reshape(3)
+        return p, -n / np.linalg.norm(n)
+
+    def _grid_poses(self, p: np.ndarray, n_in: np.ndarray) -> np.ndarray:
+        """Probe poses (S,4,4) on the target, axis along n_in, at every spin of the start grid."""
+        spins = np.linspace(0.0, 2 * np.pi, self.config.n_spins, endpoint=False)
+        T = np.zeros((self.config.n_spins, 4, 4))
+        T[:, :3, :3] = probe_frame(n_in, spins)
+        T[:, :3, 3] = p
+        T[:, 3, 3] = 1.0
+        return T
+
+    def _spin_grid(self, p: np.ndarray, n_in: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """All closed-form branches (S*8,6) and their validity over the start grid (copies)."""
+        hit = self._grids.get((p.tobytes(), n_in.tobytes()))
+        if hit is None:
+            Q, valid = ik_all(self.model, self._grid_poses(p, n_in) @ self.T_probe_flange)
+            return Q.reshape(-1, 6), valid.reshape(-1)
+        return hit[0].copy(), hit[1].copy()
 
     def _spin_of(self, q: np.ndarray, n_in: np.ndarray) -> float:
         """The spin angle (probe_frame's convention) of configuration q's probe x axis."""
@@ -342,11 +385,12 @@ class ProbeIK:
         """(B,C,2,3) capsule axes for configurations Q (B,6) (`frames`: their link frames, if known)."""
         F = link_frames(self.model, Q) if frames is None else frames      # (B,7,4,4)
         T_probe = F[:, -1] @ self.T_flange_probe
+        # Every capsule's frame at once (index dof + 1 is the probe frame): one matmul per end.
+        Fc = np.concatenate([F, T_probe[:, None]], axis=1)[:, self._cap_frame]   # (B,C,4,4)
+        R, t = Fc[..., :3, :3], Fc[..., :3, 3]
         out = np.empty((len(Q), self._C, 2, 3))
-        for i, cap in enumerate(self.collision.capsules):
-            T = T_probe if cap.frame == "probe" else F[:, cap.frame]
-            out[:, i, 0] = T[:, :3, :3] @ cap.a + T[:, :3, 3]
-            out[:, i, 1] = T[:, :3, :3] @ cap.b + T[:, :3, 3]
+        out[:, :, 0] = (R @ self._cap_a)[..., 0] + t
+        out[:, :, 1] = (R @ self._cap_b)[..., 0] + t
         return out
 
     # ---- solve -------------------------------------------------------------------------
@@ -354,9 +398,7 @@ class ProbeIK:
     def solve(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray) -> ProbeIKResult:
         t0 = time.perf_counter()
         c = self.config
-        p = np.asarray(p_target, dtype=float).reshape(3)
-        n = np.asarray(normal_out, dtype=float).reshape(3)
-        n_in = -n / np.linalg.norm(n)
+        p, n_in = self._target(p_target, normal_out)
         q_ref = np.asarray(q_current, dtype=float).reshape(self.model.dof)
         # The closed-form path needs only the best start; the Ipopt path asks for more.
         Q0, why = self.starts(p, n_in, q_ref, 1 if c.closed_form_first else c.n_starts)
@@ -376,6 +418,8 @@ class ProbeIK:
             Q0, _ = self.starts(p, n_in, q_ref, c.n_starts)
         Q0 = Q0.copy()
         Q0[0] = self._ipopt_start(Q0[0], family, phi)
+        if self._solver is None:
+            self._build()
         fallback = None
         for q0 in Q0:
             x0 = q0
@@ -405,7 +449,8 @@ class ProbeIK:
                 polished: bool, t0: float, method: str = "none") -> ProbeIKResult:
         names = self.collision.names()
         return ProbeIKResult(
-            success=ok, q=q, T_base_probe=fk(self.model, q, self.T_flange_probe),
+            success=ok, q=q,
+            T_base_probe=fk(self.model, q, self.T_flange_probe) if chk.T_base_probe is None else chk.T_base_probe,
             position_error_m=chk.position_error_m, axis_error_rad=chk.axis_error_rad,
             min_clearance_m=float(chk.clearances.min()),
             clearance_by_capsule={k: float(v) for k, v in zip(names, chk.clearances)},

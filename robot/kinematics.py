@@ -9,6 +9,7 @@ is built from the same table.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -91,15 +92,34 @@ def _link_transform(row: DHRow, theta: np.ndarray) -> np.ndarray:
     return T
 
 
+@lru_cache(maxsize=16)
+def _dh_columns(dh: tuple[DHRow, ...]) -> tuple[np.ndarray, ...]:
+    """The per-row constants of `_link_transform` as arrays over the rows (same arithmetic)."""
+    ca = np.array([np.cos(r.alpha_prev_rad) for r in dh])
+    sa = np.array([np.sin(r.alpha_prev_rad) for r in dh])
+    return (ca, sa, np.array([r.offset_rad for r in dh]), np.array([r.a_prev_m for r in dh]),
+            np.array([-np.sin(r.alpha_prev_rad) * r.d_m for r in dh]),
+            np.array([np.cos(r.alpha_prev_rad) * r.d_m for r in dh]))
+
+
 def link_frames(model: ArmModel, q: np.ndarray) -> np.ndarray:
     """`T_base_link_i` for i = 0..6 (link 0 is the base), shape (N,7,4,4) or (7,4,4)."""
     q = np.asarray(q, dtype=float)
     single = q.ndim == 1
     q = np.atleast_2d(q)
+    # Every row's `_link_transform` at once (numpy call overhead dominates for a few q).
+    ca, sa, off, a, msd, cd = _dh_columns(model.dh)
+    th = q + off
+    ct, st = np.cos(th), np.sin(th)
+    L = np.zeros(q.shape + (4, 4))
+    L[..., 0, 0], L[..., 0, 1], L[..., 0, 3] = ct, -st, a
+    L[..., 1, 0], L[..., 1, 1], L[..., 1, 2], L[..., 1, 3] = st * ca, ct * ca, -sa, msd
+    L[..., 2, 0], L[..., 2, 1], L[..., 2, 2], L[..., 2, 3] = st * sa, ct * sa, ca, cd
+    L[..., 3, 3] = 1.0
     frames = np.empty((q.shape[0], model.dof + 1, 4, 4))
     frames[:, 0] = np.eye(4)
-    for i, row in enumerate(model.dh):
-        frames[:, i + 1] = frames[:, i] @ _link_transform(row, q[:, i])
+    for i in range(model.dof):
+        frames[:, i + 1] = frames[:, i] @ L[:, i]
     return frames[0] if single else frames
 
 

@@ -68,6 +68,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     q_prev = q_start
     refused = []
     ik_times = []
+    ik.prepare([(t.base_m, t.normal_base) for t in plan.targets])
     for t in plan.targets:
         _reset(t)
         res = ik.solve(t.base_m, t.normal_base, q_prev)

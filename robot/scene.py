@@ -12,6 +12,11 @@ once) and spends exact distances only where a capsule comes within WATCH_M of th
 coarse pass against the down-sampled points (each full-resolution point lies within `cover` of
 one) bounds the rest, and the distance along a capsule axis is 1-Lipschitz, which lets the
 search skip every stretch of axis that provably cannot come nearer than what it already found.
+A cloud without normals (a fused scan) skips the sampling: `cloud_distance.CloudDistance`, a
+voxel hierarchy over the points, gives the exact capsule distances by branch and bound, and
+`min_clearances` asks only for what a caller uses (each configuration's smallest, or a whole
+descent's). A cloud with normals keeps the sampled search, which also finds samples behind
+the surface.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..datasets.io import FormatError
+from .cloud_distance import CloudDistance
 from .collision import point_segment_distance
 
 CHECK_STEP_M = 0.002      # capsule axis sampling of the one-segment reference check
@@ -41,10 +47,25 @@ class Scene:
     ik_voxel_m: float = 0.01
 
     def __post_init__(self):
-        self._ik_tree = cKDTree(self.ik_points_base)
-        self._tree = cKDTree(self.points_base) if self.triangles is None else None
+        # Unbalanced trees build several times faster and answer the far-from-the-shell queries
+        # faster too (the nearest distances are the same).
+        self._ik_tree = cKDTree(self.ik_points_base, balanced_tree=False, compact_nodes=False)
+        self._full_tree = None         # the cloud's k-d tree, built when a query first needs it
+        self._distance = None          # the cloud's CloudDistance, likewise
+        self._ik_cd = None             # the down-sampled points' CloudDistance, likewise
         self._raycast = None
         self._vnormals = None          # a mesh's vertex normals, when a sign needs them
+
+    @property
+    def _tree(self) -> cKDTree | None:
+        if self._full_tree is None and self.triangles is None:
+            self._full_tree = cKDTree(self.points_base, balanced_tree=False, compact_nodes=False)
+        return self._full_tree
+
+    def _cloud_distance(self) -> CloudDistance:
+        if self._distance is None:
+            self._distance = CloudDistance(self.points_base)
+        return self._distance
 
     # ---- construction ------------------------------------------------------------------
 
@@ -120,6 +141,54 @@ class Scene:
         X, _, first = _capsule_axis_samples(segments, step_m)
         d, _ = self._ik_tree.query(X.reshape(-1, 3), distance_upper_bound=upto_m)
         return np.minimum(np.minimum.reduceat(d.reshape(len(segments), -1), first, axis=1), upto_m)
+
+    def quick_min_clearance(self, segments: np.ndarray, radii_m: np.ndarray, step_m: float = 0.01,
+                            upto_m: float = 0.3) -> tuple[float, int]:
+        """The smallest of `quick_distances(segments, step_m, upto_m) - radii_m` over (B,C,2,3)
+        capsule axes and the first configuration that has it: the same two numbers, found
+        without querying every axis sample.
+
+        Each capsule's quick distance is at least its axis's exact distance to the down-sampled
+        points (the samples lie on the axis), which a `CloudDistance` over those points bounds
+        cheaply: only capsules whose bound can still beat the best value found get their
+        samples queried, and those queries stop at the best value.
+        """
+        S = np.asarray(segments, dtype=float)
+        B, C = S.shape[:2]
+        r = np.broadcast_to(np.asarray(radii_m, dtype=float), (C,))
+        # A capsule's samples lie on its axis: the axis's distance to the down-sampled points
+        # bounds its quick distance from below (exact for the nearest axis of all).
+        flat = S.reshape(-1, 2, 3)
+        rk = np.tile(r, B)
+        lb = np.minimum(self._ik_distance().distances(flat[:, 0], flat[:, 1], upto_m, rk, np.zeros(B * C, np.int64)),
+                        upto_m) - rk
+        # The capsules' sample parameters, as `quick_distances` lays them out over all B.
+        L = np.linalg.norm(S[:, :, 1] - S[:, :, 0], axis=-1).max(axis=0)
+        _, t, n = _axis_samples(L, step_m)
+        first = np.cumsum(n) - n
+        clr = np.full(B * C, np.inf)
+        best = np.inf
+        todo = np.array([np.argmin(lb)])    # the most promising capsule sets the first bar
+        while len(todo):
+            k_cfg, k_cap = np.divmod(todo, C)
+            # Samples of each capsule to query: (len(todo), n[cap]) ragged, flattened.
+            own = np.repeat(np.arange(len(todo)), n[k_cap])
+            pos = first[k_cap][own] + np.arange(len(own)) - (np.cumsum(n[k_cap]) - n[k_cap])[own]
+            a, b = S[k_cfg[own], k_cap[own], 0], S[k_cfg[own], k_cap[own], 1]
+            X = a + t[pos][:, None] * (b - a)
+            bound = upto_m if not np.isfinite(best) else min(upto_m, best + float(r.max()) + 1e-9)
+            d, _ = self._ik_tree.query(X, distance_upper_bound=bound)
+            q = np.minimum(np.minimum.reduceat(d, np.cumsum(n[k_cap]) - n[k_cap]), upto_m) if len(d) else d
+            clr[todo] = q - r[k_cap]
+            best = min(best, float(clr[todo].min()))
+            todo = np.nonzero((lb <= best) & ~np.isfinite(clr))[0]
+        per_cfg = clr.reshape(B, C).min(axis=1)
+        return float(per_cfg.min()), int(np.argmin(per_cfg))
+
+    def _ik_distance(self) -> CloudDistance:
+        if self._ik_cd is None:
+            self._ik_cd = CloudDistance(self.ik_points_base, fine_m=0.02)
+        return self._ik_cd
 
     def capsule_clearances(self, segments: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
         """Signed clearance of every capsule: the independent check.
@@ -252,9 +321,38 @@ class Scene:
             self._vnormals = vertex_normals(self.points_base, self.triangles)
         return self._vnormals
 
-    def _cloud_clearances(self, segments: np.ndarray, radii_m: np.ndarray, step_m: float = 0.005,
-                          ball_m: float = 0.0015) -> np.ndarray:
-        """Exact capsule-to-cloud clearances, batched over any number of capsules.
+    def min_clearances(self, segments: np.ndarray, radii_m: np.ndarray, joint: bool = False) -> np.ndarray:
+        """(B,C,2,3) capsule axes -> (B,) smallest signed clearance of each configuration: the
+        same numbers as `capsule_clearances(...).min(axis=-1)` where they are within WATCH_M,
+        a lower bound beyond (a capsule that cannot be its configuration's nearest is skipped).
+
+        joint: only the smallest value over all B must be exact (a whole descent that clears by
+        more than the margin needs no more); the others are lower bounds no smaller than it.
+        """
+        S = np.asarray(segments, dtype=float)
+        B, C = S.shape[:2]
+        if self.triangles is not None or self.normals_base is not None or B == 0:
+            return self.capsule_clearances(S, radii_m).reshape(B, C).min(axis=1) if B else np.zeros(0)
+        r = np.broadcast_to(np.asarray(radii_m, dtype=float), (B, C)).reshape(-1)
+        S = S.reshape(-1, 2, 3)
+        group = np.zeros(B * C, np.int64) if joint else np.repeat(np.arange(B), C)
+        d = self._cloud_distance().distances(S[:, 0], S[:, 1], WATCH_M + r, r, group)
+        return (d - r).reshape(B, C).min(axis=1)
+
+    def _cloud_clearances(self, segments: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+        """Exact capsule-to-cloud clearances within WATCH_M (lower bounds beyond), batched.
+
+        Without normals there is no inside test: the voxel hierarchy gives the exact distances.
+        With normals, the sampled search below also finds axis samples behind the surface.
+        """
+        if self.normals_base is None:
+            return self._cloud_distance().distances(segments[:, 0], segments[:, 1], WATCH_M + radii_m) - radii_m
+        return self._cloud_clearances_sampled(segments, radii_m)
+
+    def _cloud_clearances_sampled(self, segments: np.ndarray, radii_m: np.ndarray, step_m: float = 0.005,
+                                  ball_m: float = 0.0015) -> np.ndarray:
+        """Exact capsule-to-cloud clearances, batched over any number of capsules, with the
+        inside test of a cloud with normals.
 
         The distance from the axis to the cloud is 1-Lipschitz along the axis, so between two
         samples a, b at spacing h it is at least (f(a) + f(b) - h) / 2. Branch and bound: sample
@@ -417,13 +515,12 @@ def voxel_downsample(points: np.ndarray, voxel_m: float, normals: np.ndarray | N
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
-    out = np.zeros((counts.size, 3))
-    np.add.at(out, inv, points)
+    # bincount adds in input order, as np.add.at does (same sums), many times faster.
+    out = np.column_stack([np.bincount(inv, points[:, k], counts.size) for k in range(3)])
     out /= counts[:, None]
     if normals is None:
         return out
-    nrm = np.zeros((counts.size, 3))
-    np.add.at(nrm, inv, normals)
+    nrm = np.column_stack([np.bincount(inv, normals[:, k], counts.size) for k in range(3)])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     return out, nrm
 
