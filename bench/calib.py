@@ -7,7 +7,7 @@ depth-scale recovery, whether the graph's 95 % ellipsoid holds the truth, and th
   .venv/bin/python bench/calib.py            full: 20 seeds x {d435i, hard}, coverage over >= 50 runs
   .venv/bin/python bench/calib.py --quick    a smoke run (or UGRT_BENCH_QUICK=1)
 
-Sessions are cached under /tmp/ugrt-bench-cache/calib/. Times on a shared 2-core machine are noisy.
+Sessions are cached under /tmp/ugrt-bench-cache/calib/ (--cache-dir). Times on a shared 2-core machine are noisy.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ from ugrt.datasets.io import atomic_write_json
 from ugrt.datasets.session import read_session
 from ugrt.robot.transforms import pose_error
 
-CACHE = Path("/tmp/ugrt-bench-cache/calib")
+DEFAULT_CACHE = Path("/tmp/ugrt-bench-cache/calib")
+CACHE = DEFAULT_CACHE
 RESULTS = Path(__file__).resolve().parent / "results" / "calib.json"
 CHI2_6_95 = 12.5916
 METHODS = ("graph",) + CLASSICAL_METHODS
@@ -52,7 +53,8 @@ def make_case(profile: str, seed: int, n_stations: int, small: bool = False) -> 
     tag = f"{profile}_s{seed}_n{n_stations}{'_small' if small else ''}"
     out = CACHE / tag
     if not (out / "done").exists():
-        kw = dict(seed=seed, n_stations=n_stations, n_views=0, noise=profile, mount="eye-in-hand")
+        # a calibration-only session: no scan views, no CT (its own random stream: the rest is unchanged)
+        kw = dict(seed=seed, n_stations=n_stations, n_views=0, noise=profile, mount="eye-in-hand", write_ct=False)
         res = make_phantom(out, PhantomConfig.small(**kw) if small else PhantomConfig(**kw))
         (out / "done").write_text(f"{res.session_dir}\n{res.truth_dir}\n")
     session_dir, truth_dir = (Path(p) for p in (out / "done").read_text().split())
@@ -105,6 +107,13 @@ def run_case(case: Case) -> dict:
     cal = run.calibration
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
     row["mahalanobis2"] = float(xi @ np.linalg.solve(cal.cov_T_flange_cam, xi))
+    # the graph's own information (its Cramer-Rao bound at the solution): per-axis sigmas, and the
+    # RMS error norm they predict, to set the errors against what these stations can give
+    sd = np.sqrt(np.diag(cal.cov_T_flange_cam))
+    row["sigma_rot_deg"], row["sigma_trans_mm"] = np.rad2deg(sd[:3]).tolist(), (sd[3:] * 1e3).tolist()
+    row["crb_trans_rms_mm"] = float(np.linalg.norm(sd[3:]) * 1e3)
+    row["crb_rot_rms_deg"] = float(np.rad2deg(np.linalg.norm(sd[:3])))
+    row["board_scale_sigma"] = cal.extra.get("board_scale_sigma")
     row["depth_scale"] = cal.depth_scale
     row["depth_scale_ref"] = case.depth_scale
     row["depth_scale_err_pct"] = float(100 * abs(cal.depth_scale - case.depth_scale) / case.depth_scale)
@@ -132,6 +141,9 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "runs": len(pr), "methods": table, "best_opencv": best_cv[1],
             "graph_over_best_opencv_trans": table["graph"]["median_trans_mm"] / best_cv[0],
             "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
+            "crb_trans_rms_mm_median": float(np.median([r["crb_trans_rms_mm"] for r in pr])),
+            "crb_rot_rms_deg_median": float(np.median([r["crb_rot_rms_deg"] for r in pr])),
+            "sigma_trans_mm_median": np.median([r["sigma_trans_mm"] for r in pr], axis=0).tolist(),
             "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
             "solve_s_median": float(np.median([r["solve_s"] for r in pr])),
             "solve_s_max": float(np.max([r["solve_s"] for r in pr])),
@@ -152,6 +164,8 @@ def print_tables(summary: dict) -> None:
         for m, t in s["methods"].items():
             print(f"{m:<11} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
         print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
+        print(f"graph's own sigma of T_flange_cam (median over seeds): trans {np.round(s['sigma_trans_mm_median'], 3)} mm "
+              f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm), rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
         print(f"graph solve (classical init + noise pre-solves + solve + marginals), {s['runs']} runs: CPU median "
               f"{s['solve_cpu_s_median']:.3f} s, max {s['solve_cpu_s_max']:.3f} s; wall median {s['solve_s_median']:.3f} s, "
@@ -170,11 +184,15 @@ def main() -> None:
     ap.add_argument("--source", choices=("phantom", "synthetic"), default="phantom",
                     help="phantom world (default) or bare rendered board views (fallback)")
     ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    ap.add_argument("--cache-dir", type=Path, default=DEFAULT_CACHE,
+                    help=f"where phantom sessions are cached (default {DEFAULT_CACHE}); use a new one when the phantom's "
+                         "station set or board changes, the cached sessions are then stale")
     ap.add_argument("--cached-only", action="store_true", help="use only phantom sessions already in the cache")
     ap.add_argument("--coverage-source", choices=("phantom", "synthetic"), default="phantom",
                     help="where the extra coverage runs come from: small phantom sessions or rendered board views")
     a = ap.parse_args()
-    global make_case
+    global make_case, CACHE
+    CACHE = a.cache_dir
     if a.source == "synthetic":
         make_case = make_synthetic_case
     quick = a.quick or bool(os.environ.get("UGRT_BENCH_QUICK"))

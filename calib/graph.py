@@ -82,7 +82,9 @@ class CalibrationGraph:
         self.k_pinhole = np.zeros(4)
         self.init_method = ""
         self.classical: dict[str, ClassicalRun] = {}
-        self.sigma_px = float("nan")
+        self.sigma_px = float("nan")              # corner noise of all images (robust, pooled)
+        self.station_sigma_px: dict[int, float] = {}   # each image's own corner noise, when estimated
+        self.corner_inliers: dict[int, np.ndarray] = {}  # station id -> bool mask over its corners
         self.depth_sigma_scale = float("nan")
         self.flange_sigma_scale = 1.0
 
@@ -127,6 +129,8 @@ class GraphConfig:
     depth_prior_sigma: tuple[float, float] = (0.05, 0.01)   # scale, offset (m): weak, only regularises
     max_iterations: int = 100
     init_method: str = "best"             # or one classical method name
+    per_station_noise: bool = True        # each image's corner sigma from its own residuals (steep, near views are noisier)
+    outlier_sigmas: float | None = 4.0    # drop corners whose residual exceeds this many of their image's sigmas
 
 
 def _keys_for(mount: str) -> tuple[int, int]:
@@ -136,6 +140,46 @@ def _keys_for(mount: str) -> tuple[int, int]:
 def _robust_sigma(r: np.ndarray) -> float:
     """Scale of residuals from their median absolute value (outliers do not inflate it)."""
     return float(1.4826 * np.median(np.abs(r))) if r.size else float("nan")
+
+
+def _corner_noise(cg: CalibrationGraph, observations: list[StationObservation], cfg: GraphConfig,
+                  values: gtsam.Values, sigma_px: float) -> tuple[dict[int, float], dict[int, np.ndarray]]:
+    """Each image's corner sigma and its inlier corners, from the residuals of a solve.
+
+    Corner noise grows with the view's tilt and blur (measured on the phantom: 0.05 px face-on,
+    0.15 px at 55 deg, and single corners 1-3 px off where the refinement window meets a
+    foreshortened marker). One sigma for all images over-weights the noisy ones and under-states
+    the covariance; Huber alone still lets a 30-sigma corner pull. So: the image's robust sigma
+    (its residual rows less the ~6 its own flange pose absorbs), and corners beyond
+    `outlier_sigmas` of it leave the graph. A corner is judged against all of its image's corners,
+    not the kept ones, so it can come back when a later solve explains it.
+    """
+    sig, keep = {}, {}
+    for o in observations:
+        if not o.has_corners or o.station_id not in cg.reprojection:
+            continue
+        kept = cg.corner_inliers.get(o.station_id)
+        # residuals of every corner of the image at `values` (the factor may hold only the kept ones)
+        full = reprojection_factor(cg.mount, FactorKeys(*_factor_keys(cg, cfg, o)), o.T_base_flange,
+                                   cg.k_pinhole, o.points_board, o.pixels, 1.0, None)
+        r = np.asarray(full.unwhitenedError(values)).reshape(-1, 2)
+        inl = np.ones(r.shape[0], bool) if kept is None else kept
+        s_i = sigma_px
+        if cfg.per_station_noise:
+            m = 2 * int(inl.sum())
+            if m > 12:
+                s_i = max(_robust_sigma(r[inl].ravel()) * np.sqrt(m / (m - 6.0)), 0.25 * sigma_px, 1e-3)
+        if cfg.outlier_sigmas is not None:
+            inl = np.linalg.norm(r, axis=1) <= cfg.outlier_sigmas * s_i
+            if inl.sum() < 4:   # an image with (nearly) all corners off is kept whole: Huber limits it
+                inl = np.ones(r.shape[0], bool)
+        sig[o.station_id], keep[o.station_id] = float(s_i), inl
+    return sig, keep
+
+
+def _factor_keys(cg: CalibrationGraph, cfg: GraphConfig, o: StationObservation) -> tuple:
+    return (cg.hand_eye_key, cg.target_key, K.T_BASE_FLANGE(o.station_id) if cfg.refine_flange else None,
+            K.INTRINSICS if cfg.refine_intrinsics else None, K.BOARD_SCALE if cfg.estimate_board_scale else None)
 
 
 def _default_flange_cov(cfg: GraphConfig) -> np.ndarray:
@@ -172,8 +216,11 @@ def _populate(cg: CalibrationGraph, observations: list[StationObservation], cfg:
         kf = K.T_BASE_FLANGE(o.station_id) if cfg.refine_flange else None
         fk = FactorKeys(he, tg, kf, ki, ks)
         if o.has_corners:
+            keep = cg.corner_inliers.get(o.station_id)
+            P, uv = (o.points_board, o.pixels) if keep is None else (o.points_board[keep], o.pixels[keep])
             cg.reprojection[o.station_id] = cg.add_factor(reprojection_factor(
-                mount, fk, o.T_base_flange, cg.k_pinhole, o.points_board, o.pixels, sigma_px, cfg.huber_k))
+                mount, fk, o.T_base_flange, cg.k_pinhole, P, uv, cg.station_sigma_px.get(o.station_id, sigma_px),
+                cfg.huber_k))
         if cfg.use_depth and o.depth is not None and o.depth.depth_m.size:
             cg.depth[o.station_id] = cg.add_factor(depth_factor(
                 mount, fk, K.DEPTH, o.T_base_flange, o.depth.rays_cam, o.depth.depth_m,
@@ -268,6 +315,7 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
         r = np.concatenate([v.ravel() for v in residuals_px(cg, pre.values).values()] or [np.zeros(0)])
         if r.size:
             sigma_px = max(_robust_sigma(r), 1e-3)
+        station_sigma, inliers = _corner_noise(cg, obs, cfg, pre.values, sigma_px)
         d = np.concatenate(list(depth_residuals_sigma(cg, pre.values).values()) or [np.zeros(0)])
         if d.size:
             dscale *= max(_robust_sigma(d), 1e-3)
@@ -277,6 +325,7 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
         cg = new_graph()
         cg.classical = classical
         cg.init_method = start.result.method
+        cg.station_sigma_px, cg.corner_inliers = station_sigma, inliers
         _populate(cg, obs, cfg, sigma_px, dscale, fscale)
         _insert_initial(cg, obs, cfg, X0, W0, pre.values)   # warm start: the previous solve
     cg.flange_sigma_scale = fscale

@@ -287,6 +287,10 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 r = res[o.station_id]
                 row["rms_px"] = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
                 row["max_px"] = float(np.sqrt(np.sum(r ** 2, axis=1)).max())
+            if o.station_id in cg.station_sigma_px:
+                # the image's own corner noise, and the corners the graph set aside as outliers
+                row["corner_sigma_px"] = cg.station_sigma_px[o.station_id]
+                row["corners_dropped"] = int((~cg.corner_inliers[o.station_id]).sum())
             if o.station_id in dres:
                 # back to metres: residuals are in units of each pixel's (scaled) sigma
                 row["depth_rms_m"] = float(np.sqrt(np.mean((dres[o.station_id] * o.depth.sigma_m) ** 2)))

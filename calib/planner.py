@@ -3,10 +3,11 @@
 1. candidate camera poses look at the board from a cone of directions, distances and rolls;
 2. each is reached by the arm's numeric IK within joint limits, and kept if the whole board
    projects inside the image;
-3. the Fisher information of each candidate's reprojection residuals about [hand-eye, target]
-   (the Jacobians of the graph's own factor at the nominal solution) is summed greedily,
-   D-optimally for the hand-eye: each step takes the station that most increases log det of
-   the T_flange_cam information with the board pose marginalised out.
+3. the Fisher information of each candidate's reprojection residuals about [hand-eye, target,
+   board scale] (the Jacobians of the graph's own factor at the nominal solution), with the
+   station's flange pose marginalised under the arm's encoder noise (calib/station_info.py), is
+   summed greedily, D-optimally for the hand-eye: each step takes the station that most
+   increases log det of the T_flange_cam information with the board pose and scale marginalised.
 The predicted sigmas of the plan (and of a random pick of the same size) come from its inverse.
 """
 
@@ -19,7 +20,8 @@ import numpy as np
 from ..robot.ik_numeric import solve_ik
 from ..robot.kinematics import RM65_6F, ArmModel, fk
 from ..robot.transforms import inv_T, make_T, rot_x, rot_z
-from .factors import reprojection_residual
+from .arm_noise import flange_prior_cov
+from .station_info import greedy_d_optimal, hand_eye_cov, station_information
 from .synthetic import camera_poses_around
 from .targets import Target
 
@@ -77,22 +79,13 @@ def default_T_base_board(center_xyz=(0.30, 0.0, -0.05), yaw_rad: float = 0.0,
     return make_T(R, np.asarray(center_xyz, float) - R @ [size_m[0] / 2, size_m[1] / 2, 0.0])
 
 
-def _information(X, W, F, target: Target, k, sigma_px) -> np.ndarray:
-    _, dX, dW, *_ = reprojection_residual("eye-in-hand", X, W, F, k, 1.0, target.corners_board,
-                                          np.zeros((target.corners_board.shape[0], 2)))
-    J = np.concatenate([dX.reshape(-1, 6), dW.reshape(-1, 6)], axis=1)
-    return J.T @ J / sigma_px ** 2
-
-
 def _hand_eye_logdet_info(info: np.ndarray) -> float:
-    """log det of the hand-eye block's information with the board pose marginalised (Schur complement)."""
-    S = info[:6, :6] - info[:6, 6:] @ np.linalg.solve(info[6:, 6:], info[6:, :6])
-    return float(np.linalg.slogdet(S)[1])
+    """log det of the hand-eye information with the board pose and scale marginalised."""
+    return -float(np.linalg.slogdet(hand_eye_cov(info))[1])
 
 
 def _sigmas(info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    C = np.linalg.inv(info + 1e-9 * np.eye(12))
-    sd = np.sqrt(np.diag(C)[:6])
+    sd = np.sqrt(np.diag(hand_eye_cov(info)))
     return np.rad2deg(sd[:3]), sd[3:] * 1e3
 
 
@@ -126,28 +119,20 @@ def plan_stations(target: Target, k_pinhole: np.ndarray, image_size: tuple[int, 
         q_prev = sol.q
         F_q = fk(model, sol.q)
         cands.append(PlannedStation(sol.q, F_q, F_q @ X))
-        infos.append(_information(X, W, F_q, target, k_pinhole, cfg.sigma_px))
+        infos.append(station_information(X, W, F_q, target.corners_board, k_pinhole, cfg.sigma_px,
+                                         flange_prior_cov(model, sol.q, F_q)))
     n = min(cfg.n_stations, len(cands))
     plan = Plan([], np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), len(cands))
     if n < 3:
         plan.notes.append(f"only {len(cands)} reachable candidates with the board in view: move the board closer to the arm")
         return plan
-    info = 1e-6 * np.eye(12)
-    chosen: list[int] = []
-    for _ in range(n):
-        best, best_val = -1, -np.inf
-        for i, I in enumerate(infos):
-            if i in chosen:
-                continue
-            val = _hand_eye_logdet_info(info + I)
-            if val > best_val:
-                best, best_val = i, val
-        chosen.append(best)
-        info = info + infos[best]
+    ridge = 1e-6 * np.eye(infos[0].shape[0])
+    chosen = greedy_d_optimal(infos, n, ridge)
+    info = ridge + sum(infos[i] for i in chosen)
     plan.stations = [cands[i] for i in chosen]
     plan.sigma_rot_deg, plan.sigma_trans_mm = _sigmas(info)
     pick = rng.choice(len(cands), n, replace=False)
-    info_random = 1e-6 * np.eye(12) + sum(infos[i] for i in pick)
+    info_random = ridge + sum(infos[i] for i in pick)
     plan.random_sigma_rot_deg, plan.random_sigma_trans_mm = _sigmas(info_random)
     plan.logdet_info = _hand_eye_logdet_info(info)
     plan.random_logdet_info = _hand_eye_logdet_info(info_random)

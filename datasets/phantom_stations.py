@@ -6,9 +6,10 @@ no link origin or link midpoint comes within 3 cm of the skin or the couch, and 
 view is in view (the whole board inside the image with a 15 px margin; the region's centre
 visible and not occluded). Nothing is assumed reachable: a candidate that fails is redrawn.
 
-Calibration stations tilt the view by 10-40 deg from the board normal with evenly spread
-azimuths and a roll of up to +-35 deg about the optical axis, so the relative rotations span
-two axes by well over 30 deg (`rotation_spread_deg` checks it).
+Calibration stations are what `ugrt calib plan` would propose: from a pool of reachable views
+(0.25-0.70 m, tilted 5-60 deg from the board normal, rolled up to +-90 deg, aimed anywhere on
+the board's inner half, squares imaged >= 18 px) the D-optimal subset for T_flange_cam, arm
+noise included, so the relative rotations span all three axes (`rotation_spread_deg` checks it).
 """
 
 from __future__ import annotations
@@ -19,12 +20,18 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..robot.ik_numeric import solve_ik
+from ..robot.analytic_ik import ik_all
 from ..robot.kinematics import RM65_6F, ArmModel, fk, link_frames
 from ..robot.transforms import apply_T, inv_T, look_at, make_T
 from ..robot.errors import DegenerateError
 from .phantom_board import BoardPlate
 from .session import StreamIntrinsics
+
+CALIB_DISTANCE_M = (0.25, 0.70)   # camera to aim point, calibration stations
+CALIB_TILT_DEG = (5.0, 60.0)       # view axis from the board normal
+CALIB_ROLL_DEG = 90.0              # about the optical axis, off the board's long side
+CALIB_MIN_SQUARE_PX = 18.0         # shortest imaged square side: below it ArUco loses markers (tilted, far views)
+SELECTION_SIGMA_PX = 0.1   # a-priori corner noise for the station choice (the phantom's corners reach ~0.08 px)
 
 # elbow-up, wrist-down configurations that face the couch in front of the arm (+x)
 IK_SEEDS = np.array([
@@ -61,12 +68,31 @@ class Placement:
 
 
 def reach(model: ArmModel, T_base_flange: np.ndarray, obstacles: Obstacles, prev: np.ndarray | None,
-          extra_points_base: np.ndarray | None = None) -> np.ndarray | None:
-    seeds = IK_SEEDS if prev is None else np.vstack([prev, IK_SEEDS])
-    sol = solve_ik(model, T_base_flange, seeds)
-    if not sol.success or not obstacles.arm_clear(model, sol.q, extra_points_base):
+          extra_points_base: np.ndarray | None = None, margin_rad: float = np.radians(2.0)) -> np.ndarray | None:
+    """Joints that put the flange at the pose within the limits (less `margin_rad`) and keep clear of
+    the obstacles, or None: of the closed-form branches, the first clear one in order of distance
+    from the previous station's joints (else from the preferred postures, IK_SEEDS).
+
+    Closed form, not iterations: a station pool asks this thousands of times."""
+    Q, valid = ik_all(model, T_base_flange)
+    Q = Q[valid]
+    if len(Q) == 0:
         return None
-    return sol.q
+    refs = IK_SEEDS if prev is None else np.atleast_2d(prev)
+    lo, hi = model.lower_rad + margin_rad, model.upper_rad - margin_rad
+    # a joint with more than a turn of range may take the turn nearest the reference
+    wide = hi - lo > 2 * np.pi
+    Q = np.repeat(Q[:, None], len(refs), axis=1)                       # (B, R, 6)
+    Q[..., wide] += 2 * np.pi * np.round((refs[None, :, wide] - Q[..., wide]) / (2 * np.pi))
+    Q = Q.reshape(-1, 6)
+    dist = np.linalg.norm(Q - np.tile(refs, (len(Q) // len(refs), 1)), axis=1)
+    ok = np.all((Q >= lo) & (Q <= hi), axis=1)
+    for i in np.argsort(np.where(ok, dist, np.inf)):
+        if not ok[i]:
+            break
+        if obstacles.arm_clear(model, Q[i], extra_points_base):
+            return Q[i].copy()
+    return None
 
 
 def project(intr: StreamIntrinsics, T_base_cam: np.ndarray, points_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -81,11 +107,23 @@ def in_view(intr: StreamIntrinsics, T_base_cam: np.ndarray, points_base: np.ndar
                 and np.all(uv[:, 1] >= margin_px) and np.all(uv[:, 1] <= intr.height - 1 - margin_px))
 
 
+def min_square_px(intr: StreamIntrinsics, T_base_cam: np.ndarray, board: BoardPlate) -> float:
+    """Shortest side (px) of any imaged board square: how small the markers get in this view."""
+    sx, sy = board.spec.squares
+    g = np.stack(np.meshgrid(np.arange(sx + 1), np.arange(sy + 1)), -1).reshape(-1, 2) * board.spec.square_m
+    uv, _ = project(intr, T_base_cam, apply_T(board.T_base_board, np.c_[g * board.print_scale, np.zeros(len(g))]))
+    uv = uv.reshape(sy + 1, sx + 1, 2)
+    return float(min(np.linalg.norm(np.diff(uv, axis=1), axis=-1).min(), np.linalg.norm(np.diff(uv, axis=0), axis=-1).min()))
+
+
 def _tilted(normal: np.ndarray, tilt_rad: float, azimuth_rad: float) -> np.ndarray:
+    """`normal` tilted by `tilt_rad` towards the azimuth `azimuth_rad` about it (Rodrigues: both
+    rotation axes are perpendicular to the vector they turn, so each is cos + sin of a cross)."""
     n = normal / np.linalg.norm(normal)
     a = np.cross(n, [0.0, 0.0, 1.0]) if abs(n[2]) < 0.9 else np.cross(n, [1.0, 0.0, 0.0])
-    a = Rotation.from_rotvec(n * azimuth_rad).apply(a / np.linalg.norm(a))
-    return Rotation.from_rotvec(a * tilt_rad).apply(n)
+    a /= np.linalg.norm(a)
+    a = a * np.cos(azimuth_rad) + np.cross(n, a) * np.sin(azimuth_rad)
+    return n * np.cos(tilt_rad) + np.cross(a, n) * np.sin(tilt_rad)
 
 
 def _with_roll(T: np.ndarray, roll_rad: float) -> np.ndarray:
@@ -94,46 +132,60 @@ def _with_roll(T: np.ndarray, roll_rad: float) -> np.ndarray:
 
 def calib_stations_eye_in_hand(n: int, rng: np.random.Generator, intr: StreamIntrinsics, board: BoardPlate,
                                T_flange_cam: np.ndarray, obstacles: Obstacles, model: ArmModel = RM65_6F,
-                               max_tries: int = 4000, visible: callable | None = None) -> list[Placement]:
-    """Camera on the flange looks at the board on its stand from 0.33-0.46 m.
+                               max_tries: int = 4000, visible: callable | None = None,
+                               pool_factor: int = 8) -> list[Placement]:
+    """Camera on the flange looks at the board on its stand; the stations a planner would pick.
+
+    A pool of `pool_factor * n` reachable views (CALIB_DISTANCE_M from the aim point, CALIB_TILT_DEG
+    from the board normal, rolled up to CALIB_ROLL_DEG about the optical axis off the board's long
+    side, aimed anywhere on the inner half of the board, squares imaged >= CALIB_MIN_SQUARE_PX) is
+    drawn first; then n of them are chosen greedily,
+    D-optimally for T_flange_cam with the board pose, the board scale and each station's flange
+    pose (under the arm's a-priori noise) marginalised, as `ugrt calib plan` does: the hand-eye's
+    translation along the optical axis trades off against the board scale unless the distances
+    and aim points vary, and only rotations between stations separate its translation.
 
     `visible(T_base_cam, points_base)` (optional) says whether the body leaves those board points
     in sight: the board sits low beside the body, and a tilted view can look across the body."""
-    centre = apply_T(board.T_base_board, np.r_[np.array(board.size_m) / 2 * board.print_scale, 0.0][None])[0]
+    from ..calib.arm_noise import flange_prior_cov   # lazy: the selection criterion is the calibration's own
+    from ..calib.station_info import greedy_d_optimal, station_information
+    w, h = np.array(board.size_m) * board.print_scale
     face = -board.T_base_board[:3, 2]  # the printed face looks along -z_board
     outline = apply_T(board.T_base_board, board.outline_board())
-    w, h = np.array(board.size_m) * board.print_scale
     probe_points = apply_T(board.T_base_board, np.array([[u * w, v * h, 0.0] for u in (0.05, 0.5, 0.95)
                                                            for v in (0.05, 0.5, 0.95)]))
-    out: list[Placement] = []
+    corners = board.corners_board()
+    k = np.array([intr.fx, intr.fy, intr.cx, intr.cy])
+    pool: list[Placement] = []
+    infos: list[np.ndarray] = []
     prev = None
-    tries = last_ok = 0
-    while len(out) < n:
+    n_pool = max(n, pool_factor * n)
+    tries = 0
+    while len(pool) < n_pool:
         tries += 1
-        if tries > max_tries:
-            raise DegenerateError(f"phantom: only {len(out)} of {n} calibration stations reachable with the board in view")
-        k = len(out)
-        fails = tries - 1 - last_ok
-        if fails < 40:  # stratified azimuth and tilt (10-40 deg); where that is unreachable, anything
-            az = 2 * np.pi * (k * 0.618034 % 1.0) + rng.uniform(-0.2, 0.2)
-            tilt = np.radians(10.0 + 30.0 * ((k * 0.381966 + rng.uniform(0, 0.15)) % 1.0))
-        else:
-            az, tilt = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(10.0, 40.0))
-        eye = centre + rng.uniform(0.33, 0.46) * _tilted(face, tilt, az)
-        T_base_cam = look_at(eye, centre + rng.uniform(-0.02, 0.02, 3), up=(0.0, 0.0, 1.0))
-        # roll so the board's long side runs along the image's, then up to +-35 deg off it
+        if tries > max_tries * pool_factor:
+            if len(pool) >= n:
+                break
+            raise DegenerateError(f"phantom: only {len(pool)} of {n} calibration stations reachable with the board in view")
+        az, tilt = rng.uniform(0, 2 * np.pi), np.arccos(rng.uniform(np.cos(np.radians(CALIB_TILT_DEG[1])), np.cos(np.radians(CALIB_TILT_DEG[0]))))
+        aim = apply_T(board.T_base_board, np.array([[rng.uniform(0.25, 0.75) * w, rng.uniform(0.25, 0.75) * h, 0.0]]))[0]
+        eye = aim + rng.uniform(*CALIB_DISTANCE_M) * _tilted(face, tilt, az)
+        T_base_cam = look_at(eye, aim, up=(0.0, 0.0, 1.0))
+        # roll so the board's long side runs along the image's, then up to +-90 deg off it
         x_in_cam = T_base_cam[:3, :3].T @ board.T_base_board[:3, 0]
-        T_base_cam = _with_roll(T_base_cam, np.arctan2(x_in_cam[1], x_in_cam[0]) + np.radians(rng.uniform(-35.0, 35.0)))
-        if not in_view(intr, T_base_cam, outline):
+        T_base_cam = _with_roll(T_base_cam, np.arctan2(x_in_cam[1], x_in_cam[0]) + np.radians(rng.uniform(-CALIB_ROLL_DEG, CALIB_ROLL_DEG)))
+        if not in_view(intr, T_base_cam, outline) or min_square_px(intr, T_base_cam, board) < CALIB_MIN_SQUARE_PX:
             continue
         T_base_flange = T_base_cam @ inv_T(T_flange_cam)
         q = reach(model, T_base_flange, obstacles, prev, T_base_cam[:3, 3])
         if q is None or (visible is not None and not visible(T_base_cam, probe_points)):
             continue
         prev = q
-        last_ok = tries
-        out.append(Placement(q, fk(model, q), fk(model, q) @ T_flange_cam))
-    return out
+        F = fk(model, q)
+        pool.append(Placement(q, F, F @ T_flange_cam))
+        infos.append(station_information(T_flange_cam, board.T_base_board, F, corners, k, SELECTION_SIGMA_PX,
+                                         flange_prior_cov(model, q, F)))
+    return [pool[i] for i in greedy_d_optimal(infos, n)]
 
 
 def calib_stations_eye_to_hand(n: int, rng: np.random.Generator, intr: StreamIntrinsics, board: BoardPlate,

@@ -301,7 +301,7 @@ class Scene:
         Open3D happens to name may face away from the query, so the sign comes from the vertex
         normals interpolated there, which point out of every face around the edge or vertex.
         """
-        import open3d as o3d
+        from ..registration._o3d import o3d   # Open3D without its dash viewer
         flat = X.reshape(-1, 3)
         ans = self._scene().compute_closest_points(o3d.core.Tensor(flat.astype(np.float32)), nthreads=1)
         closest = ans["points"].numpy().astype(float)
@@ -465,7 +465,7 @@ class Scene:
 
     def _scene(self):
         if self._raycast is None:
-            import open3d as o3d
+            from ..registration._o3d import o3d   # Open3D without its dash viewer
             s = o3d.t.geometry.RaycastingScene()
             s.add_triangles(o3d.core.Tensor(self.points_base.astype(np.float32)),
                             o3d.core.Tensor(self.triangles.astype(np.uint32)))
@@ -563,7 +563,7 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> tuple[np.ndar
 
 def load_scene(path: Path | str, ik_voxel_m: float = 0.01) -> Scene:
     """A PLY in the base frame: a triangle mesh, or a point cloud (normals used when present)."""
-    import open3d as o3d
+    from ..registration._o3d import o3d   # Open3D without its dash viewer
     path = Path(path)
     if not path.is_file():
         raise FormatError(path, None, "scene file not found")

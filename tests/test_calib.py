@@ -313,3 +313,71 @@ def test_planner_proposes_reachable_informative_stations():
         assert np.allclose(fk(RM65_6F, s.joints_rad), s.T_base_flange, atol=1e-9)
     assert check_observability([s.T_base_flange for s in p.stations]).ok
     assert p.logdet_info > p.random_logdet_info
+
+
+def test_station_information_marginalises_the_flange_pose():
+    """Woodbury form equals the dense J^T (s^2 I + J_F P J_F^T)^-1 J, and arm noise only removes information."""
+    from ugrt.calib.factors import reprojection_residual
+    from ugrt.calib.station_info import greedy_d_optimal, hand_eye_cov, station_information
+    t, X, W, obs = _world("eye-in-hand", 6, 3, 0.0)
+    P = np.diag([np.deg2rad(0.01) ** 2] * 3 + [(0.05e-3) ** 2] * 3)
+    infos = []
+    for o in obs:
+        I0 = station_information(X, W, o.T_base_flange, t.corners_board, KP, 0.2)
+        I1 = station_information(X, W, o.T_base_flange, t.corners_board, KP, 0.2, P)
+        _, dX, dW, dF, _, dS = reprojection_residual("eye-in-hand", X, W, o.T_base_flange, KP, 1.0, t.corners_board,
+                                                     np.zeros((40, 2)))
+        J = np.concatenate([dX.reshape(80, 6), dW.reshape(80, 6), dS.reshape(80, 1)], axis=1)
+        JF = dF.reshape(80, 6)
+        dense = J.T @ np.linalg.solve(0.2 ** 2 * np.eye(80) + JF @ P @ JF.T, J)
+        assert np.allclose(I1, dense, rtol=1e-6, atol=1e-6 * np.abs(dense).max())
+        assert np.linalg.eigvalsh(I0 - I1).min() > -1e-6 * np.abs(I0).max()
+        infos.append(I1)
+    chosen = greedy_d_optimal(infos, 4)
+    assert len(set(chosen)) == 4
+    # the greedy pick is at least as good as the first four stations
+    logdet = lambda ids: np.linalg.slogdet(hand_eye_cov(1e-6 * np.eye(13) + sum(infos[i] for i in ids)))[1]
+    assert logdet(chosen) <= logdet([0, 1, 2, 3]) + 1e-9
+
+
+def test_graph_weighs_each_image_by_its_noise_and_drops_outlier_corners():
+    """Images with 0.1 px and 0.5 px corner noise, a few corners 4 px off: each image's sigma is
+    recovered, the bad corners leave the graph, and the hand-eye is closer than with one sigma and Huber."""
+    err_new, err_old = [], []
+    for seed in range(3):
+        t, X, W, obs = _world("eye-in-hand", 14, 200 + seed, 0.0)
+        rng = np.random.default_rng(seed)
+        sig_true, bad = {}, {}
+        for o in obs:
+            s = 0.1 if o.station_id % 2 == 0 else 0.5
+            o.pixels = o.pixels + rng.normal(0, s, o.pixels.shape)
+            sig_true[o.station_id] = s
+            if o.station_id % 3 == 0:
+                idx = rng.choice(40, 2, replace=False)
+                o.pixels[idx] += 4.0 * rng.choice([-1, 1], (2, 2))
+                bad[o.station_id] = idx
+            o.T_cam_board = board_pose_pnp(t.corners_board, o.pixels, KM, np.zeros(5))
+        base = dict(refine_flange=False, refine_intrinsics=False)
+        cg = build_calibration_graph(obs, KP, t, "eye-in-hand", GraphConfig(**base))
+        sol = cg.optimize()
+        for sid, s in sig_true.items():
+            assert abs(cg.station_sigma_px[sid] / s - 1) < 0.35, (sid, cg.station_sigma_px[sid], s)
+        for sid, idx in bad.items():
+            assert not cg.corner_inliers[sid][idx].any()
+        assert np.mean([m.sum() for m in cg.corner_inliers.values()]) > 38.0 - 2.0   # few good corners dropped
+        err_new.append(pose_error(sol.pose(K.T_FLANGE_CAM), X)[1])
+        old = build_calibration_graph(obs, KP, t, "eye-in-hand",
+                                      GraphConfig(per_station_noise=False, outlier_sigmas=None, **base),
+                                      classical=cg.classical)
+        err_old.append(pose_error(old.optimize().pose(K.T_FLANGE_CAM), X)[1])
+    assert np.mean(err_new) < np.mean(err_old)
+
+
+def test_calibration_reports_each_images_noise_and_dropped_corners(eih_session):
+    root, _ = eih_session
+    cal = calibrate_session(read_session(root), "graph").calibration
+    rows = cal.per_station
+    assert rows and all(r["corner_sigma_px"] > 0 and r["corners_dropped"] >= 0 for r in rows)
+    # the images' own sigmas scatter around the pooled one (same renderer, varying views)
+    pooled = cal.extra["noise"]["corner_sigma_px"]
+    assert 0.3 < np.median([r["corner_sigma_px"] for r in rows]) / pooled < 3.0

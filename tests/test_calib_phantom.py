@@ -33,11 +33,35 @@ def test_ideal_phantom_recovered_almost_exactly(ideal_phantom):
     cal = run.calibration
     dr, dt = pose_error(cal.T_flange_cam, truth.T_flange_cam)
     # ideal = no image, depth or encoder noise; what is left is the detector's sub-pixel error
-    # (~0.09 px) through 10 stations: the graph's own sigma is ~0.01 deg / 0.03 mm
-    assert np.rad2deg(dr) < 0.03 and dt < 0.1e-3
+    # (~0.1 px) through 10 stations: the graph's own sigma is ~0.01 deg and 0.03 mm across the
+    # optical axis, ~0.07 mm along it (the board's print scale is an unknown: 0.015 % at 0.4 m)
+    assert np.rad2deg(dr) < 0.03 and dt < 0.15e-3
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(truth.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
+    sd = np.sqrt(np.diag(cal.cov_T_flange_cam))
+    assert sd[3:5].max() < 0.05e-3 and np.all(np.abs(xi) < 4 * sd)     # exact up to its own sigma
     assert ellipsoid_mahalanobis2(cal.cov_T_flange_cam, xi) < 22.5      # chi2(6) at 99.9 %
     assert abs(cal.depth_scale * truth.depth_scale - 1.0) < 5e-4         # phantom: measured = scale * true
     best_classical = min(pose_error(m.T_hand_eye, truth.T_flange_cam)[1] for m in run.methods[1:] if m.T_hand_eye is not None)
     assert dt < best_classical
     assert cal.rms_px < 0.3 and len(cal.stations_used) == 10
+
+
+def test_phantom_stations_are_informative(ideal_phantom):
+    """The phantom records the stations a planner would pick (D-optimal from a pool, arm noise
+    included): even 10 of them predict a hand-eye sigma under 0.02 deg and 0.2 mm per axis. The
+    earlier station set (tilts 10-40 deg, rolls +-35 deg, one distance band, always aimed at the
+    board centre) predicted 0.021-0.024 deg and 0.23-0.37 mm along the optical axis for 10 stations
+    (phantom seeds 0-2, d435i), failing both bounds."""
+    from ugrt.calib.arm_noise import flange_prior_cov
+    from ugrt.calib.station_info import hand_eye_cov, station_information
+    from ugrt.calib.targets import make_target
+    from ugrt.robot.kinematics import RM65_6F
+    session_dir, truth = ideal_phantom
+    s = read_session(session_dir)
+    k = np.array([s.intrinsics.color.fx, s.intrinsics.color.fy, s.intrinsics.color.cx, s.intrinsics.color.cy])
+    corners = make_target(s.board).corners_board
+    infos = [station_information(truth.T_flange_cam, truth.T_base_board, F, corners, k, 0.1, flange_prior_cov(RM65_6F, q, F))
+             for F, q in zip(truth.stations_T_base_flange, truth.extra["stations_joints_rad"])]
+    C = hand_eye_cov(sum(infos))
+    sd = np.sqrt(np.diag(C))
+    assert np.rad2deg(sd[:3]).max() < 0.02 and sd[3:].max() < 0.2e-3

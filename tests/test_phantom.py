@@ -57,13 +57,14 @@ def test_charuco_corners_match_projected_truth(world):
     errs, n_detected = [], 0
     for i, st in enumerate(s.stations):
         corners, ids, _, _ = detector.detectBoard(s.load_color(st.color))
-        if ids is None:
-            continue
+        # The whole board is in view at every station, but the stations are the informative
+        # steep ones (40-60 deg from the board normal), where foreshortened markers drop out.
+        assert ids is not None and len(ids) >= 0.6 * len(obj)
         n_detected += len(ids)
         T_cam_board = inv_T(t.stations_T_base_flange[i] @ t.T_flange_cam) @ t.T_base_board
         uv, _ = cv2.projectPoints(apply_T(T_cam_board, obj), np.zeros(3), np.zeros(3), intr.K, intr.coeffs)
         errs.append(np.linalg.norm(corners.reshape(-1, 2) - uv.reshape(-1, 2)[ids.ravel()], axis=1))
-    assert n_detected >= 0.9 * len(s.stations) * len(obj)  # the board is fully in view at every station
+    assert n_detected >= 0.8 * len(s.stations) * len(obj)
     assert np.median(np.concatenate(errs)) < 0.3
 
 

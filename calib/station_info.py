@@ -1,0 +1,56 @@
+"""How much one calibration station tells about the hand-eye: its Fisher information, arm noise included.
+
+The reprojection factor's own Jacobians at a nominal solution give the corners' information about
+[T_flange_cam, T_base_board, board scale] (13 unknowns, tangent [rot, trans] as the graph's).
+The station's flange pose is an unknown too, under the arm's prior P; marginalising it gives
+    I = J^T (sigma^2 I + J_F P J_F^T)^-1 J,
+so a station whose information the arm's own noise would swamp counts for little (corners alone
+would credit a near-duplicate view with the full corner information). Woodbury keeps it 6 x 6.
+Used by the greedy D-optimal choice of stations (`ugrt calib plan`, the phantom's station set).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .factors import reprojection_residual
+
+N_UNKNOWNS = 13   # hand-eye 6, target 6, board scale 1
+
+
+def station_information(X: np.ndarray, W: np.ndarray, F: np.ndarray, points_board: np.ndarray, k_pinhole: np.ndarray,
+                        sigma_px: float, flange_cov6: np.ndarray | None = None) -> np.ndarray:
+    """(13, 13) information of one eye-in-hand image about [X, W, board scale], flange pose marginalised."""
+    P = np.asarray(points_board, float)
+    _, dX, dW, dF, _, dS = reprojection_residual("eye-in-hand", X, W, F, k_pinhole, 1.0, P, np.zeros((P.shape[0], 2)))
+    m = 2 * P.shape[0]
+    J = np.concatenate([dX.reshape(m, 6), dW.reshape(m, 6), dS.reshape(m, 1)], axis=1) / sigma_px
+    info = J.T @ J
+    if flange_cov6 is None:
+        return info
+    JF = dF.reshape(m, 6) / sigma_px
+    B = J.T @ JF
+    return info - B @ np.linalg.solve(np.linalg.inv(flange_cov6) + JF.T @ JF, B.T)
+
+
+def hand_eye_cov(info: np.ndarray) -> np.ndarray:
+    """6x6 covariance of the hand-eye with the target pose and the board scale marginalised."""
+    return np.linalg.inv(info)[:6, :6]
+
+
+def greedy_d_optimal(infos: list[np.ndarray], n: int, prior: np.ndarray | None = None) -> list[int]:
+    """Indices of n stations, each step the one that most lowers log det of the hand-eye covariance.
+
+    `prior` (default: a tiny ridge, so the first steps are defined) is added to the sum; it is
+    far below any station's information, so it does not steer the choice.
+    """
+    info = 1e-6 * np.eye(infos[0].shape[0]) if prior is None else np.asarray(prior, float).copy()
+    chosen: list[int] = []
+    free = list(range(len(infos)))
+    for _ in range(min(n, len(infos))):
+        vals = [np.linalg.slogdet(hand_eye_cov(info + infos[i]))[1] for i in free]
+        best = free[int(np.argmin(vals))]
+        chosen.append(best)
+        free.remove(best)
+        info = info + infos[best]
+    return chosen
