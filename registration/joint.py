@@ -45,6 +45,9 @@ class JointConfig:
     sigma_m: float = 0.0007              # a-priori point-to-plane noise; re-estimated from residuals
     huber_k: float = 2.5                 # in sigmas, per row (Scalar reweighting)
     estimate_noise: bool = True
+    # The residuals' spread misses the errors every view shares (depth scale, hand-eye): the floor
+    # stands for them. At 0.02 mm the hard profile's 95 % ellipsoids held only 84 % of targets.
+    sigma_floor_m: float = 2e-4
     max_iterations: int = 50
     # Residuals of neighbouring points are correlated (CT surface, smoothed depth): one independent
     # patch per `patch_m` square (the factors' sigma is widened by sqrt(points / patches)).
@@ -230,7 +233,7 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
                                   "skin: the coarse registration did not bring the surfaces together")
         if cfg.estimate_noise and res_all:
             r = np.concatenate(res_all)
-            sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 2e-4)
+            sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), cfg.sigma_floor_m)
         sol = cg.optimize(cfg.max_iterations)
         if e0 is None:
             e0 = sol.error_initial
