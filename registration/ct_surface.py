@@ -368,10 +368,8 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
             _, i = tree.query(m.lps_m)
             model.targets.append(CTTarget(m.name, np.asarray(m.lps_m, float), vnormals[i], "markups"))
     elif model.skin_above_tumour_ct is not None:
-        p = model.skin_above_tumour_ct
-        if p is not None:
-            _, i = tree.query(p)
-            model.targets.append(CTTarget("above-tumour", p, vnormals[i], "above-tumour"))
+        _, i = tree.query(model.skin_above_tumour_ct)
+        model.targets.append(CTTarget("above-tumour", model.skin_above_tumour_ct, vnormals[i], "above-tumour"))
     return model
 
 
