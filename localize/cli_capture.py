@@ -12,9 +12,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from ..robot.errors import UgrtError
 from .cli_app import calib_app, console, scan_app
-from .capture import CaptureConfig, CaptureResult, capture_calibration, capture_scan, read_joint_plan
-from .realsense import RealSenseCamera
-from .recording import import_recording, poses_path_for, read_poses, session_to_recording
+
+# The capture, camera and recording modules (kinematics, scipy, pyrealsense2) load inside the
+# commands: importing them here would cost every `ugrt` command ~0.5 s of start-up.
 
 
 def _progress() -> Progress:
@@ -22,7 +22,9 @@ def _progress() -> Progress:
                     console=console, transient=False)
 
 
-def _camera(camera: Optional[str], recording: Optional[Path]) -> RealSenseCamera:
+def _camera(camera: Optional[str], recording: Optional[Path]) -> "RealSenseCamera":
+    from .realsense import RealSenseCamera
+
     if camera and recording:
         raise UgrtError("give --camera SERIAL or --recording FILE, not both")
     return RealSenseCamera(serial=camera, recording=recording)
@@ -30,6 +32,9 @@ def _camera(camera: Optional[str], recording: Optional[Path]) -> RealSenseCamera
 
 def _plan(plan_file: Optional[Path], recording: Optional[Path], flag: str) -> tuple[np.ndarray, list[int] | None]:
     """Joints from the plan file, else from the recording's poses sidecar (with its frame counts)."""
+    from .capture import read_joint_plan
+    from .recording import poses_path_for, read_poses
+
     if plan_file is not None:
         return read_joint_plan(plan_file), None
     if recording is not None and poses_path_for(recording).is_file():
@@ -46,7 +51,7 @@ def _connect(robot: str):
     return RealmanArm.connect(robot)
 
 
-def _report(res: CaptureResult, what: str) -> None:
+def _report(res: "CaptureResult", what: str) -> None:
     console.print(f"{what}: captured {len(res.captured)}, already there {len(res.resumed)} -> {res.session_dir}",
                   soft_wrap=True)
     for w in res.warnings:
@@ -63,6 +68,8 @@ def calib_capture(
     speed: float = typer.Option(0.2, "--speed", min=0.01, max=1.0, help="fraction of the arm's top speed"),
 ) -> None:
     """Drive the arm through the calibration stations and take an RGBD frame at each."""
+    from .capture import CaptureConfig, capture_calibration
+
     plan, _ = _plan(stations, recording, "--stations")
     cam = _camera(camera, recording)
     with _connect(robot) as arm, cam, _progress() as bar:
@@ -83,6 +90,9 @@ def scan_capture(
     speed: float = typer.Option(0.2, "--speed", min=0.01, max=1.0, help="fraction of the arm's top speed"),
 ) -> None:
     """Drive the arm through the scan views and record a burst of RGBD frames at each."""
+    from .capture import CaptureConfig, capture_scan
+    from .recording import poses_path_for
+
     plan, counts = _plan(views, recording, "--views")
     if frames is None and counts:
         if len(set(counts)) != 1:
@@ -105,6 +115,8 @@ def scan_import(
     frames_per_view: Optional[int] = typer.Option(None, "--frames-per-view", min=1, help="overrides the pose file's counts"),
 ) -> None:
     """Read a RealSense recording into the session format (scan views with their arm poses)."""
+    from .recording import import_recording
+
     res = import_recording(recording, session, poses=poses, frames_per_view=frames_per_view)
     s = res.session
     n = sum(len(v.frames) for v in s.views)
@@ -122,5 +134,7 @@ def scan_export(
     calib: bool = typer.Option(False, "--calib", help="the calibration stations instead of the scan views"),
 ) -> None:
     """Write a session's scan bursts (or calibration images) as a RealSense recording + NAME.poses.jsonl."""
+    from .recording import session_to_recording
+
     rec, poses = session_to_recording(session, recording, part="calib" if calib else "scan")
     console.print(f"wrote {rec} and {poses}", soft_wrap=True)
