@@ -214,3 +214,25 @@ def test_cli_check_and_clear_errors(world, tmp_path):
     with pytest.raises(Exception, match="noise profile"):
         bad(tmp_path / "x", PhantomConfig.small(noise="loud"))
     assert not (tmp_path / "x").exists()
+
+
+def test_station_reach_is_exact_in_limits_clear_and_nearest_the_previous_station():
+    from ugrt.datasets.phantom_stations import Obstacles, reach
+    from ugrt.robot.kinematics import RM65_6F, fk
+
+    rng = np.random.default_rng(4)
+    free = Obstacles(inside=lambda p: np.zeros(len(p), bool))
+    margin = np.radians(2.0)
+    for q_true in RM65_6F.random_configurations(20, rng, 0.3):
+        T = fk(RM65_6F, q_true)
+        q = reach(RM65_6F, T, free, prev=q_true + 0.01)
+        assert q is not None
+        np.testing.assert_allclose(fk(RM65_6F, q), T, atol=1e-9)
+        assert np.all(q >= RM65_6F.lower_rad + margin) and np.all(q <= RM65_6F.upper_rad - margin)
+        np.testing.assert_allclose(q, q_true, atol=1e-6)    # the branch (and turn) nearest the previous joints
+    far = np.eye(4)
+    far[:3, 3] = [2.0, 0.0, 0.3]
+    assert reach(RM65_6F, far, free, prev=None) is None     # beyond the arm's reach
+    q0 = RM65_6F.random_configurations(1, rng, 0.3)[0]
+    blocked = Obstacles(inside=lambda p: np.ones(len(p), bool))
+    assert reach(RM65_6F, fk(RM65_6F, q0), blocked, prev=q0) is None   # no branch keeps clear
