@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..calib.result import Calibration
 from ..datasets.markups import read_markups
@@ -146,11 +147,12 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     if not cts:
         raise DegenerateError("no skin targets: give --targets MARKUPS, or a CT with a tumour label")
     R_bc = reg.T_base_ct[:3, :3]
+    tree = cKDTree(reg.body_cloud_base)     # one search tree for every target's scan normal
     for t in cts:
         p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, t.ct_m, cov_ct)
         n_ct = _ct_normal(reg.ct_model, t.ct_m)
         n_ct_base = R_bc @ n_ct
-        n_scan = estimate_normals(reg.body_cloud_base, p[None], method="hybrid")[0]
+        n_scan = estimate_normals(reg.body_cloud_base, p[None], method="hybrid", tree=tree)[0]
         # A plane fit has no sign; the registered CT says which side is outside (a flank can face
         # away from the mean camera position, so the viewpoint cannot).
         n_scan = n_scan if n_scan @ n_ct_base >= 0 else -n_scan

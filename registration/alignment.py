@@ -86,7 +86,8 @@ def _fpfh(pc, radius: float):
     """Open3D's FPFH feature of an open3d PointCloud with normals (the paper's coarse step)."""
     from ._o3d import o3d
 
-    return o3d.pipelines.registration.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=100))
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=100)
+    return o3d.pipelines.registration.compute_fpfh_feature(pc, search)
 
 
 def _with_normals(points: np.ndarray, radius: float, normals: np.ndarray | None = None, towards=None):
@@ -123,9 +124,10 @@ def _ct_clouds(ct: CTModel, cfg: AlignConfig) -> dict:
     return cache
 
 
-def prepare_ct(ct: CTModel, cfg: AlignConfig | None = None) -> None:
-    """Compute (and cache on the model) the CT clouds and features alignment uses."""
-    _ct_clouds(ct, cfg or AlignConfig())
+def prepare_ct(ct: CTModel, cfg: AlignConfig | None = None) -> cKDTree:
+    """Compute (and cache on the model) the CT clouds and features alignment uses; returns the
+    KD-tree of the CT's surface points (built once per CT, for any later nearest-point query)."""
+    return _ct_clouds(ct, cfg or AlignConfig())["tree"]
 
 
 def score(scan_base: np.ndarray, ct_tree: cKDTree, ct_normals: np.ndarray, ct_points: np.ndarray,

@@ -165,8 +165,11 @@ def treatment_graph(T_flange_cam: np.ndarray, cov_T_flange_cam: np.ndarray | Non
 
 def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.ndarray, T_base_ct0: np.ndarray,
                 T_flange_cam0: np.ndarray, cov_T_flange_cam: np.ndarray | None, config: JointConfig | None = None,
-                graph: CalibrationGraph | None = None, seed: int = 0, flange_sigma_scale: float = 1.0) -> JointSolution:
+                graph: CalibrationGraph | None = None, seed: int = 0, flange_sigma_scale: float = 1.0,
+                ct_tree: cKDTree | None = None) -> JointSolution:
     """Add one surface factor per view to `graph` (default: a treatment graph) and solve.
+
+    `ct_tree`: a KD-tree of `ct_points` when the caller has one (the CT model keeps one).
 
     `flange_sigma_scale` scales the flange prior as the calibration measured it (its variance
     component for the same arm), when the views' flange poses are refined.
@@ -180,7 +183,7 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
         cg.values.update(K.T_BASE_CT, gtsam.Pose3(T_base_ct0))
     else:
         cg.insert_pose(K.T_BASE_CT, T_base_ct0)
-    tree = cKDTree(ct_points)
+    tree = ct_tree if ct_tree is not None else cKDTree(ct_points)
     samples = [_sample_view(np.asarray(v.points_cam, float), cfg.sample_voxel_m, cfg.points_per_view, rng) for v in views]
     X, Y = np.asarray(T_base_ct0, float), np.asarray(T_flange_cam0, float)
     G = [np.asarray(v.T_base_flange, float) for v in views]   # the views' flange poses (refined or not)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..calib.result import Calibration
 from ..datasets.session import Session
@@ -268,12 +269,10 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     body = _cut(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
     if cfg.dbscan and len(body) > 50:
         coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5, backend=cfg.dbscan_backend)
-        from scipy.spatial import cKDTree
         body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006,
                                                                        workers=max(1, cfg.threads))[0]))
     clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
     if cfg.dbscan:
-        from scipy.spatial import cKDTree
         tree = cKDTree(voxel_down(body, 0.004).points)
         clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.006,
                                                   workers=max(1, cfg.threads))[0]))
@@ -314,7 +313,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
         views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v)) for c, v in zip(clouds, session.views)]
         flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
-                            cfg.joint, graph=graph, flange_sigma_scale=flange_scale)
+                            cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align))
         dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)
         if dt * 1e3 > cfg.max_joint_vs_icp_mm:
             warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")
@@ -326,8 +325,8 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     # Final quality on the cloud the final answer implies (FK views with the refined hand-eye).
     final_cloud = merge(clouds, [F @ Y for F in joint.T_base_flange_views], cfg.stitch.output_voxel_m) \
         if cfg.use_joint and joint is not None else body
-    from scipy.spatial import cKDTree
-    fitness, rmse = score(final_cloud.points, cKDTree(ct.points_ct), ct.normals_ct, ct.points_ct, inv_T(T_bc), cfg.align.inlier_m)
+    fitness, rmse = score(final_cloud.points, prepare_ct(ct, cfg.align), ct.normals_ct, ct.points_ct, inv_T(T_bc),
+                          cfg.align.inlier_m)
     overlap = overlap_fraction(final_cloud.points, ct, T_bc, up, cfg.align.overlap_m)
     converged = al.converged
     failure = al.failure
@@ -358,8 +357,6 @@ def _view_flange_cov(session: Session, view) -> np.ndarray | None:
 
 def target_normals(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, up: np.ndarray) -> list[TargetNormal]:
     """Surface normal of the scan at each CT skin target (hybrid radius/KNN plane fit), and the angle to the CT's."""
-    from scipy.spatial import cKDTree
-
     from .normals import angle_deg, estimate_normals
 
     if not ct.targets or len(body_base) < 10:
@@ -396,8 +393,6 @@ def _starts(body_base: np.ndarray, ct: CTModel, cfg: RegistrationConfig) -> list
 
 def _icp_covariance(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, dist_m: float) -> np.ndarray:
     """Surface-only covariance (point-to-plane information), for the non-joint (paper) pipeline."""
-    from scipy.spatial import cKDTree
-
     T_ct_base = inv_T(T_base_ct)
     p = body_base @ T_ct_base[:3, :3].T + T_ct_base[:3, 3]
     d, i = cKDTree(ct.points_ct).query(p, distance_upper_bound=dist_m)
