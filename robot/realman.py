@@ -56,7 +56,7 @@ class RealmanAddress:
 
 
 def _sdk():
-    """Import the SDK lazily (it loads a C library) and initialise its threads once."""
+    """Import the SDK lazily (it loads a C library) and initialise it once."""
     global _sdk_ready
     try:
         from Robotic_Arm import rm_robot_interface as rm
@@ -64,7 +64,10 @@ def _sdk():
         raise ArmError(f"the official Realman SDK is not installed (pip install robotic-arm): {e}") from None
     with _sdk_lock:
         if not _sdk_ready:
-            rm.rm_init(rm.rm_thread_mode_e.RM_DUAL_MODE_E)
+            # Single-thread mode: every call reads its own reply. In dual mode the SDK's shared receive
+            # thread sometimes stopped answering every later connection after a controller dropped one
+            # (about one test run in fifteen), which a user would see as a controller that cannot be reached.
+            rm.rm_init(rm.rm_thread_mode_e.RM_SINGLE_MODE_E)
             _sdk_ready = True
     return rm
 
@@ -98,7 +101,7 @@ class RealmanArm:
         rm = _sdk()
         sdk_arm = None
         for _ in range(attempts):
-            sdk_arm = rm.RoboticArm()      # no mode: the threads were started once by _sdk()
+            sdk_arm = rm.RoboticArm()      # no mode: _sdk() initialised the SDK once
             # The SDK's timeout is one global setting; the eleven connect queries get a generous one.
             sdk_arm.rm_set_timeout(int(max(timeout_s, connect_timeout_s) * 1000))
             try:
@@ -108,6 +111,10 @@ class RealmanArm:
                 ok = False
             if ok:
                 break
+            try:                           # a failed attempt still holds one of the SDK's few arm slots
+                sdk_arm.rm_delete_robot_arm()
+            except Exception:
+                pass
             sdk_arm = None
         if sdk_arm is None:
             raise ArmError(f"could not connect to the Realman controller at {address.host}:{address.port} "

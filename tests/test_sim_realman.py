@@ -161,6 +161,29 @@ def test_keyboard_interrupt_stops_the_arm(sim, arm):
     assert np.max(np.abs(sim.joints_rad - q1)) > np.radians(1.0)
 
 
+def test_failed_connections_do_not_use_up_the_sdk():
+    # A controller that answers the first connect query with silence fails every attempt; the SDK
+    # holds only a few arm slots, and a failed attempt must give its slot back.
+    with ArmSimulator(host="127.0.0.1", port=0) as mute:
+        mute.faults.silent.add("get_arm_software_info")
+        for _ in range(4):   # two attempts each: more than the SDK's slots
+            with pytest.raises(ArmError, match="could not connect"):
+                RealmanArm.connect(mute.uri, timeout_s=0.2, connect_timeout_s=0.2)
+    with ArmSimulator(host="127.0.0.1", port=0) as ok, RealmanArm.connect(ok.uri, timeout_s=0.5) as a:
+        assert np.allclose(a.state().joints_rad, ok.joints_rad, atol=np.radians(0.002))
+
+
+def test_a_dropped_controller_does_not_break_the_next_connection():
+    for _ in range(3):
+        with ArmSimulator(host="127.0.0.1", port=0, time_scale=TIME_SCALE) as s:
+            with RealmanArm.connect(s.uri, timeout_s=0.5) as a:
+                s.faults.drop_on.add("movej")
+                with pytest.raises(ArmError):
+                    a.move_joints(a.state().joints_rad + np.radians([20.0, 0, 0, 0, 0, 0]), 0.5)
+        with ArmSimulator(host="127.0.0.1", port=0) as s2, RealmanArm.connect(s2.uri, timeout_s=0.5) as b:
+            assert b.state().error_codes == [0]
+
+
 def test_driver_refuses_a_controller_with_other_kinematics():
     with ArmSimulator(model=RM65_B) as other:
         with pytest.raises(ArmError, match="DH table"):
