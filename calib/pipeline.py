@@ -338,6 +338,9 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cov_all[0, 0])), "offset_m": float(np.sqrt(cov_all[1, 1]))}
                 cal.extra["depth_cov"] = cov_all.tolist()
                 cal.extra["depth_cov_given_hand_eye"] = (fit.cov + cov_board).tolist()
+                # how the fit follows the hand-eye: a scan's joint graph re-solves the hand-eye and
+                # moves the depth correction with it (registration/joint.py, `DepthPrior`)
+                cal.extra["depth_sensitivity_hand_eye"] = Jd[:, :6].tolist()
                 cal.extra["depth_method"] = "fit after the graph (poses fixed; their covariance propagated)"
                 for row in per_station:
                     if row["id"] in fit.per_station_rms_m:

@@ -135,7 +135,9 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     cov_ct = None if cfg.target_sigma_ct_m <= 0 else np.eye(3) * cfg.target_sigma_ct_m ** 2
     warnings = list(reg.warnings)
 
-    cov_T_base_ct = reg.cov_T_base_ct + _depth_term(calibration, reg, T_base_cam)
+    cov_T_base_ct = reg.cov_T_base_ct
+    if reg.joint is None or not reg.joint.depth_in_graph:   # else the joint marginal holds it already
+        cov_T_base_ct = cov_T_base_ct + _depth_term(calibration, reg, T_base_cam)
 
     tumor = None
     if reg.ct_model.tumour_centroid_ct is not None:

@@ -15,6 +15,16 @@ the calibration's flange noise, and F_v above becomes G_v, with
 Without it, the views' small pose errors have nowhere to go but the shared hand-eye, which then
 drifts by a tenth of a millimetre along the optical axis and drags T_base_ct with it.
 
+The depth correction D = (s, o), z_true = s z + o, that made the points is shared by every view,
+so its error moves the whole scan along the optical axes, which no residual spread can reveal.
+With a `DepthPrior` it is an unknown of the graph and the points are re-made from it:
+    p = p0 + u ((s - s0) z_raw + (o - o0)),   dr/dD = (m . u) [z_raw, 1],
+u the pixel's ray scaled to unit depth, (s0, o0) the correction p0 was made with. The calibration
+fitted D after its graph, holding the hand-eye fixed, so D follows the hand-eye: the prior is
+    D - D0 - J_Y Log(Y0^-1 Y) ~ N(0, Sigma_D|Y),
+and when the surface drags the hand-eye, the depth moves with it. The marginal of T_base_ct then
+carries the depth error with its correlation to the hand-eye.
+
 Correspondences are nearest CT surface points at the current estimate, re-made for a few
 rounds (ICP inside the graph); each round replaces the views' factors in place. The covariance
 of T_flange_cam from calibration.json enters as a prior; in a joint calibration session the
@@ -53,9 +63,27 @@ class JointConfig:
     # patch per `patch_m` square (the factors' sigma is widened by sqrt(points / patches)).
     patch_m: float = 0.02
     refine_flange: bool = True           # per-view flange poses under the repeatability prior
+    depth_in_graph: bool = True          # the depth correction an unknown (given the calibration's DepthPrior)
     flange_sigma_rad: float = FLANGE_SIGMA_RAD    # without joints: the RM65's repeatability, as calib's
     flange_sigma_m: float = FLANGE_SIGMA_M
     default_cov_T_flange_cam: tuple[float, float] = (np.deg2rad(0.1), 0.0005)  # rot (rad), trans (m) sigmas
+
+
+@dataclass
+class DepthModel:
+    """How a view's points were made from its depth pixels: z_true = scale z + offset_m on the pixel
+    grid, then `T_cam_grid` (identity unless depth is aligned to another stream's grid)."""
+    scale: float
+    offset_m: float
+    T_cam_grid: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def rays(self, p_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per point: the ray u (camera axes) with p = u z_grid, and the raw (uncorrected) depth."""
+        T = np.asarray(self.T_cam_grid, float)
+        p_grid = (p_cam - T[:3, 3]) @ T[:3, :3]
+        z = p_grid[:, 2]
+        u = (p_grid / z[:, None]) @ T[:3, :3].T
+        return u, (z - self.offset_m) / self.scale
 
 
 @dataclass
@@ -63,6 +91,7 @@ class ViewPoints:
     points_cam: np.ndarray      # N x 3 (already filtered)
     T_base_flange: np.ndarray
     flange_cov6: np.ndarray | None = None   # prior of the reported flange pose (body tangent [rot, trans])
+    depth: DepthModel | None = None          # how the points were made (lets the graph re-make them)
 
 
 @dataclass
@@ -80,6 +109,8 @@ class JointSolution:
     error_final: float
     per_view_rmse_m: list[float] = field(default_factory=list)
     T_base_flange_views: list[np.ndarray] = field(default_factory=list)   # refined (or as reported)
+    depth_in_graph: bool = False       # the depth correction was an unknown: its error is in the covariances
+    depth_scale_offset: tuple[float, float] | None = None
 
 
 def surface_residual(X: np.ndarray, Y: np.ndarray, F: np.ndarray, p_cam: np.ndarray, q_ct: np.ndarray,
@@ -104,25 +135,85 @@ def flange_jacobian(X: np.ndarray, Y: np.ndarray, F: np.ndarray, p_cam: np.ndarr
     return np.hstack([np.cross(p_fl, m), m])
 
 
+@dataclass
+class DepthPrior:
+    """The calibration's depth correction as a function of its hand-eye (see the module docstring)."""
+    scale_offset: np.ndarray      # D0
+    J_hand_eye: np.ndarray        # 2 x 6, d D / d Log(Y0^-1 Y)
+    cov: np.ndarray               # 2 x 2, Sigma_D|Y
+    T_flange_cam: np.ndarray      # Y0
+
+    @classmethod
+    def from_calibration(cls, calibration) -> "DepthPrior | None":
+        J = calibration.extra.get("depth_sensitivity_hand_eye")
+        C = calibration.extra.get("depth_cov_given_hand_eye")
+        if J is None or C is None or calibration.T_flange_cam is None:
+            return None   # an older calibration file, or no depth fit: the depth stays fixed
+        return cls(np.array([calibration.depth_scale, calibration.depth_offset_m], float), np.asarray(J, float),
+                   np.asarray(C, float), np.asarray(calibration.T_flange_cam, float))
+
+    def factor(self, key_depth: int = K.DEPTH, key_hand_eye: int = K.T_FLANGE_CAM) -> gtsam.CustomFactor:
+        Y0i = gtsam.Pose3(self.T_flange_cam).inverse()
+        D0, J = self.scale_offset.copy(), self.J_hand_eye.copy()
+
+        def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray]) -> np.ndarray:
+            D, Y = v.atVector(this.keys()[0]), v.atPose3(this.keys()[1])
+            Hl = np.zeros((6, 6), order="F")
+            xi = gtsam.Pose3.Logmap(Y0i.compose(Y), Hl)
+            if H is not None:
+                H[0] = np.eye(2)
+                H[1] = -J @ Hl
+            return D - D0 - J @ xi
+
+        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(self.cov), [key_depth, key_hand_eye], error)
+
+
+@dataclass
+class DepthRays:
+    """A factor's points as a function of the depth correction: p = p0 + u ((s - s0) z_raw + (o - o0))."""
+    u: np.ndarray          # N x 3
+    z_raw: np.ndarray      # N
+    scale0: float
+    offset0: float
+
+    @classmethod
+    def of(cls, p_cam: np.ndarray, model: DepthModel) -> "DepthRays":
+        u, z_raw = model.rays(p_cam)
+        return cls(u, z_raw, model.scale, model.offset_m)
+
+    def points(self, p0: np.ndarray, so: np.ndarray) -> np.ndarray:
+        return p0 + self.u * ((so[0] - self.scale0) * self.z_raw + (so[1] - self.offset0))[:, None]
+
+
 def surface_factor(F: np.ndarray, p_cam: np.ndarray, q_ct: np.ndarray, n_ct: np.ndarray, sigma: float,
                    huber_k: float | None, key_ct: int = K.T_BASE_CT, key_hand_eye: int = K.T_FLANGE_CAM,
-                   key_flange: int | None = None) -> gtsam.CustomFactor:
-    """One view's point-to-plane factor; with `key_flange` the view's flange pose is an unknown too."""
+                   key_flange: int | None = None, depth: DepthRays | None = None,
+                   key_depth: int = K.DEPTH) -> gtsam.CustomFactor:
+    """One view's point-to-plane factor; with `key_flange` the view's flange pose is an unknown too,
+    and with `depth` the depth correction (a Vector2 [scale, offset_m] at `key_depth`)."""
     F = np.asarray(F, float).copy()
     p_cam, q_ct, n_ct = (np.ascontiguousarray(a, float) for a in (p_cam, q_ct, n_ct))
+    keys = [key_ct, key_hand_eye] + ([key_flange] if key_flange is not None else []) \
+        + ([key_depth] if depth is not None else [])
+    i_fl = 2 if key_flange is not None else None
+    i_d = len(keys) - 1 if depth is not None else None
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list[np.ndarray]) -> np.ndarray:
         ks = this.keys()
         X = v.atPose3(ks[0]).matrix()
         Y = v.atPose3(ks[1]).matrix()
-        Fv = v.atPose3(ks[2]).matrix() if len(ks) > 2 else F
+        Fv = v.atPose3(ks[i_fl]).matrix() if i_fl is not None else F
+        p = depth.points(p_cam, v.atVector(ks[i_d])) if i_d is not None else p_cam
         if H is None:
-            return surface_residual(X, Y, Fv, p_cam, q_ct, n_ct)
-        r, JX, JY = surface_residual(X, Y, Fv, p_cam, q_ct, n_ct, jac=True)
+            return surface_residual(X, Y, Fv, p, q_ct, n_ct)
+        r, JX, JY = surface_residual(X, Y, Fv, p, q_ct, n_ct, jac=True)
         H[0] = JX
         H[1] = JY
-        if len(ks) > 2:
-            H[2] = flange_jacobian(X, Y, Fv, p_cam, n_ct)
+        if i_fl is not None:
+            H[i_fl] = flange_jacobian(X, Y, Fv, p, n_ct)
+        if i_d is not None:
+            mu = np.einsum("ij,ij->i", JY[:, 3:], depth.u)     # JY's translation block is m = A_R^T n
+            H[i_d] = np.column_stack([mu * depth.z_raw, mu])
         return r
 
     base = gtsam.noiseModel.Isotropic.Sigma(len(p_cam), sigma)
@@ -130,7 +221,6 @@ def surface_factor(F: np.ndarray, p_cam: np.ndarray, q_ct: np.ndarray, n_ct: np.
     if huber_k is not None:
         hub = gtsam.noiseModel.mEstimator.Huber.Create(huber_k, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar)
         noise = gtsam.noiseModel.Robust.Create(hub, base)
-    keys = [key_ct, key_hand_eye] + ([key_flange] if key_flange is not None else [])
     return gtsam.CustomFactor(noise, keys, error)
 
 
@@ -166,7 +256,7 @@ def treatment_graph(T_flange_cam: np.ndarray, cov_T_flange_cam: np.ndarray | Non
 def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.ndarray, T_base_ct0: np.ndarray,
                 T_flange_cam0: np.ndarray, cov_T_flange_cam: np.ndarray | None, config: JointConfig | None = None,
                 graph: CalibrationGraph | None = None, seed: int = 0, flange_sigma_scale: float = 1.0,
-                ct_tree: cKDTree | None = None) -> JointSolution:
+                ct_tree: cKDTree | None = None, depth_prior: DepthPrior | None = None) -> JointSolution:
     """Add one surface factor per view to `graph` (default: a treatment graph) and solve.
 
     `ct_tree`: a KD-tree of `ct_points` when the caller has one (the CT model keeps one).
@@ -185,6 +275,16 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
         cg.insert_pose(K.T_BASE_CT, T_base_ct0)
     tree = ct_tree if ct_tree is not None else cKDTree(ct_points)
     samples = [_sample_view(np.asarray(v.points_cam, float), cfg.sample_voxel_m, cfg.points_per_view, rng) for v in views]
+    use_depth = (cfg.depth_in_graph and depth_prior is not None and not cg.values.exists(K.DEPTH)
+                 and all(v.depth is not None for v in views))
+    if use_depth:
+        cg.values.insert(K.DEPTH, depth_prior.scale_offset.copy())
+        cg.add_factor(depth_prior.factor())
+    rays = [DepthRays.of(p, v.depth) for p, v in zip(samples, views)] if use_depth else None
+
+    def points(vi: int) -> np.ndarray:   # the view's samples under the current depth correction
+        return rays[vi].points(samples[vi], cg.values.atVector(K.DEPTH)) if use_depth else samples[vi]
+
     X, Y = np.asarray(T_base_ct0, float), np.asarray(T_flange_cam0, float)
     G = [np.asarray(v.T_base_flange, float) for v in views]   # the views' flange poses (refined or not)
     if cfg.refine_flange:
@@ -211,7 +311,8 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
     for rnd in range(cfg.rounds):
         n_total, per_view = 0, []
         res_all = []
-        for vi, (v, p) in enumerate(zip(views, samples)):
+        for vi, v in enumerate(views):
+            p = points(vi)
             A = inv_T(X) @ G[vi] @ Y
             d, idx = tree.query(p @ A[:3, :3].T + A[:3, 3], distance_upper_bound=cfg.max_distance_m)
             ok = np.isfinite(d)
@@ -220,8 +321,10 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
             else:
                 q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
                 res_all.append(surface_residual(X, Y, G[vi], p[ok], q, n))
-                fac = surface_factor(v.T_base_flange, p[ok], q, n, sigma * widen, cfg.huber_k,
-                                     key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None)
+                dr = None if rays is None else DepthRays(rays[vi].u[ok], rays[vi].z_raw[ok], rays[vi].scale0,
+                                                         rays[vi].offset0)
+                fac = surface_factor(v.T_base_flange, samples[vi][ok], q, n, sigma * widen, cfg.huber_k,
+                                     key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None, depth=dr)
                 n_total += int(ok.sum())
             if fac is None:
                 if vi in slots:  # a view that lost its correspondences: neutralise its old factor
@@ -249,11 +352,13 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
             G = [sol.pose(K.T_BASE_FLANGE_VIEW(vi)) for vi in range(len(views))]
             for vi in range(len(views)):
                 cg.values.update(K.T_BASE_FLANGE_VIEW(vi), gtsam.Pose3(G[vi]))
+        if use_depth:
+            cg.values.update(K.DEPTH, sol.vector(K.DEPTH))
         if rnd >= 1 and step < 2e-5:
             break
     # final residuals and covariance at the solution
     res, per_view = [], []
-    for Gv, p in zip(G, samples):
+    for Gv, p in zip(G, (points(vi) for vi in range(len(views)))):
         A = inv_T(X) @ Gv @ Y
         d, idx = tree.query(p @ A[:3, :3].T + A[:3, 3], distance_upper_bound=cfg.max_distance_m)
         ok = np.isfinite(d)
@@ -263,7 +368,8 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
     r = np.concatenate(res)
     cov = sol.joint_covariance([K.T_BASE_CT, K.T_FLANGE_CAM])
     return JointSolution(X, cov[:6, :6], Y, cov[6:, 6:], float(np.sqrt(np.mean(r ** 2))), len(r), sigma,
-                         rnd + 1, bool(sol.converged), float(e0), float(sol.error_final), per_view, G)
+                         rnd + 1, bool(sol.converged), float(e0), float(sol.error_final), per_view, G, use_depth,
+                         tuple(float(x) for x in cg.values.atVector(K.DEPTH)) if use_depth else None)
 
 
 def numerical_check(X, Y, F, p, q, n, eps: float = 1e-7) -> tuple[float, float, float]:

@@ -25,7 +25,7 @@ from .alignment import AlignConfig, align_ct_to_scan, align_multistart, overlap_
 from .ct_cache import cached_ct_model
 from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
-from .joint import JointConfig, JointSolution, ViewPoints, solve_joint
+from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
 from .result import RegistrationRecord
 from .rgbd import Cloud, depth_to_cloud, fuse_burst
 from .stitching import StitchConfig, StitchResult, merge, stitch
@@ -110,7 +110,8 @@ class RegistrationResult:
                                    for t in self.target_normals]
         if self.joint is not None:
             extra["joint"] = {"rounds": self.joint.rounds, "n_points": self.joint.n_points,
-                              "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m}
+                              "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m,
+                              "depth_scale_offset": self.joint.depth_scale_offset}
         return RegistrationRecord(self.T_base_ct, self.cov_T_base_ct, self.T_flange_cam, self.fitness, self.rmse_m,
                                   self.overlap, self.converged, self.timing_s, self.cov_T_flange_cam,
                                   list(self.warnings), self.failure, extra)
@@ -143,6 +144,12 @@ class _Timer:
         return self.t
 
 
+def _T_cam_grid(calibration: Calibration, session: Session) -> np.ndarray:
+    """The depth camera frame from the pixel grid the depth image lives on (the colour grid when aligned)."""
+    intr_all = calibration.intrinsics or session.intrinsics
+    return inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+
+
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
                 timer: _Timer | None = None, pool: ThreadPoolExecutor | None = None) -> list[Cloud]:
     """One filtered cloud per scan view in the depth camera frame; `pool` decodes the images ahead."""
@@ -151,7 +158,7 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     intr_all = calibration.intrinsics or session.intrinsics
     # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
     intr = intr_all.color if intr_all.aligned else intr_all.depth
-    T_depth_grid = inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+    T_depth_grid = _T_cam_grid(calibration, session)
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
 
     def load(v):
@@ -310,10 +317,13 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     joint = None
     if cfg.use_joint and al.converged:
         timer.stage("joint")
-        views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v)) for c, v in zip(clouds, session.views)]
+        dm = DepthModel(calibration.depth_scale, calibration.depth_offset_m, _T_cam_grid(calibration, session))
+        views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v), dm)
+                 for c, v in zip(clouds, session.views)]
         flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
-                            cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align))
+                            cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align),
+                            depth_prior=DepthPrior.from_calibration(calibration))
         dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)
         if dt * 1e3 > cfg.max_joint_vs_icp_mm:
             warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")

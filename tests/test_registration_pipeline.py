@@ -6,6 +6,7 @@ import dataclasses
 import json
 import shutil
 
+import gtsam
 import numpy as np
 import pytest
 from test_registration_world import T_FLANGE_CAM, make_ct, world_calibration, write_world_session
@@ -13,7 +14,8 @@ from test_registration_world import T_FLANGE_CAM, make_ct, world_calibration, wr
 from ugrt.calib.result import write_calibration
 from ugrt.datasets.session import read_session
 from ugrt.registration.alignment import align_ct_to_scan
-from ugrt.registration.joint import numerical_check
+from ugrt.calib import keys as K
+from ugrt.registration.joint import DepthModel, DepthPrior, DepthRays, numerical_check, surface_factor
 from ugrt.registration.pipeline import RegistrationConfig, register_session
 from ugrt.registration.result import read_registration, write_registration
 from ugrt.robot.errors import NotConvergedError
@@ -83,6 +85,53 @@ def test_surface_factor_jacobians_match_numerical():
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     eX, eY, eF = numerical_check(X, Y, F, p, q, n)
     assert eX < 1e-5 and eY < 1e-5 and eF < 1e-5
+
+
+def _numeric_whitened_jacobian(factor, values, eps=1e-7):
+    """d whitened error / d (each key's local coordinates), by forward differences."""
+    e0 = factor.whitenedError(values)
+    blocks = []
+    for key in factor.keys():
+        try:
+            x0, dim, pose = values.atPose3(key), 6, True
+        except RuntimeError:
+            x0, dim, pose = values.atVector(key), len(values.atVector(key)), False
+        J = np.zeros((len(e0), dim))
+        for k in range(dim):
+            d = np.zeros(dim)
+            d[k] = eps
+            v = gtsam.Values(values)
+            v.update(key, x0.compose(gtsam.Pose3.Expmap(d)) if pose else x0 + d)
+            J[:, k] = (factor.whitenedError(v) - e0) / eps
+        blocks.append(J)
+    return np.hstack(blocks)
+
+
+def test_depth_in_the_joint_graph_jacobians_match_numerical():
+    # The surface factor with the depth correction an unknown, and the calibration's depth-given-
+    # hand-eye prior: GTSAM's linearisation must agree with the errors' own differences.
+    rng = np.random.default_rng(1)
+    X = make_T(rot_z(0.3) @ rot_x(-1.2), [0.4, 0.1, 0.05])
+    Y = T_FLANGE_CAM
+    F = make_T(rot_x(2.5), [0.3, -0.1, 0.6])
+    p = rng.normal(0, 0.05, (20, 3)) + [0, 0, 0.45]
+    q = rng.normal(0, 0.1, (20, 3))
+    n = rng.normal(size=(20, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    model = DepthModel(1.004, 0.0015, make_T(rot_z(0.01), [0.015, 0.0, 0.0]))
+    rays = DepthRays.of(p, model)
+    assert np.allclose(rays.points(p, np.array([1.004, 0.0015])), p)   # at (s0, o0) the points are as made
+    prior = DepthPrior(np.array([1.004, 0.0015]), rng.normal(0, 0.01, (2, 6)), np.diag([1e-6, 1e-8]), Y)
+    v = gtsam.Values()
+    v.insert(K.T_BASE_CT, gtsam.Pose3(X))
+    v.insert(K.T_FLANGE_CAM, gtsam.Pose3(Y @ make_T(rot_x(0.002), [1e-4, 0, 2e-4])))
+    v.insert(K.T_BASE_FLANGE_VIEW(0), gtsam.Pose3(F))
+    v.insert(K.DEPTH, np.array([1.002, 0.0011]))
+    for factor in (surface_factor(F, p, q, n, 1e-3, None, key_flange=K.T_BASE_FLANGE_VIEW(0), depth=rays),
+                   prior.factor()):
+        A, _ = factor.linearize(v).jacobian()
+        num = _numeric_whitened_jacobian(factor, v)
+        assert np.abs(A - num).max() < 1e-4 * np.abs(A).max()
 
 
 def test_flipped_start_is_refused_and_unknown_setup_recovered(world, result):
