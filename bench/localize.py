@@ -44,6 +44,7 @@ from ugrt.localize.evaluate import EvalConfig, evaluate_session
 from ugrt.localize.metrics import PAPER, ErrorStats, error_stats
 from ugrt.localize.pipeline import LocalizeConfig, localize_session
 from ugrt.localize.planning import plan_localization
+from ugrt.registration.ct_cache import cached_ct_model
 from ugrt.registration.pipeline import RegistrationConfig
 from ugrt.robot.safety import SafetyGates
 
@@ -144,6 +145,14 @@ def run_case(case: Case, n_repeat: int, save=lambda partial: None, n_repeat_pape
     res["paper_hand_eye"] = best
     cal_paper = solve_observations(run.observations, run.calibration.intrinsics, run.calibration.mount, best,
                                    CalibConfig()).calibration
+    # The planning CT is prepared days before treatment (`ugrt ct extract` fills the per-CT cache):
+    # its extraction is timed apart, and each pipeline's localisation then finds it in the cache.
+    t = time.perf_counter()
+    for name in PIPELINES:
+        reg = RegistrationConfig() if name == "ugrt" else RegistrationConfig.paper()
+        cached_ct_model(session.ct.volume, session.ct.labels, session.ct.labels_names, session.ct.targets, reg.ct,
+                        cache_dir=reg.ct_cache_dir, use_cache=reg.ct_cache)
+    res["ct_prepare_s"] = time.perf_counter() - t
     res["pipelines"] = {}
     for name, cal, graph, n in (("ugrt", run.calibration, run.graph, n_repeat),
                                 ("paper", cal_paper, None, n_repeat_paper or n_repeat)):
@@ -246,6 +255,10 @@ def tables(summary: dict) -> str:
                          f"{_f(100 * rnd['coverage95'], '{:.0f} %') if rnd else '-'} | "
                          f"{_f(ls.get('median'), '{:.2f}')} / {_f(ls.get('max'), '{:.2f}')} | {len(agg['plans_refused'])} |")
         lines.append(f"| paper (CIRS 404A) | - | - | - | 8 | {PAPER['random_max_mm']:.3f} | - | - | - |")
+        prep = [c["ct_prepare_s"] for c in summary["cases"] if c["profile"] == profile and "ct_prepare_s" in c]
+        if prep:
+            lines += ["", f"Planning-CT preparation (once per CT, before treatment; not in the localisation times): "
+                          f"median {np.median(prep):.2f} s, max {np.max(prep):.2f} s (0 when the cache already held it)."]
         fails = [(n, f) for n in PIPELINES for f in per[n]["failed_sessions"]]
         if fails:
             lines += ["", "Failures:"] + [f"- {n} {f}" for n, f in fails]
