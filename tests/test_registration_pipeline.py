@@ -9,7 +9,7 @@ import shutil
 import gtsam
 import numpy as np
 import pytest
-from test_registration_world import T_FLANGE_CAM, make_ct, world_calibration, write_world_session
+from test_registration_world import A_M, B_M, L_M, T_FLANGE_CAM, make_ct, world_calibration, write_world_session
 
 from ugrt.calib.result import write_calibration
 from ugrt.datasets.session import read_session
@@ -151,6 +151,19 @@ def test_flipped_start_is_refused_and_unknown_setup_recovered(world, result):
     off = make_T(np.eye(3), c) @ make_T(rot_z(np.radians(40)), [0.06, -0.04, 0.02]) @ make_T(np.eye(3), -c) @ T_bct
     b = align_ct_to_scan(body, result.ct_model, off)
     assert b.converged and _tre_mm(b.T_base_ct, T_bct, result.ct_model.tumour_centroid_ct) < 1.5
+
+
+def test_a_scan_far_longer_than_the_ct_registers_from_a_given_start(world, result):
+    # A re-scan in the same set-up whose views run 60 cm past the CT's end: the scan's centroid is
+    # far from the CT's, and re-centring the start on it alone slid the CT 38 cm along the body,
+    # where the plain cylinder fitted as well (reported converged).
+    s, T_bct = world
+    xs, zs = np.meshgrid(np.linspace(-0.12, 0.12, 120), np.linspace(L_M / 2 + 0.01, L_M / 2 + 0.6, 600))
+    y = -B_M * np.sqrt(1 - (xs / A_M) ** 2)          # the same torso, beyond the CT's field of view
+    beyond = apply_T(T_bct, np.column_stack([xs.ravel(), y.ravel(), zs.ravel()]))
+    scan = np.vstack([result.body_cloud_base, beyond])
+    a = align_ct_to_scan(scan, result.ct_model, T_bct)
+    assert a.converged and _tre_mm(a.T_base_ct, T_bct, result.ct_model.tumour_centroid_ct) < 1.5
 
 
 def test_wrong_ct_is_refused(world, tmp_path):
