@@ -74,15 +74,18 @@ def test_joint_graph_beats_surface_icp_alone(world, result):
     assert _tre_mm(result.T_base_ct, T_bct, tum) <= _tre_mm(result.T_base_ct_icp, T_bct, tum) + 0.05
 
 
-def test_surface_factor_jacobians_match_numerical():
-    rng = np.random.default_rng(0)
+def _factor_case(rng):
+    """Poses X = T_base_ct, Y = T_flange_cam, F = T_base_flange and 20 camera points, CT points, normals."""
     X = make_T(rot_z(0.3) @ rot_x(-1.2), [0.4, 0.1, 0.05])
-    Y = T_FLANGE_CAM
     F = make_T(rot_x(2.5), [0.3, -0.1, 0.6])
     p = rng.normal(0, 0.1, (20, 3)) + [0, 0, 0.4]
     q = rng.normal(0, 0.1, (20, 3))
     n = rng.normal(size=(20, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return X, T_FLANGE_CAM, F, p, q, n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_surface_factor_jacobians_match_numerical():
+    X, Y, F, p, q, n = _factor_case(np.random.default_rng(0))
     eX, eY, eF = numerical_check(X, Y, F, p, q, n)
     assert eX < 1e-5 and eY < 1e-5 and eF < 1e-5
 
@@ -111,13 +114,7 @@ def test_depth_in_the_joint_graph_jacobians_match_numerical():
     # The surface factor with the depth correction an unknown, and the calibration's depth-given-
     # hand-eye prior: GTSAM's linearisation must agree with the errors' own differences.
     rng = np.random.default_rng(1)
-    X = make_T(rot_z(0.3) @ rot_x(-1.2), [0.4, 0.1, 0.05])
-    Y = T_FLANGE_CAM
-    F = make_T(rot_x(2.5), [0.3, -0.1, 0.6])
-    p = rng.normal(0, 0.05, (20, 3)) + [0, 0, 0.45]
-    q = rng.normal(0, 0.1, (20, 3))
-    n = rng.normal(size=(20, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    X, Y, F, p, q, n = _factor_case(rng)
     model = DepthModel(1.004, 0.0015, make_T(rot_z(0.01), [0.015, 0.0, 0.0]))
     rays = DepthRays.of(p, model)
     assert np.allclose(rays.points(p, np.array([1.004, 0.0015])), p)   # at (s0, o0) the points are as made
