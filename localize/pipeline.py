@@ -141,7 +141,10 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
 
     tumor = None
     if reg.ct_model.tumour_centroid_ct is not None:
-        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_ct)
+        cov_tum = reg.ct_model.tumour_centroid_cov_ct   # where the CT's voxel grid fell on the tumour
+        if cov_ct is not None:
+            cov_tum = cov_ct if cov_tum is None else cov_tum + cov_ct
+        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_tum)
         tumor = PointEstimate("tumour", reg.ct_model.tumour_centroid_ct, p, C, source="label")
 
     targets = []

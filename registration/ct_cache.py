@@ -26,7 +26,8 @@ ENV_DIR = "UGRT_CACHE_DIR"
 MAX_ENTRIES = 16
 _CODE_FILES = ("ct_surface.py", "ct_io.py", "ct_cache.py")
 _ARRAYS = ("points_ct", "normals_ct", "vertices_ct", "triangles")
-_OPTIONAL = ("tumour_centroid_ct", "tumour_extent_m", "tumour_axes_ct", "tumour_std_m", "skin_above_tumour_ct")
+_OPTIONAL = ("tumour_centroid_ct", "tumour_extent_m", "tumour_axes_ct", "tumour_std_m", "skin_above_tumour_ct",
+             "tumour_centroid_cov_ct")
 
 
 class CTCacheWarning(UserWarning):
@@ -138,7 +139,7 @@ def _unpack(path: Path, key: str) -> CTModel:
                         m["source"]) for i, m in enumerate(meta["targets"])]
     return CTModel(P, N, V, F.astype(np.int64), opt["tumour_centroid_ct"], opt["tumour_extent_m"], opt["tumour_axes_ct"],
                    opt["tumour_std_m"], targets, float(meta["body_volume_m3"]), dict(meta["source"]),
-                   skin_above_tumour_ct=opt["skin_above_tumour_ct"])
+                   skin_above_tumour_ct=opt["skin_above_tumour_ct"], tumour_centroid_cov_ct=opt["tumour_centroid_cov_ct"])
 
 
 def store(path: Path, model: CTModel, key: str) -> Path:

@@ -46,6 +46,7 @@ class CTModel:
     body_volume_m3: float = 0.0
     source: dict[str, str] = field(default_factory=dict)
     skin_above_tumour_ct: np.ndarray | None = None   # skin_above(tumour centroid): the probe's own target
+    tumour_centroid_cov_ct: np.ndarray | None = None  # 3x3 (m^2): the voxel grid's share (grid_phase_cov)
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived clouds/trees
 
     @property
@@ -289,7 +290,8 @@ def _sample(verts: np.ndarray, normals: np.ndarray, voxel_m: float) -> tuple[np.
     return np.asarray(pc.points), n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
-def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Centroid, extent, principal axes and stds of the tumour label, and the centroid's covariance."""
     val = find_label(labels.names, *TUMOUR_NAMES)
     if val is None:
         return None
@@ -300,7 +302,31 @@ def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     c = p.mean(axis=0)
     extent = p.max(axis=0) - p.min(axis=0) + np.abs(labels.direction @ labels.spacing_m)
     w, V = np.linalg.eigh(np.cov((p - c).T) if len(p) > 3 else np.eye(3) * 1e-8)
-    return c, extent, V, np.sqrt(np.maximum(w, 0))
+    std = np.sqrt(np.maximum(w, 0))
+    return c, extent, V, std, grid_phase_cov(labels, c, V, std)
+
+
+def grid_phase_cov(grid: Volume, centre: np.ndarray, axes: np.ndarray, std: np.ndarray, n: int = 64) -> np.ndarray:
+    """Covariance (m^2, CT frame) of a labelled centroid from where the voxel grid happens to fall.
+
+    A label is its structure sampled at voxel centres; moved by a fraction of a voxel, whole rows
+    of boundary voxels go in or out together (on 2.5 mm slices, the caps), so the errors are not
+    independent per voxel. The structure is modelled as the solid ellipsoid of the label's own
+    second moments (semi-axes sqrt(5) std), sampled at `n` random sub-voxel phases of the grid.
+    """
+    semi = np.sqrt(5.0) * np.maximum(std, 1e-6)
+    A = grid.direction * grid.spacing_m                       # index step -> metres (columns)
+    half = np.ceil(np.abs(np.linalg.solve(A, axes * semi)).sum(axis=1)) + 2   # box around it, in voxels
+    ijk = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(0)   # the same label gets the same covariance
+    err = []
+    for phase in rng.uniform(-0.5, 0.5, (n, 3)):
+        x = (ijk + phase) @ A.T                               # voxel centres about the structure's centre
+        inside = np.sum((x @ axes / semi) ** 2, axis=1) <= 1.0
+        if inside.any():
+            err.append(x[inside].mean(axis=0))
+    err = np.asarray(err)
+    return err.T @ err / max(len(err), 1)
 
 
 def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
@@ -359,7 +385,8 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
     if lab is not None:
         st = tumour_stats(lab)
         if st is not None:
-            model.tumour_centroid_ct, model.tumour_extent_m, model.tumour_axes_ct, model.tumour_std_m = st
+            (model.tumour_centroid_ct, model.tumour_extent_m, model.tumour_axes_ct, model.tumour_std_m,
+             model.tumour_centroid_cov_ct) = st
             model.skin_above_tumour_ct = skin_above(verts, faces, model.tumour_centroid_ct)
     from scipy.spatial import cKDTree
     tree = cKDTree(verts)
@@ -388,7 +415,8 @@ def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
            "n_surface_points": int(len(model.points_ct)), "body_volume_m3": model.body_volume_m3,
            "tumor": None if model.tumour_centroid_ct is None else {
                "ct_m": model.tumour_centroid_ct, "extent_m": model.tumour_extent_m,
-               "axes_ct": model.tumour_axes_ct, "std_m": model.tumour_std_m},
+               "axes_ct": model.tumour_axes_ct, "std_m": model.tumour_std_m,
+               "centroid_cov_ct_m2": model.tumour_centroid_cov_ct},
            "targets": [{"name": t.name, "ct_m": t.ct_m, "normal_ct": t.normal_ct, "source": t.source}
                        for t in model.targets]}
     js = atomic_write_json(out / "ct_model.json", doc)

@@ -10,7 +10,7 @@ from test_registration_world import A_M, B_M, make_ct
 
 from ugrt.datasets.markups import Markup, write_mrk_json
 from ugrt.registration.ct_io import Volume, write_volume
-from ugrt.registration.ct_surface import extract_ct_model
+from ugrt.registration.ct_surface import extract_ct_model, tumour_stats
 
 
 @pytest.fixture(scope="module")
@@ -115,3 +115,22 @@ def test_skin_level_is_half_way_between_tissue_and_air(tmp_path):
         bias[name] = float(np.mean(np.linalg.norm(m.vertices_ct - c, axis=1)) - R)
     assert abs(bias["measured"]) < 0.01e-3, bias
     assert bias["fixed -500"] < -0.03e-3, bias        # the old level: tens of microns inside
+
+
+@pytest.mark.parametrize("spacing_mm", [(1.0, 1.0, 2.5), (0.8, 1.2, 3.0)])
+def test_tumour_centroid_covariance_matches_the_voxel_grid(spacing_mm):
+    # An ellipsoidal tumour sampled at 80 random sub-voxel positions of the grid: the labelled
+    # centroid's errors must be as large as its covariance says, axis by axis (1 when right;
+    # the bounds allow the sampling noise of 80 errors and of the covariance's own estimate).
+    rng = np.random.default_rng(0)
+    spacing = np.array(spacing_mm) * 1e-3
+    k, j, i = np.mgrid[0:20, 0:40, 0:48].astype(float)
+    centres = np.stack([i, j, k], axis=-1) * spacing
+    z2 = []
+    for _ in range(80):
+        c = np.array([0.02, 0.024, 0.03]) + rng.uniform(-0.5, 0.5, 3) * spacing
+        lab = (np.linalg.norm((centres - c) / [1.0, 1.2, 0.9], axis=-1) <= 0.011).astype(np.int16)
+        st = tumour_stats(Volume(lab, spacing, np.zeros(3), np.eye(3), names={1: "tumour"}))
+        z2.append((st[0] - c) ** 2 / np.diag(st[4]))
+    z2 = np.mean(z2, axis=0)
+    assert np.all((z2 > 0.5) & (z2 < 2.0)), z2
