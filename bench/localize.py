@@ -192,6 +192,12 @@ def aggregate(cases: list[dict], profile: str, name: str) -> dict:
     rnd = [r for p in runs if "failed" not in p for r in p["random_rows"]]
     out["random"] = (error_stats(np.array([r["pred_base_m"] for r in rnd]), np.array([r["true_base_m"] for r in rnd]),
                                  np.array([r["cov_m2"] for r in rnd])).to_json() if rnd else None)
+    tum = [p["tumour"] for p in runs if "failed" not in p and p.get("tumour", {}).get("n")]
+    n_tum = sum(t["n"] for t in tum)
+    out["tumour"] = None if not n_tum else {   # the tumour centroid over the repeat runs, pooled
+        "n": n_tum, "mae_t_mm": sum(t["n"] * t["mae_t_mm"] for t in tum) / n_tum,
+        "max_t_mm": max(t["max_t_mm"] for t in tum),
+        "coverage95": sum(t["n"] * t["coverage95"] for t in tum) / n_tum}
     loc_s = [p["localize_s"] + p.get("plan_s", 0.0) for p in runs if "failed" not in p]
     out["localize_s"] = {"median": float(np.median(loc_s)), "max": float(np.max(loc_s))} if loc_s else None
     out["plans_refused"] = [p["plan"] for p in runs if "failed" not in p and p.get("plan") != "ok"]
@@ -255,6 +261,11 @@ def tables(summary: dict) -> str:
                          f"{_f(100 * rnd['coverage95'], '{:.0f} %') if rnd else '-'} | "
                          f"{_f(ls.get('median'), '{:.2f}')} / {_f(ls.get('max'), '{:.2f}')} | {len(agg['plans_refused'])} |")
         lines.append(f"| paper (CIRS 404A) | - | - | - | 8 | {PAPER['random_max_mm']:.3f} | - | - | - |")
+        for name in PIPELINES:
+            tu = per[name].get("tumour")
+            if tu:
+                lines.append(f"Tumour centroid, {name}: {tu['n']} repeat runs, translation MAE {tu['mae_t_mm']:.3f} mm, "
+                             f"max {tu['max_t_mm']:.3f} mm, {100 * tu['coverage95']:.0f} % inside the 95 % ellipsoid.")
         prep = [c["ct_prepare_s"] for c in summary["cases"] if c["profile"] == profile and "ct_prepare_s" in c]
         if prep:
             lines += ["", f"Planning-CT preparation (once per CT, before treatment; not in the localisation times): "

@@ -172,3 +172,16 @@ def test_demo_end_to_end(world: World, tmp_path, monkeypatch):
     assert res.evaluation.repeat["overall"].mae_t_mm < CLOSE_MM
     from ugrt.localize.visualize import rerun_available
     assert (tmp_path / "demo" / "run.rrd").is_file() == rerun_available()
+
+
+def test_the_depth_correction_is_an_unknown_of_the_joint_solve(world: World):
+    # The calibration says how its depth fit follows the hand-eye; the joint graph then solves the
+    # depth with the scan, and its error is in T_base_ct's covariance once (no depth term on top).
+    reg = world.loc.registration
+    assert "depth_sensitivity_hand_eye" in world.calibration.extra
+    assert reg.joint is not None and reg.joint.depth_in_graph
+    s, o = reg.joint.depth_scale_offset
+    sig = world.calibration.extra["depth_sigma"]
+    assert abs(s - world.calibration.depth_scale) < 5 * sig["scale"]
+    assert abs(o - world.calibration.depth_offset_m) < 5 * sig["offset_m"]
+    assert np.array_equal(world.loc.cov_T_base_ct, reg.cov_T_base_ct)
