@@ -195,18 +195,20 @@ def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nd
     R0, t0 = T_base_ct_start[:3, :3], T_base_ct_start[:3, 3]
     up_ct = R0.T @ up   # "up" in the CT: one 3-vector product per point instead of mapping the whole CT
     top_ct = ct.points_ct[ct.normals_ct @ up_ct > 0.3]
-    cands = []
+    multistart = cfg.coarse == "setup" or cfg.ransac_max_rotation_deg < 180   # (the paper: RANSAC alone)
+    given = []
     if len(top_ct) > 10:
         shift = c - (R0 @ top_ct.mean(axis=0) + t0)
         shift -= (shift @ up) * up
         shift += (np.percentile(scan_base @ up, 98) - (np.percentile(top_ct @ up_ct, 98) + t0 @ up)) * up
-        if np.linalg.norm(shift) > 0.01:
+        if multistart and np.linalg.norm(shift) > 0.01:
             # The start as given stays a candidate: when the scan runs far past the CT's ends (a
             # re-scan of other views in the same set-up), its centroid is not the CT's.
-            cands.append(inv_T(T_base_ct_start))
+            given.append(inv_T(T_base_ct_start))
         T_base_ct_start = make_T(R0, T_base_ct_start[:3, 3] + shift)
+    cands = []
     T_ct_base0 = inv_T(T_base_ct_start)
-    for yaw in cfg.multistart_yaw_deg if cfg.coarse == "setup" or cfg.ransac_max_rotation_deg < 180 else ():
+    for yaw in cfg.multistart_yaw_deg if multistart else ():
         # Rotate the scan about the vertical through its centroid, then map with the start.
         Ry = _axis_angle(up, np.radians(yaw))
         cands.append(T_ct_base0 @ make_T(Ry, c - Ry @ c))
@@ -229,9 +231,9 @@ def coarse_candidates(scan_base: np.ndarray, ct: CTModel, T_base_ct_start: np.nd
             reg.RANSACConvergenceCriteria(cfg.ransac_iterations, 0.995))
         if res.fitness > 0:
             cands.append(res.transformation @ T_ct_base0)
-    if len(cands) <= 1:   # no yaw multistarts, no RANSAC answer: the re-centred start
+    if not cands:
         cands.append(T_ct_base0)
-    return cands
+    return given + cands
 
 
 def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
