@@ -184,6 +184,9 @@ class DepthRays:
     def points(self, p0: np.ndarray, so: np.ndarray) -> np.ndarray:
         return p0 + self.u * ((so[0] - self.scale0) * self.z_raw + (so[1] - self.offset0))[:, None]
 
+    def select(self, keep: np.ndarray) -> "DepthRays":
+        return DepthRays(self.u[keep], self.z_raw[keep], self.scale0, self.offset0)
+
 
 def surface_factor(F: np.ndarray, p_cam: np.ndarray, q_ct: np.ndarray, n_ct: np.ndarray, sigma: float,
                    huber_k: float | None, key_ct: int = K.T_BASE_CT, key_hand_eye: int = K.T_FLANGE_CAM,
@@ -321,10 +324,9 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
             else:
                 q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
                 res_all.append(surface_residual(X, Y, G[vi], p[ok], q, n))
-                dr = None if rays is None else DepthRays(rays[vi].u[ok], rays[vi].z_raw[ok], rays[vi].scale0,
-                                                         rays[vi].offset0)
                 fac = surface_factor(v.T_base_flange, samples[vi][ok], q, n, sigma * widen, cfg.huber_k,
-                                     key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None, depth=dr)
+                                     key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None,
+                                     depth=rays[vi].select(ok) if use_depth else None)
                 n_total += int(ok.sum())
             if fac is None:
                 if vi in slots:  # a view that lost its correspondences: neutralise its old factor
