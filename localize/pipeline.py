@@ -141,10 +141,10 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
 
     tumor = None
     if reg.ct_model.tumour_centroid_ct is not None:
-        cov_tum = reg.ct_model.tumour_centroid_cov_ct   # where the CT's voxel grid fell on the tumour
-        if cov_ct is not None:
-            cov_tum = cov_ct if cov_tum is None else cov_tum + cov_ct
-        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct, cov_tum)
+        # the label's own error (where the CT's voxel grid fell on the tumour) and any picking error
+        covs = [c for c in (reg.ct_model.tumour_centroid_cov_ct, cov_ct) if c is not None]
+        p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct,
+                              sum(covs) if covs else None)
         tumor = PointEstimate("tumour", reg.ct_model.tumour_centroid_ct, p, C, source="label")
 
     targets = []

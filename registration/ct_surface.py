@@ -303,10 +303,10 @@ def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     extent = p.max(axis=0) - p.min(axis=0) + np.abs(labels.direction @ labels.spacing_m)
     w, V = np.linalg.eigh(np.cov((p - c).T) if len(p) > 3 else np.eye(3) * 1e-8)
     std = np.sqrt(np.maximum(w, 0))
-    return c, extent, V, std, grid_phase_cov(labels, c, V, std)
+    return c, extent, V, std, grid_phase_cov(labels, V, std)
 
 
-def grid_phase_cov(grid: Volume, centre: np.ndarray, axes: np.ndarray, std: np.ndarray, n: int = 64) -> np.ndarray:
+def grid_phase_cov(grid: Volume, axes: np.ndarray, std: np.ndarray, n: int = 64) -> np.ndarray:
     """Covariance (m^2, CT frame) of a labelled centroid from where the voxel grid happens to fall.
 
     A label is its structure sampled at voxel centres; moved by a fraction of a voxel, whole rows
