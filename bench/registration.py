@@ -166,9 +166,12 @@ def summarise(rows: list[dict]) -> dict:
                        "fk_err_median_mm": float(np.median([r[name]["fk_err_mm"] for r in rs])),
                        "time_stage_median_s": {k: float(np.median(v)) for k, v in stages.items()},
                        "wall_stage_median_s": {k: float(np.median(v)) for k, v in wall.items()}}
-            t = d[name]["time_stage_median_s"]
-            d[name]["registration_s"] = float(sum(v for k, v in t.items()
-                                                  if k in ("fuse", "filter", "stitch", "coarse", "joint", "score")))
+            # The whole registration: from reading the views to the result. The CT's surface is
+            # extracted at planning time (`ugrt ct extract`, cached), so it is not counted.
+            whole = [k for k in stages if k not in ("ct_surface", "total")]
+            d[name]["registration_s"] = float(np.median([sum(r[name]["cpu_s"].get(k, 0.0) for k in whole) for r in rs]))
+            d[name]["registration_wall_s"] = float(np.median(
+                [sum(v for k, v in r[name]["timing_s"].items() if k in whole) for r in rs]))
         st = [s for r in rs for s in r["starts"]]
         if st:
             ok_u = [s["ugrt_tre_mm"] < 2.0 and s["ugrt_converged"] for s in st]
@@ -190,7 +193,7 @@ def print_table(summary: dict) -> None:
     print("\nRegistration benchmark (phantom). Times are CPU seconds (OMP_NUM_THREADS=1); wall times on this\n"
           f"shared 2-core machine depend on its load (5-minute load average now {load:.1f}).\n")
     hdr = f"{'profile':8} {'pipeline':7} {'TRE tumour med/max mm':>22} {'TRE targets med/p95 mm':>23} {'conv':>5} " \
-          f"{'stitch err mm':>13} {'stitch s':>8} {'reg s':>6}"
+          f"{'stitch err mm':>13} {'stitch s':>8} {'reg CPU s':>9} {'reg wall s':>10}"
     print(hdr)
     print("-" * len(hdr))
     for prof, d in summary.items():
@@ -199,7 +202,8 @@ def print_table(summary: dict) -> None:
             print(f"{prof:8} {name:7} {x['tre_tumour_median_mm']:10.3f} / {x['tre_tumour_max_mm']:7.3f}   "
                   f"{(x['tre_targets_median_mm'] or float('nan')):10.3f} / {(x['tre_targets_p95_mm'] or float('nan')):7.3f}   "
                   f"{x['converged']:3d}/{d['sessions']:<2d} {x['stitch_err_median_mm']:10.3f}   "
-                  f"{x['time_stage_median_s'].get('stitch', float('nan')):8.2f} {x['registration_s']:6.2f}")
+                  f"{x['time_stage_median_s'].get('stitch', float('nan')):8.2f} {x['registration_s']:9.2f} "
+                  f"{x['registration_wall_s']:10.2f}")
         s = d.get("starts")
         if s:
             print(f"{prof:8} random starts: ugrt success {100 * s['ugrt_success']:.1f} % of {s['n']} "

@@ -17,6 +17,7 @@ import numpy as np
 
 from .io import (FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_json,
                  atomic_write_jsonl, get, read_json, read_jsonl)
+from .png16 import decode_gray16
 
 SESSION_SCHEMA = "ugrt.session/1"
 MOUNTS = ("eye-in-hand", "eye-to-hand")
@@ -247,7 +248,10 @@ def read_color(path: Path) -> np.ndarray:
 def read_depth_png(path: Path, depth_units_m: float) -> np.ndarray:
     if not path.is_file():
         raise FormatError(path, None, "depth file not found")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    data = path.read_bytes()
+    raw = decode_gray16(data)
+    if raw is None:
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
         raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
     return raw.astype(np.float32) * np.float32(depth_units_m)

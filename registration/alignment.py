@@ -242,14 +242,20 @@ def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def overlap_fraction(scan_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, up_base: np.ndarray, dist_m: float) -> float:
-    """Fraction of the CT skin facing up (what a camera above can see) that the scan covers."""
-    p_b = ct.points_ct @ T_base_ct[:3, :3].T + T_base_ct[:3, 3]
+def overlap_fraction(scan_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, up_base: np.ndarray, dist_m: float,
+                     max_samples: int = 20000) -> float:
+    """Fraction of the CT skin facing up (what a camera above can see) that the scan covers.
+
+    A fraction needs no more than `max_samples` evenly spread skin points (standard error under
+    0.4 %); querying all of a CT's 100k would cost more than the rest of the scoring.
+    """
     n_b = ct.normals_ct @ T_base_ct[:3, :3].T
-    vis = n_b @ np.asarray(up_base, float) > 0.3
-    if not vis.any():
+    vis = np.flatnonzero(n_b @ np.asarray(up_base, float) > 0.3)
+    if not len(vis):
         return 0.0
-    d, _ = cKDTree(scan_base).query(p_b[vis], distance_upper_bound=dist_m)
+    vis = vis[::max(1, int(np.ceil(len(vis) / max_samples)))]
+    p_b = ct.points_ct[vis] @ T_base_ct[:3, :3].T + T_base_ct[:3, 3]
+    d, _ = cKDTree(scan_base).query(p_b, distance_upper_bound=dist_m)
     return float(np.isfinite(d).mean())
 
 

@@ -39,16 +39,18 @@ def gaussian_depth(depth_m: np.ndarray, sigma_px: float = 1.0, max_jump_m: float
     return np.where(valid > 0, out, 0.0).astype(np.float32)
 
 
-def voxel_centroids(points: np.ndarray, voxel_m: float, colors: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
+def voxel_centroids(points: np.ndarray, voxel_m: float, colors: np.ndarray | None = None,
+                    return_inverse: bool = False):
     """Centroid (and mean colour) per occupied voxel, on Open3D's grid (origin half a voxel below the minimum).
 
     One int64 key per point, one sort and weighted bincounts: no copies into and out of Open3D,
-    and the output order is deterministic (by voxel key).
+    and the output order is deterministic (by voxel key). `return_inverse` adds each input
+    point's voxel (an index into the output).
     """
     p = np.asarray(points, dtype=np.float64)
     if len(p) == 0:
-        return p.reshape(0, 3), None if colors is None else np.asarray(colors, np.float64).reshape(0, 3)
+        empty = (p.reshape(0, 3), None if colors is None else np.asarray(colors, np.float64).reshape(0, 3))
+        return (*empty, np.zeros(0, np.int64)) if return_inverse else empty
     k = ((p - (p.min(axis=0) - 0.5 * voxel_m)) / voxel_m).astype(np.int64)   # >= 0: truncation is floor
     span = k.max(axis=0) + 1
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
@@ -68,7 +70,11 @@ def voxel_centroids(points: np.ndarray, voxel_m: float, colors: np.ndarray | Non
     mean = np.stack([np.bincount(inv, src[:, d], m) for d in range(src.shape[1])], axis=1) / n[:, None]
     out = np.ascontiguousarray(mean[:, :3])
     col = np.ascontiguousarray(mean[:, 3:]) if colors is not None else None
-    return out, col
+    if not return_inverse:
+        return out, col
+    voxel_of = np.empty(len(p), np.int64)
+    voxel_of[order] = inv
+    return out, col, voxel_of
 
 
 def voxel_down(cloud: Cloud, voxel_m: float) -> Cloud:

@@ -48,6 +48,7 @@ class RegistrationConfig:
     workspace_hi_base: tuple[float, float, float] | None = None
     up_base: tuple[float, float, float] = (0.0, 0.0, 1.0)
     remove_couch: bool = True
+    couch_before_stitch: bool = True     # cut the couch from each view at its FK pose (the paper: after stitching)
     stitch: StitchConfig = field(default_factory=StitchConfig)
     ct: CTSurfaceConfig = field(default_factory=CTSurfaceConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -66,7 +67,7 @@ class RegistrationConfig:
     def paper(cls) -> "RegistrationConfig":
         """The paper's pipeline: best frame, Gaussian, DBSCAN, voxel, pairwise FPFH+ICP stitching, FPFH+ICP alignment."""
         return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, dbscan_per_view=True, dbscan_backend="open3d",
-                   view_voxel_m=0.003, stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
+                   view_voxel_m=0.003, couch_before_stitch=False, stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
 
 
 @dataclass
@@ -152,7 +153,8 @@ def _T_cam_grid(calibration: Calibration, session: Session) -> np.ndarray:
 
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
                 timer: _Timer | None = None, pool: ThreadPoolExecutor | None = None) -> list[Cloud]:
-    """One filtered cloud per scan view in the depth camera frame; `pool` decodes the images ahead."""
+    """One back-projected cloud per scan view in the depth camera frame (not yet voxelised);
+    `pool` decodes the images ahead."""
     if not session.views:
         raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
     intr_all = calibration.intrinsics or session.intrinsics
@@ -187,15 +189,33 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
             timer.stage("filter")
         if cfg.gaussian_sigma_px > 0:
             d = gaussian_depth(d, cfg.gaussian_sigma_px)
-        c = depth_to_cloud_strided(d, intr, k, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m)
+        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,
+                           stride=k, sampled=True)
         if not np.allclose(T_depth_grid, np.eye(4)):
             c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
-        if cfg.view_voxel_m > 0:
-            c = voxel_down(c, cfg.view_voxel_m)
-        if cfg.dbscan_per_view and len(c) > 50:
-            c = dbscan_largest(c, cfg.dbscan_eps_m, 8, backend=cfg.dbscan_backend)
         out.append(c)
     return out
+
+
+def thin_view(c: Cloud, cfg: RegistrationConfig) -> Cloud:
+    """A view's voxel down-sampling, and the paper's per-view DBSCAN when asked."""
+    if cfg.view_voxel_m > 0:
+        c = voxel_down(c, cfg.view_voxel_m)
+    if cfg.dbscan_per_view and len(c) > 50:
+        c = dbscan_largest(c, cfg.dbscan_eps_m, 8, backend=cfg.dbscan_backend)
+    return c
+
+
+def couch_plane(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], up: np.ndarray,
+                sample_every: int = 8) -> np.ndarray | None:
+    """The couch top in the base frame, from every view at its forward-kinematics pose.
+
+    The couch is most of what the camera sees (about 70 % of the points on the phantom), so it is
+    found once on a thin sample, before the views are voxelised and stitched, and cut from each.
+    FK is good to about a millimetre, well inside the cut's margin.
+    """
+    pts = np.vstack([c.points[::sample_every] @ T[:3, :3].T + T[:3, 3] for c, T in zip(clouds_cam, T_base_cam)])
+    return remove_couch(Cloud(pts), up)[1]
 
 
 def _ct_model(session: Session, cfg: RegistrationConfig, warnings: list[str]) -> CTModel:
@@ -207,21 +227,8 @@ def _ct_model(session: Session, cfg: RegistrationConfig, warnings: list[str]) ->
     return found.model
 
 
-def depth_to_cloud_strided(d_small: np.ndarray, intr, k: int, color, scale: float, offset: float, z_range) -> Cloud:
-    """Back-project a depth image that was sub-sampled by k (d_small = depth[::k, ::k])."""
-    if k == 1:
-        return depth_to_cloud(d_small, intr, color, scale, offset, z_range)
-    full = np.zeros((intr.height, intr.width), np.float32)
-    full[::k, ::k] = d_small
-    col = None
-    if color is not None:
-        col = np.zeros((intr.height, intr.width, 3), np.uint8)
-        col[::k, ::k] = color
-    c = depth_to_cloud(full, intr, col, scale, offset, z_range, stride=k)
-    return c
-
-
-def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> Cloud:
+def _kept(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> np.ndarray:
+    """Which points lie more than `margin` above the couch plane and inside the workspace box."""
     p = c.points @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
     keep = np.ones(len(p), bool)
     if plane is not None:
@@ -230,7 +237,11 @@ def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, mar
         keep &= np.all(p >= np.asarray(lo), axis=1)
     if hi is not None:
         keep &= np.all(p <= np.asarray(hi), axis=1)
-    return c.select(keep)
+    return keep
+
+
+def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> Cloud:
+    return c.select(_kept(c, T_base_cam, plane, lo, hi, margin))
 
 
 def register_session(session: Session, calibration: Calibration, config: RegistrationConfig | None = None,
@@ -251,7 +262,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     try:
         # The CT surface does not depend on the scan: it is extracted while the views load.
         ct_job = pool.submit(_ct_model, session, cfg, warnings) if pool is not None and ct_model is None else None
-        clouds = view_clouds(session, calibration, cfg, timer, pool)
+        raw = view_clouds(session, calibration, cfg, timer, pool)
         timer.stage("ct_surface")
         if ct_model is not None:
             ct = ct_model
@@ -261,29 +272,37 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     finally:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
-    timer.stage("stitch")
+    timer.stage("filter")
     T_fk = [v.T_base_flange @ Y0 for v in session.views]
-    st: StitchResult = stitch(clouds, T_fk, cfg.stitch)
+    plane, sources = None, None
+    if cfg.remove_couch and cfg.couch_before_stitch:
+        plane = couch_plane(raw, T_fk, up)
+        # the couch stays in what kiss-icp registers: a large plane that holds each view's height and tilt
+        sources = [c.points[::4] for c in raw]
+        # half the final margin: the stitched poses differ from FK by a millimetre or so
+        raw = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.002) for c, T in zip(raw, T_fk)]
+    clouds = [thin_view(c, cfg) for c in raw]
+    del raw
+    timer.stage("stitch")
+    st: StitchResult = stitch(clouds, T_fk, cfg.stitch, sources)
     warnings += st.warnings
     timer.stage("filter")
     body = st.cloud_base
-    plane = None
-    if cfg.remove_couch:
+    if cfg.remove_couch and not cfg.couch_before_stitch:
         # the plane is found on a coarse copy (it is big and flat) and cut from the full cloud
         _, plane = remove_couch(voxel_down(body, 0.006), up)
-        if plane is None:
-            warnings.append("no couch plane found: kept every point")
-    body = _cut(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
-    if cfg.dbscan and len(body) > 50:
-        coarse = dbscan_largest(voxel_down(body, 0.005), cfg.dbscan_eps_m, 5, backend=cfg.dbscan_backend)
-        body = body.select(np.isfinite(cKDTree(coarse.points).query(body.points, distance_upper_bound=0.006,
-                                                                       workers=max(1, cfg.threads))[0]))
-    clouds = [_cut(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004) for c, T in zip(clouds, st.T_base_cam)]
-    if cfg.dbscan:
-        tree = cKDTree(voxel_down(body, 0.004).points)
-        clouds = [c.select(np.isfinite(tree.query(c.points @ T[:3, :3].T + T[:3, 3], distance_upper_bound=0.006,
-                                                  workers=max(1, cfg.threads))[0]))
-                  for c, T in zip(clouds, st.T_base_cam)]
+    if cfg.remove_couch and plane is None:
+        warnings.append("no couch plane found: kept every point")
+    keep = _kept(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
+    if cfg.dbscan and keep.sum() > 50:
+        coarse = dbscan_largest(voxel_down(body.select(keep), 0.005), cfg.dbscan_eps_m, 5, backend=cfg.dbscan_backend)
+        near = np.isfinite(cKDTree(coarse.points).query(body.points[keep], distance_upper_bound=0.006,
+                                                        workers=max(1, cfg.threads))[0])
+        keep[np.flatnonzero(keep)[~near]] = False
+    body = body.select(keep)
+    # a view keeps the points that merged into the kept body
+    clouds = [c.select(keep[i] & _kept(c, T, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004))
+              for c, T, i in zip(clouds, st.T_base_cam, st.view_index)]
     if len(body) < 200:
         raise DegenerateError(f"only {len(body)} body points after filtering: is the body in view?")
 

@@ -147,17 +147,26 @@ def pixel_rays(intr: StreamIntrinsics, stride: int = 1) -> np.ndarray:
 
 def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.ndarray | None = None,
                    depth_scale: float = 1.0, depth_offset_m: float = 0.0, z_range_m: tuple[float, float] = (0.15, 2.0),
-                   sigma_m: np.ndarray | None = None, stride: int = 1) -> Cloud:
+                   sigma_m: np.ndarray | None = None, stride: int = 1, sampled: bool = False) -> Cloud:
     """Back-project a depth image (metres) through pinhole intrinsics into the camera frame.
 
     The calibrated depth model `z_true = scale * z + offset` is applied first; lens distortion is
     inverted (aligned depth lives on the distorted colour grid); `stride` sub-samples pixels.
+    `sampled`: the images are already sub-sampled (`depth[::stride, ::stride]`).
     """
     d = check_depth(depth_m)
-    if d.shape != (intr.height, intr.width):
+    full = (intr.height, intr.width)
+    want = (-(-full[0] // stride), -(-full[1] // stride)) if sampled else full
+    if d.shape != want:
+        every = f" sampled every {stride} pixels" if sampled and stride > 1 else ""
         raise DegenerateError(f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics say "
-                              f"{intr.width}x{intr.height}")
-    z = d[::stride, ::stride]
+                              f"{intr.width}x{intr.height}{every} ({want[1]}x{want[0]})")
+
+    def pick(img):
+        a = np.asarray(img)
+        return a if sampled else a[::stride, ::stride]
+
+    z = pick(d)
     valid = z > 0
     z = np.where(valid, depth_scale * z + depth_offset_m, 0.0)
     valid &= (z >= z_range_m[0]) & (z <= z_range_m[1])
@@ -168,8 +177,8 @@ def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.nd
     pts = np.column_stack([rays[..., 0][valid] * zz, rays[..., 1][valid] * zz, zz]).astype(np.float64)
     colors = None
     if color_bgr is not None:
-        c = np.asarray(color_bgr)
-        if c.shape[:2] == d.shape:
-            colors = c[::stride, ::stride][valid][:, ::-1].astype(np.float64) / 255.0
-    sig = None if sigma_m is None else np.asarray(sigma_m)[::stride, ::stride][valid].astype(np.float64) * depth_scale
+        c = pick(color_bgr)
+        if c.shape[:2] == z.shape:
+            colors = c[valid][:, ::-1].astype(np.float64) / 255.0
+    sig = None if sigma_m is None else pick(sigma_m)[valid].astype(np.float64) * depth_scale
     return Cloud(pts, colors, sig)

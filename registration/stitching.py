@@ -32,7 +32,7 @@ class StitchConfig:
     max_correspondence_m: float = 0.015
     kernel_m: float = 0.002
     max_iterations: int = 100
-    convergence: float = 1e-4
+    convergence: float = 3e-4
     max_threads: int = 1
     max_correction_m: float = 0.02
     max_correction_deg: float = 5.0
@@ -47,7 +47,7 @@ class StitchResult:
     corrections: list[np.ndarray]        # T_base_cam_est @ inv(T_base_cam_fk), per view
     timing_s: float
     warnings: list[str] = field(default_factory=list)
-    view_index: np.ndarray | None = None  # per point of cloud_base (before merging voxels): not kept
+    view_index: list[np.ndarray] | None = None  # per view, the index in cloud_base of each of its points
 
 
 def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -67,17 +67,28 @@ def _check(T_est: np.ndarray, T_fk: np.ndarray, cfg: StitchConfig, view: int, wa
     return T_est
 
 
-def merge(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float) -> Cloud:
+def merge_indexed(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float
+                  ) -> tuple[Cloud, list[np.ndarray]]:
+    """The views in the base frame as one cloud (voxel centroids when `voxel_m` > 0), and for
+    each view the index in that cloud of each of its points."""
     pts = np.vstack([_transform(T, c.points) for c, T in zip(clouds_cam, T_base_cam)])
     cols = None
     if all(c.colors is not None for c in clouds_cam):
         cols = np.vstack([c.colors for c in clouds_cam])
     if voxel_m > 0:
-        pts, cols = voxel_centroids(pts, voxel_m, cols)
-    return Cloud(pts, cols)
+        pts, cols, where = voxel_centroids(pts, voxel_m, cols, return_inverse=True)
+    else:
+        where = np.arange(len(pts))
+    return Cloud(pts, cols), np.split(where, np.cumsum([len(c) for c in clouds_cam])[:-1])
 
 
-def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None) -> StitchResult:
+def merge(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float) -> Cloud:
+    return merge_indexed(clouds_cam, T_base_cam, voxel_m)[0]
+
+
+def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,
+                sources_cam: list[np.ndarray] | None = None) -> StitchResult:
+    """`sources_cam` (optional, per view): the points to register, when they differ from the points to merge."""
     from kiss_icp.mapping import VoxelHashMap
     from kiss_icp.registration import Registration
 
@@ -92,7 +103,7 @@ def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: S
     est: dict[int, np.ndarray] = {}
     warnings: list[str] = []
     for n, v in enumerate(order):
-        src = voxel_centroids(clouds_cam[v].points, cfg.source_voxel_m)[0]
+        src = voxel_centroids(clouds_cam[v].points if sources_cam is None else sources_cam[v], cfg.source_voxel_m)[0]
         T_fk = np.asarray(T_base_cam_fk[v], float)
         if n == 0:
             T = T_fk
@@ -103,8 +114,8 @@ def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: S
         vmap.update(src, T)
     T_list = [est[v] for v in range(len(clouds_cam))]
     t1 = time.perf_counter()
-    cloud = merge(clouds_cam, T_list, cfg.output_voxel_m)
-    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings)
+    cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where)
 
 
 def _order_by_centrality(T_list: list[np.ndarray]) -> list[int]:
@@ -147,19 +158,20 @@ def stitch_pairwise_fpfh(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray
         acc = (acc + add).voxel_down_sample(vs)
         acc.estimate_normals(param_n)
     t1 = time.perf_counter()
-    cloud = merge(clouds_cam, T_list, cfg.output_voxel_m)
-    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings)
+    cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where)
 
 
-def stitch(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None) -> StitchResult:
+def stitch(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,
+           sources_cam: list[np.ndarray] | None = None) -> StitchResult:
     cfg = cfg or StitchConfig()
     if cfg.method == "kiss":
-        return stitch_kiss(clouds_cam, T_base_cam_fk, cfg)
+        return stitch_kiss(clouds_cam, T_base_cam_fk, cfg, sources_cam)
     if cfg.method == "fpfh":
         return stitch_pairwise_fpfh(clouds_cam, T_base_cam_fk, cfg)
     if cfg.method == "none":
         t0 = time.perf_counter()
         T_list = [np.asarray(T, float) for T in T_base_cam_fk]
-        return StitchResult(merge(clouds_cam, T_list, cfg.output_voxel_m), T_list, [np.eye(4)] * len(T_list),
-                            time.perf_counter() - t0)
+        cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)
+        return StitchResult(cloud, T_list, [np.eye(4)] * len(T_list), time.perf_counter() - t0, [], where)
     raise ValueError(f"stitch method must be 'kiss', 'fpfh' or 'none', got {cfg.method!r}")
