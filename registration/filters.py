@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..robot.errors import DegenerateError
+from ..robot.transforms import bounds
 from .rgbd import Cloud
 
 
@@ -51,8 +52,8 @@ def voxel_centroids(points: np.ndarray, voxel_m: float, colors: np.ndarray | Non
     if len(p) == 0:
         empty = (p.reshape(0, 3), None if colors is None else np.asarray(colors, np.float64).reshape(0, 3))
         return (*empty, np.zeros(0, np.int64)) if return_inverse else empty
-    k = ((p - (p.min(axis=0) - 0.5 * voxel_m)) / voxel_m).astype(np.int64)   # >= 0: truncation is floor
-    span = k.max(axis=0) + 1
+    k = ((p - (bounds(p)[0] - 0.5 * voxel_m)) / voxel_m).astype(np.int64)   # >= 0: truncation is floor
+    span = bounds(k)[1] + 1
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
         key = (k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2]
     else:  # a cloud kilometres wide: rank each axis first so the product fits

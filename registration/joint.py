@@ -43,7 +43,7 @@ from ..calib import keys as K
 from ..calib.arm_noise import FLANGE_SIGMA_M, FLANGE_SIGMA_RAD
 from ..calib.graph import CalibrationGraph
 from ..robot.errors import DegenerateError
-from ..robot.transforms import inv_T
+from ..robot.transforms import bounds, inv_T
 
 
 @dataclass
@@ -231,8 +231,9 @@ def _sample_view(points_cam: np.ndarray, voxel_m: float, n_max: int, rng: np.ran
     if len(points_cam) == 0:
         return points_cam
     key = np.floor(points_cam / voxel_m).astype(np.int64)
-    key -= key.min(axis=0)
-    span = key.max(axis=0) + 1
+    lo, hi = bounds(key)
+    key -= lo
+    span = hi - lo + 1
     if float(span[0]) * float(span[1]) * float(span[2]) < 2.0 ** 62:
         # one int64 per voxel: a 1-D unique is a plain sort, the row-wise one a slow lexicographic sort
         _, first = np.unique((key[:, 0] * span[1] + key[:, 1]) * span[2] + key[:, 2], return_index=True)

@@ -79,7 +79,7 @@ def fuse_burst(depths_m: list[np.ndarray], method: str = "weighted", fx_px: floa
     if len(shapes) != 1:
         raise DegenerateError(f"burst frames differ in size: {sorted(shapes)}")
     stack = np.stack([np.asarray(d, dtype=np.float32) for d in depths_m])
-    valid = np.isfinite(stack) & (stack > 0)
+    valid = (stack > 0) & (stack < np.inf)      # NaN fails both
     if not valid.any():
         raise DegenerateError("burst: no valid depth in any frame (all pixels zero or NaN)")
     n = stack.shape[0]
@@ -89,29 +89,27 @@ def fuse_burst(depths_m: list[np.ndarray], method: str = "weighted", fx_px: floa
         sig = np.where(valid[k], d435_sigma_z(d, fx_px), 0.0).astype(np.float32)
         return FusedDepth(d, sig, valid[k].astype(np.int32), k)
 
-    count = valid.sum(axis=0)
+    count = np.count_nonzero(valid, axis=0)
     enough = count >= max(1, int(np.ceil(min_valid_fraction * n)))
     # Median of the valid samples without nanmedian (slow): invalid -> +inf, sort, pick the middle.
     srt = np.sort(np.where(valid, stack, np.inf), axis=0)
     lo_i = np.clip((count - 1) // 2, 0, n - 1)
     hi_i = np.clip(count // 2, 0, n - 1)
     med = 0.5 * (np.take_along_axis(srt, lo_i[None], 0)[0] + np.take_along_axis(srt, hi_i[None], 0)[0])
-    med = np.where(enough & (count > 0), med, np.nan)
-    sigma1 = d435_sigma_z(np.nan_to_num(med), fx_px)
+    med = np.where(enough, med, np.nan)
+    sigma1 = d435_sigma_z(np.where(enough, med, 0.0), fx_px)
     if method == "median":
         fused = med
         std = 1.2533 * sigma1 / np.sqrt(np.maximum(count, 1))
         used = count
     else:
-        # Equal-depth samples have equal model variance, so the weights only matter through the
-        # inlier gate; the 1 mm floor keeps quantised (1 mm units) depth from gating everything.
-        gate = 3.0 * np.maximum(sigma1, 1e-3)
-        inl = valid & (np.abs(stack - med[None]) <= gate[None])
-        w = inl / np.maximum(sigma1, 1e-6)[None] ** 2
-        wsum = w.sum(axis=0)
+        # A pixel's samples share the model variance (it is taken at their median depth), so the
+        # inverse-variance weights are equal and only the inlier gate matters; the 1 mm floor
+        # keeps quantised (1 mm units) depth from gating everything. Sorted samples: the same mean.
+        inl = np.abs(srt - med[None]) <= 3.0 * np.maximum(sigma1, 1e-3)[None]   # inf and NaN fail
+        used = np.count_nonzero(inl, axis=0)
         with np.errstate(all="ignore"):
-            fused = np.where(wsum > 0, (w * np.nan_to_num(stack)).sum(axis=0) / np.maximum(wsum, 1e-30), np.nan)
-        used = inl.sum(axis=0)
+            fused = np.where(inl, srt, 0.0).sum(axis=0) / used
         std = sigma1 / np.sqrt(np.maximum(used, 1))
         fused = np.where(enough & (used > 0), fused, np.nan)
     ok = np.isfinite(fused)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .transforms import bounds
+
 EPS_M = 1e-7     # slack on every pruning test: rounding never prunes a group that may hold the minimum
 
 
@@ -63,11 +65,11 @@ class CloudDistance:
 
     def __init__(self, points: np.ndarray, fine_m: float = 0.01, ratios: tuple[int, ...] = (4,)):
         P = np.asarray(points, dtype=float).reshape(-1, 3)
-        k = ((P - P.min(axis=0)) * (1.0 / fine_m)).astype(np.int64)     # >= 0: truncation floors
+        k = ((P - bounds(P)[0]) * (1.0 / fine_m)).astype(np.int64)     # >= 0: truncation floors
         flats, spans = [], []
         for ratio in (1,) + tuple(ratios):
             k = k // ratio
-            span = k.max(axis=0) + 1
+            span = bounds(k)[1] + 1
             flats.append((k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2])
             spans.append(int(np.prod(span)))
         # Sort by the coarsest group, then the next, ... (a group lies inside one coarser group).

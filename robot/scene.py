@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from ..datasets.io import FormatError
 from .cloud_distance import CloudDistance
 from .collision import point_segment_distance
+from .transforms import bounds
 
 CHECK_STEP_M = 0.002      # capsule axis sampling of the one-segment reference check
 WATCH_M = 0.05            # capsules closer than this get exact clearances; farther ones may get a bound
@@ -510,8 +511,9 @@ def voxel_downsample(points: np.ndarray, voxel_m: float, normals: np.ndarray | N
     keys = np.floor(points / voxel_m).astype(np.int64)
     # One integer per voxel (mixed radix keeps the row order of np.unique(keys, axis=0), which is
     # many times slower).
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
+    lo, hi = bounds(keys)
+    keys -= lo
+    span = hi - lo + 1
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
