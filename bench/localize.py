@@ -204,7 +204,7 @@ def aggregate(cases: list[dict], profile: str, name: str) -> dict:
     return out
 
 
-def check_targets(agg: dict, profile: str) -> dict[str, bool]:
+def check_targets(agg: dict, profile: str, cli: dict | None = None) -> dict[str, bool]:
     tg = TARGETS.get(profile, {})
     rep = agg["repeat"].get("overall")
     ok: dict[str, bool] = {}
@@ -224,6 +224,10 @@ def check_targets(agg: dict, profile: str) -> dict[str, bool]:
     if "localize_s" in tg:
         ok["localize <= %.0f s (8 views, median)" % tg["localize_s"]] = (agg["localize_s"] is not None
                                                                          and agg["localize_s"]["median"] <= tg["localize_s"])
+        cli = (cli or {}).get("with_head")
+        if cli:
+            ok["`ugrt localize --head` <= %.0f s (a new process, median)" % tg["localize_s"]] = \
+                cli["median"] <= tg["localize_s"]
     ok["no failed session"] = not agg["failed_sessions"] and agg["repeat_runs_failed"] == 0
     return ok
 
@@ -266,6 +270,12 @@ def tables(summary: dict) -> str:
             if tu:
                 lines.append(f"Tumour centroid, {name}: {tu['n']} repeat runs, translation MAE {tu['mae_t_mm']:.3f} mm, "
                              f"max {tu['max_t_mm']:.3f} mm, {100 * tu['coverage95']:.0f} % inside the 95 % ellipsoid.")
+        cli = summary.get("cli_s", {}).get(profile)
+        if cli:
+            lines += ["", "`ugrt localize` from the command line (a new process per run, after one warm-up run): "
+                          f"median {cli['with_head']['median']:.2f} s (max {cli['with_head']['max']:.2f}) with --head, "
+                          f"{cli['without_head']['median']:.2f} s (max {cli['without_head']['max']:.2f}) without, "
+                          f"over {len(cli['with_head']['runs'])} runs each."]
         prep = [c["ct_prepare_s"] for c in summary["cases"] if c["profile"] == profile and "ct_prepare_s" in c]
         if prep:
             lines += ["", f"Planning-CT preparation (once per CT, before treatment; not in the localisation times): "
@@ -281,11 +291,45 @@ def tables(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _head_flag(T_base_ct: np.ndarray) -> str:
+    """The room's set-up as an operator gives it: the patient's head along the nearest of +-x, +-y."""
+    h = T_base_ct[:3, :3] @ np.array([0.0, 0.0, 1.0])      # CT superior (LPS +z) in the base frame
+    i = int(np.argmax(np.abs(h[:2])))
+    return ("+" if h[i] > 0 else "-") + "xy"[i]
+
+
+def cli_times(profile: str, seeds: list[int], repeats: int) -> dict:
+    """`ugrt localize` as a user runs it (a new process each time, calibration.json from `ugrt calib
+    solve`), with and without --head, interleaved; wall seconds per run."""
+    import subprocess
+    import tempfile
+
+    ugrt = str(Path(sys.executable).with_name("ugrt"))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    out: dict = {"with_head": [], "without_head": []}
+    with tempfile.TemporaryDirectory(prefix="ugrt-bench-cli-") as tmp:
+        for seed in seeds:
+            case = make_case(profile, seed)
+            cal = Path(tmp) / f"cal_{seed}.json"
+            subprocess.run([ugrt, "calib", "solve", str(case.session_dir), "-o", str(cal)], check=True,
+                           capture_output=True, env=env)
+            head = _head_flag(read_truth(case.truth_dir).T_base_ct)
+            base = [ugrt, "localize", str(case.session_dir), "-c", str(cal), "-o", str(Path(tmp) / "plan.json")]
+            subprocess.run(base, check=True, capture_output=True, env=env)      # the CT cache, byte code: warm
+            for _ in range(repeats):
+                for key, cmd in (("with_head", base + ["--head", head]), ("without_head", base)):
+                    t = time.perf_counter()
+                    subprocess.run(cmd, check=True, capture_output=True, env=env)
+                    out[key].append(time.perf_counter() - t)
+    return {k: {"runs": v, "median": float(np.median(v)), "max": float(np.max(v))} for k, v in out.items()}
+
+
 def summarize(cases: list[dict], meta: dict) -> dict:
     profiles = sorted({c["profile"] for c in cases}, key=lambda p: ("d435i", "hard").index(p) if p in ("d435i", "hard") else 9)
     per = {p: {n: aggregate(cases, p, n) for n in PIPELINES} for p in profiles}
     return {"schema": "ugrt.bench.localize/1", **meta, "paper": PAPER, "targets_spec": TARGETS, "profiles": per,
-            "targets": {p: check_targets(per[p]["ugrt"], p) for p in profiles}, "cases": cases}
+            "targets": {p: check_targets(per[p]["ugrt"], p, meta.get("cli_s", {}).get(p)) for p in profiles},
+            "cases": cases}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -298,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="repeats for the paper's pipeline (default: --repeats; its FPFH stitching takes ~40 s a run)")
     ap.add_argument("--cached-only", action="store_true", help="skip sessions not in the cache instead of generating them")
     ap.add_argument("--warm-cache", action="store_true", help="only generate the sessions")
+    ap.add_argument("--cli-repeats", type=int, default=3,
+                    help="`ugrt localize` command-line runs per session and variant (0: none)")
     ap.add_argument("-o", "--output", type=Path, default=RESULTS)
     a = ap.parse_args(argv)
     quick = a.quick or os.environ.get("UGRT_BENCH_QUICK", "") not in ("", "0")
@@ -322,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
                               n_repeat_paper=a.paper_repeats))
         meta["elapsed_s"] = time.perf_counter() - t0
         atomic_write_json(a.output, summarize(cases, meta))   # after every case: a partial run keeps its results
+    if a.cli_repeats > 0 and "d435i" in profiles:
+        meta["cli_s"] = {"d435i": cli_times("d435i", list(range(min(3, n_seeds))), a.cli_repeats)}
     summary = summarize(cases, meta)
     atomic_write_json(a.output, summary)
     print(tables(summary))

@@ -23,8 +23,13 @@ class FormatError(UgrtError, ValueError):
     def __init__(self, path: Path | str, field: str | None, message: str):
         self.path = Path(path)
         self.field = field
+        self.message = message
         where = f"{self.path}" + (f": field '{field}'" if field else "")
         super().__init__(f"{where}: {message}")
+
+    def __reduce__(self):
+        # raised in a worker process, it crosses back pickled
+        return type(self), (self.path, self.field, self.message)
 
 
 def atomic_write_with(path: Path | str, writer: Callable[[Path], Any]) -> Path:

@@ -194,7 +194,7 @@ class Session:
     stations: list[Station] = field(default_factory=list)
     views: list[ScanView] = field(default_factory=list)
     ct: CTFiles | None = None
-    _prefetched: dict = field(default_factory=dict, repr=False, compare=False)   # rel path -> Future
+    _prefetched: dict = field(default_factory=dict, repr=False, compare=False)   # key -> Future
 
     def path(self, rel: str) -> Path:
         return resolve_inside(self.root, rel, self.root / "session.json", "path")
@@ -205,22 +205,15 @@ class Session:
 
     def load_depth_m(self, rel: str) -> np.ndarray:
         """Depth in metres (float32), 0 where the camera gave no data."""
-        pending = self._prefetched.pop(rel, None)
-        if pending is not None:
-            return pending.result()      # a bad file raises here, as it would have when read now
         return read_depth_png(self.path(rel), self.info.depth_units_m)
 
-    def prefetch_scan_depth(self, executor) -> None:
-        """Start decoding every scan view's depth frames in `executor` (a concurrent.futures pool).
+    def prefetch(self, key, future) -> None:
+        """Hand a background job's result (a concurrent.futures Future) to whoever `take`s `key` first."""
+        self._prefetched.setdefault(key, future)
 
-        PNG decoding is most of a scan's loading and releases the GIL: a command can import the
-        pipeline meanwhile. Each image is handed over once, by `load_depth_m`.
-        """
-        for v in self.views:
-            for f in v.frames:
-                if f.depth not in self._prefetched:
-                    self._prefetched[f.depth] = executor.submit(
-                        lambda rel: read_depth_png(self.path(rel), self.info.depth_units_m), f.depth)
+    def take(self, key):
+        """The Future `prefetch`ed under `key`, once (None when there is none)."""
+        return self._prefetched.pop(key, None)
 
 
 # ---- path safety -----------------------------------------------------------------------
@@ -252,7 +245,9 @@ def read_depth_png(path: Path, depth_units_m: float) -> np.ndarray:
     raw = decode_gray16(data)
     if raw is None:
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+    if raw is None:
+        raise FormatError(path, None, "cannot be decoded as a PNG image (damaged or cut short?)")
+    if raw.ndim != 2 or raw.dtype != np.uint16:
         raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
     return raw.astype(np.float32) * np.float32(depth_units_m)
 

@@ -40,5 +40,26 @@ def main() -> None:
         sys.exit(130)
 
 
+def run() -> None:
+    """The `ugrt` console script: `main`, then leave without the interpreter's teardown.
+
+    Freeing ~900 loaded modules (GTSAM, CasADi, OpenCV, SciPy...) takes 0.2-0.3 s after every
+    command. By then every output is written (atomically) and closed, recordings are flushed, and
+    the arm driver has disconnected: only the standard streams need flushing.
+    """
+    code = 0
+    try:
+        main()
+    except SystemExit as e:
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+            code = 1
+        else:
+            code = int(e.code or 0)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    main()
+    run()

@@ -10,6 +10,7 @@ import typer
 from rich.table import Table
 
 from .cli_app import app, console
+from .cli_registration import HEADS
 
 
 @contextmanager
@@ -38,11 +39,28 @@ def _summary(loc, plan=None) -> Table:
     return tab
 
 
+def _fusion_pool():
+    """Where the scan's views decode and fuse while this process loads the pipeline's modules.
+
+    A forked process: in threads they would wait on the importing thread's GIL at every NumPy
+    call. Forked now, before this command starts any thread; threads where fork does not exist.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+
+    try:
+        return ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork"))
+    except ValueError:
+        return ThreadPoolExecutor(max_workers=2, thread_name_prefix="ugrt-fuse")
+
+
 @app.command("localize")
 def localize(session: Path = typer.Argument(..., help="treatment session: scan/ and ct/ (calib/ too for a joint solve)"),
              calibration: Path = typer.Option(..., "--calibration", "-c", help="calibration.json"),
              targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
              output: Path = typer.Option(Path("plan.json"), "-o", "--output"),
+             head: Optional[str] = typer.Option(None, "--head", help="patient head direction in the base frame "
+                                                "(+x, -x, +y, -y; the room's set-up): one set-up start, not four"),
              gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
              no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`"),
              no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract the CT surface afresh instead of "
@@ -51,21 +69,23 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
                                                                    "(needs the viz extra: rerun-sdk)")) -> None:
     """Tumour and skin targets in the base frame with covariances, probe poses and the IK plan -> plan.json."""
     import time
-    from concurrent.futures import ThreadPoolExecutor
 
     from ..calib.result import read_calibration
     from ..datasets.session import read_session
 
+    if head is not None and head not in HEADS:
+        raise typer.BadParameter(f"--head must be one of {sorted(HEADS)}")
     if rrd is not None:
         from .visualize import INSTALL_HINT, VisualizationUnavailable, rerun_available
         if not rerun_available():   # say so before minutes of work, not after
             raise VisualizationUnavailable(f"--rrd: {INSTALL_HINT}")
     cal = read_calibration(calibration)
     s = read_session(session)
-    # The scan's depth images decode in the background while the pipeline's modules load.
-    decoder = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ugrt-decode")
+    decoder = _fusion_pool()
     try:
-        s.prefetch_scan_depth(decoder)
+        if cal.intrinsics or s.intrinsics:
+            from ..registration.rgbd import prefetch_fused_views
+            prefetch_fused_views(s, cal.intrinsics or s.intrinsics, decoder)
         from ..robot.plan import write_plan
         from ..robot.safety import SafetyGates
         from .pipeline import LocalizeConfig, localize_session
@@ -73,6 +93,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
 
         cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
         cfg.registration.ct_cache = not no_ct_cache
+        cfg.registration.head_base = HEADS[head] if head else None
         gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
         t0 = time.perf_counter()
         with _stages("localising") as stage:

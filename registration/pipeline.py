@@ -10,7 +10,7 @@
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import BrokenExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -27,7 +27,8 @@ from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
 from .result import RegistrationRecord
-from .rgbd import Cloud, depth_to_cloud, fuse_burst
+from .rgbd import (DEFAULT_FUSION, DEFAULT_PIXEL_STRIDE, Cloud, FusedDepth, depth_grid, depth_to_cloud,
+                   fuse_depth_files, fused_view_key)
 from .stitching import StitchConfig, StitchResult, merge, stitch
 
 Progress = Callable[[str], None]
@@ -35,14 +36,14 @@ Progress = Callable[[str], None]
 
 @dataclass
 class RegistrationConfig:
-    fusion: str = "weighted"             # "weighted", "median" or "best" (the paper)
+    fusion: str = DEFAULT_FUSION         # "weighted", "median" or "best" (the paper)
     gaussian_sigma_px: float = 0.0       # the paper's Gaussian filter (0: off; fusion already denoises)
     dbscan: bool = True                  # on the stitched body cloud (cheap: once)
     dbscan_per_view: bool = False        # the paper filters every view
     dbscan_eps_m: float = 0.008
     dbscan_backend: str = "scipy"        # "scipy" (ours) or "open3d" (the paper's tool): the same clusters
     view_voxel_m: float = 0.002
-    pixel_stride: int = 2                # every 2nd pixel: 0.6 mm at 0.4 m is finer than the voxels anyway
+    pixel_stride: int = DEFAULT_PIXEL_STRIDE
     z_range_m: tuple[float, float] = (0.15, 0.9)    # the body is at 0.3-0.6 m; drops the floor
     workspace_lo_base: tuple[float, float, float] | None = None   # optional crop box in the base frame
     workspace_hi_base: tuple[float, float, float] | None = None
@@ -60,7 +61,7 @@ class RegistrationConfig:
     raise_on_failure: bool = True
     ct_cache: bool = True                # the CTModel from the per-CT cache (ct_cache.py) when no ct_model is given
     ct_cache_dir: str | None = None      # None: $UGRT_CACHE_DIR or ~/.cache/ugrt/ct
-    threads: int = 2                     # > 1: decode PNGs and extract the CT in worker threads (cv2, numpy release the GIL)
+    threads: int = 2                     # > 1: decode and fuse views, extract the CT, in worker threads (the GIL is released)
     colors: bool = False                 # decode each view's colour image and carry colours (for viewing only)
 
     @classmethod
@@ -153,40 +154,45 @@ def _T_cam_grid(calibration: Calibration, session: Session) -> np.ndarray:
 
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
                 timer: _Timer | None = None, pool: ThreadPoolExecutor | None = None) -> list[Cloud]:
-    """One back-projected cloud per scan view in the depth camera frame (not yet voxelised);
-    `pool` decodes the images ahead."""
+    """One back-projected cloud per scan view in the depth camera frame (not yet voxelised).
+
+    `pool` decodes and fuses the next views while this thread back-projects the current one;
+    views fused ahead (`prefetch_fused_views`) are taken as they are.
+    """
     if not session.views:
         raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
-    intr_all = calibration.intrinsics or session.intrinsics
     # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
-    intr = intr_all.color if intr_all.aligned else intr_all.depth
+    intr = depth_grid(calibration.intrinsics or session.intrinsics)
     T_depth_grid = _T_cam_grid(calibration, session)
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
 
-    def load(v):
+    def fused(v) -> tuple[FusedDepth, np.ndarray | None]:
         # registration uses no colour: decoding it would be a tenth of the loading for nothing
         color = session.load_color(v.frames[0].color)[::k, ::k] if cfg.colors else None
-        return [session.load_depth_m(f.depth)[::k, ::k] for f in v.frames], color
+        ahead = session.take(fused_view_key(v.id, cfg.fusion, k))
+        try:
+            try:
+                f = ahead.result() if ahead is not None else None
+            except BrokenExecutor:   # the helper process died: fuse here
+                f = None
+            if f is None:
+                f = fuse_depth_files([session.path(fr.depth) for fr in v.frames], session.info.depth_units_m,
+                                     cfg.fusion, k, intr.fx * k)
+        except DegenerateError as e:
+            raise DegenerateError(f"scan view {v.id}: {e}") from None
+        return f, color
 
-    # PNG decoding is most of the loading and cv2 releases the GIL: the pool decodes the next
-    # views while this thread fuses the current one.
-    pending = [pool.submit(load, v) for v in session.views] if pool is not None else None
+    pending = [pool.submit(fused, v) for v in session.views] if pool is not None else None
     out = []
     for n, v in enumerate(session.views):
         if timer:
-            timer.stage("load")
-        depths, color = pending[n].result() if pending is not None else load(v)
+            timer.stage("fuse")
+        f, color = pending[n].result() if pending is not None else fused(v)
         if pending is not None:
             pending[n] = None
         if timer:
-            timer.stage("fuse")
-        try:
-            fused = fuse_burst(depths, cfg.fusion, fx_px=intr.fx * k)
-        except DegenerateError as e:
-            raise DegenerateError(f"scan view {v.id}: {e}") from None
-        d = fused.depth_m
-        if timer:
             timer.stage("filter")
+        d = f.depth_m
         if cfg.gaussian_sigma_px > 0:
             d = gaussian_depth(d, cfg.gaussian_sigma_px)
         c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,

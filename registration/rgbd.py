@@ -11,10 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..datasets.session import StreamIntrinsics
+from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics
 from ..robot.errors import DegenerateError
 
 FUSION_METHODS = ("weighted", "median", "best")
+DEFAULT_FUSION = "weighted"
+DEFAULT_PIXEL_STRIDE = 2   # every 2nd pixel: 0.6 mm at 0.4 m is finer than the registration's voxels anyway
 
 
 @dataclass
@@ -180,3 +182,33 @@ def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.nd
             colors = c[valid][:, ::-1].astype(np.float64) / 255.0
     sig = None if sigma_m is None else pick(sigma_m)[valid].astype(np.float64) * depth_scale
     return Cloud(pts, colors, sig)
+
+
+def depth_grid(intrinsics: CameraIntrinsics) -> StreamIntrinsics:
+    """The pixel grid depth images live on: the colour grid when depth is aligned to colour."""
+    return intrinsics.color if intrinsics.aligned else intrinsics.depth
+
+
+def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int, fx_px: float) -> FusedDepth:
+    """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too)."""
+    from ..datasets.session import read_depth_png
+
+    return fuse_burst([read_depth_png(p, depth_units_m)[::stride, ::stride] for p in paths], method, fx_px=fx_px)
+
+
+def fused_view_key(view_id, method: str, stride: int) -> tuple:
+    return ("fused view", view_id, method, stride)
+
+
+def prefetch_fused_views(session: Session, intrinsics: CameraIntrinsics, executor,
+                         method: str = DEFAULT_FUSION, stride: int = DEFAULT_PIXEL_STRIDE) -> None:
+    """Decode and fuse every scan view in `executor`, for the registration to `take` later.
+
+    A command starts this before it imports the pipeline, so the scan is fused on the second core
+    meanwhile. A registration with other settings misses the key and fuses afresh.
+    """
+    fx_px = depth_grid(intrinsics).fx * stride
+    for v in session.views:
+        paths = [session.path(f.depth) for f in v.frames]
+        session.prefetch(fused_view_key(v.id, method, stride),
+                         executor.submit(fuse_depth_files, paths, session.info.depth_units_m, method, stride, fx_px))

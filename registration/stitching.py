@@ -89,15 +89,17 @@ def merge(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], voxel_m: float)
 def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,
                 sources_cam: list[np.ndarray] | None = None) -> StitchResult:
     """`sources_cam` (optional, per view): the points to register, when they differ from the points to merge."""
-    from kiss_icp.mapping import VoxelHashMap
-    from kiss_icp.registration import Registration
+    # kiss-icp's VoxelHashMap and Registration, through the bindings its Python classes wrap one
+    # to one: importing those classes loads kiss-icp's pydantic-settings config parser, 0.3 s of a
+    # command's start-up for nothing here.
+    from kiss_icp.pybind import kiss_icp_pybind as kiss
 
     cfg = cfg or StitchConfig()
     t0 = time.perf_counter()
-    vmap = VoxelHashMap(voxel_size=cfg.map_voxel_m, max_distance=cfg.max_distance_m,
-                        max_points_per_voxel=cfg.max_points_per_voxel)
-    icp = Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=cfg.convergence,
-                       max_num_threads=cfg.max_threads)
+    vmap = kiss._VoxelHashMap(voxel_size=cfg.map_voxel_m, max_distance=cfg.max_distance_m,
+                              max_points_per_voxel=cfg.max_points_per_voxel)
+    icp = kiss._Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=cfg.convergence,
+                             max_num_threads=cfg.max_threads)
     # Start from the view nearest the middle of the scan: it overlaps most others.
     order = _order_by_centrality(T_base_cam_fk)
     est: dict[int, np.ndarray] = {}
@@ -108,10 +110,11 @@ def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: S
         if n == 0:
             T = T_fk
         else:
-            T = icp.align_points_to_map(src, vmap, T_fk, cfg.max_correspondence_m, cfg.kernel_m)
+            T = icp._align_points_to_map(points=kiss._Vector3dVector(src), voxel_map=vmap, initial_guess=T_fk,
+                                         max_correspondance_distance=cfg.max_correspondence_m, kernel=cfg.kernel_m)
             T = _check(np.asarray(T), T_fk, cfg, v, warnings)
         est[v] = T
-        vmap.update(src, T)
+        vmap._update(kiss._Vector3dVector(src), T)
     T_list = [est[v] for v in range(len(clouds_cam))]
     t1 = time.perf_counter()
     cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)

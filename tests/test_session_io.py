@@ -70,23 +70,31 @@ def test_session_round_trip(session):
     assert check_session(root)["frames"] == 2
 
 
-def test_prefetched_depth_equals_a_direct_read_and_keeps_its_errors(session):
-    from concurrent.futures import ThreadPoolExecutor
+def test_views_fused_in_a_process_pool_equal_a_direct_fusion_and_keep_their_errors(session):
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from ugrt.registration.rgbd import fuse_depth_files, fused_view_key, prefetch_fused_views
 
     root, _ = session
     s = read_session(root)
-    rels = [f.depth for f in s.views[0].frames]
-    direct = [s.load_depth_m(r) for r in rels]
-    (root / rels[1]).write_bytes(b"not a png")
-    with ThreadPoolExecutor(2) as pool:
-        s.prefetch_scan_depth(pool)
-        assert set(s._prefetched) == set(rels)
-        np.testing.assert_array_equal(s.load_depth_m(rels[0]), direct[0])
-        with pytest.raises(FormatError, match="depth_01.png"):
-            s.load_depth_m(rels[1])
-    assert not s._prefetched                      # each image is handed over once
-    with pytest.raises(FormatError):
-        s.load_depth_m(rels[1])                   # and later reads go to the file again
+    view = s.views[0]
+    direct = fuse_depth_files([s.path(f.depth) for f in view.frames], s.info.depth_units_m, "weighted", 2,
+                              s.intrinsics.color.fx * 2)
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        prefetch_fused_views(s, s.intrinsics, pool)
+        ahead = s.take(fused_view_key(view.id, "weighted", 2))
+        assert ahead is not None and s.take(fused_view_key(view.id, "weighted", 2)) is None   # handed over once
+        got = ahead.result()
+        np.testing.assert_array_equal(got.depth_m, direct.depth_m)
+        np.testing.assert_array_equal(got.n_valid, direct.n_valid)
+        assert s.take(fused_view_key(view.id, "median", 2)) is None    # other settings: not prefetched
+    (root / view.frames[1].depth).write_bytes(b"not a png")
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        prefetch_fused_views(s, s.intrinsics, pool)
+        with pytest.raises(FormatError, match="depth_01.png") as err:
+            s.take(fused_view_key(view.id, "weighted", 2)).result()
+    assert err.value.field is None and "decoded" in str(err.value)   # the error crossed the process intact
 
 
 def _edit_jsonl(path: Path, line: int, fn) -> None:
