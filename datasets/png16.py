@@ -27,8 +27,10 @@ except ImportError:  # the dependency is declared; plain zlib gives the same byt
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def decode_gray16(data: bytes) -> np.ndarray | None:
-    """The image of a 16-bit grey PNG as uint16 (H x W), or None when this fast path does not apply.
+def decode_gray16(data: bytes, step: int = 1) -> np.ndarray | None:
+    """The image of a 16-bit grey PNG as uint16 (H x W; every `step`-th row and column), or None
+    when this fast path does not apply. "None" and "Sub" rows need no other row: only the kept
+    rows are un-filtered.
 
     None also for a damaged file (bad CRC, short stream): the caller's general decoder then
     says what is wrong.
@@ -66,7 +68,8 @@ def decode_gray16(data: bytes) -> np.ndarray | None:
     kinds = rows[:, 0]
     if not np.all((kinds == 0) | (kinds == 1)):
         return None
-    px = rows[:, 1:].reshape(height, width, 2)
+    rows, kinds = rows[::step], kinds[::step]
+    px = rows[:, 1:].reshape(len(rows), width, 2)
     sub = kinds == 1
     # uint8 arithmetic wraps, which is the filter's modulo 256
     if sub.all():
@@ -74,4 +77,4 @@ def decode_gray16(data: bytes) -> np.ndarray | None:
     elif sub.any():
         px = px.copy()
         px[sub] = np.cumsum(px[sub], axis=1, dtype=np.uint8)
-    return px.view(">u2").reshape(height, width).astype(np.uint16)
+    return px[:, ::step].copy().view(">u2")[..., 0].astype(np.uint16)

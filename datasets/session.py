@@ -238,13 +238,15 @@ def read_color(path: Path) -> np.ndarray:
     return img
 
 
-def read_depth_png(path: Path, depth_units_m: float) -> np.ndarray:
+def read_depth_png(path: Path, depth_units_m: float, step: int = 1) -> np.ndarray:
+    """Depth in metres (float32) of every `step`-th row and column, 0 where the camera gave no data."""
     if not path.is_file():
         raise FormatError(path, None, "depth file not found")
     data = path.read_bytes()
-    raw = decode_gray16(data)
+    raw = decode_gray16(data, step)
     if raw is None:
         raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        raw = raw if raw is None or raw.ndim != 2 else raw[::step, ::step]
     if raw is None:
         raise FormatError(path, None, "cannot be decoded as a PNG image (damaged or cut short?)")
     if raw.ndim != 2 or raw.dtype != np.uint16:

@@ -105,7 +105,8 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
                 plan = plan_localization(loc, cfg.T_flange_probe, gates)
         plan.timing_s["total"] = time.perf_counter() - t0
     finally:
-        decoder.shutdown(wait=False, cancel_futures=True)
+        # waits at most for the view in hand: a helper left behind would outlive the command
+        decoder.shutdown(wait=True, cancel_futures=True)
     if no_ik:
         # Still refuse to hand on targets whose uncertainty fails the gate.
         bad = [t.name for t in loc.targets if t.radius95_m > gates.max_target_radius95_m]

@@ -193,7 +193,7 @@ def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int
     """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too)."""
     from ..datasets.session import read_depth_png
 
-    return fuse_burst([read_depth_png(p, depth_units_m)[::stride, ::stride] for p in paths], method, fx_px=fx_px)
+    return fuse_burst([read_depth_png(p, depth_units_m, stride) for p in paths], method, fx_px=fx_px)
 
 
 def fused_view_key(view_id, method: str, stride: int) -> tuple:

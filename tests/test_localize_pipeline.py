@@ -56,9 +56,11 @@ def _ugrt(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
     """Run the real `ugrt` entry point in-process: exit code, stdout, stderr."""
     from ugrt.localize.cli import main
     monkeypatch.setattr(sys, "argv", ["ugrt", *args])
+    import multiprocessing
     with pytest.raises(SystemExit) as e:
         main()
     out = capsys.readouterr()
+    assert not multiprocessing.active_children()     # no helper process outlives the command
     return int(e.value.code or 0), out.out, out.err
 
 
@@ -136,6 +138,21 @@ def test_cli_refuses_a_wrong_ct(world: World, tmp_path, monkeypatch, capsys):
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
     assert "registration" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_cli_names_a_damaged_depth_image(world: World, tmp_path, monkeypatch, capsys):
+    s = tmp_path / "session"
+    shutil.copytree(world.session_dir, s)
+    rel = world.session.views[-1].frames[-1].depth
+    data = (s / rel).read_bytes()
+    (s / rel).write_bytes(data[:len(data) // 3])     # cut short, as by a full disk
+    out = tmp_path / "plan.json"
+    code, _, err = _ugrt(monkeypatch, capsys, "localize", str(s), "--calibration", str(world.calibration_path),
+                         "-o", str(out))
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and err.startswith("error:"), err
+    assert Path(rel).name in err and "Traceback" not in err
     assert not out.exists()
 
 

@@ -48,12 +48,15 @@ def test_opencv_files_decode_exactly(level):
     assert out is not None and out.dtype == np.uint16
     np.testing.assert_array_equal(out, img)
     np.testing.assert_array_equal(decode_gray16(cv2.imencode(".png", img)[1].tobytes()), img)
+    for step in (2, 3):
+        np.testing.assert_array_equal(decode_gray16(buf.tobytes(), step), img[::step, ::step])
 
 
 def test_mixed_none_and_sub_rows():
     img = np.random.default_rng(1).integers(0, 65536, (6, 9), dtype=np.uint16)
-    out = decode_gray16(_png(img, [0, 1, 1, 0, 1, 0]))
-    np.testing.assert_array_equal(out, img)
+    data = _png(img, [0, 1, 1, 0, 1, 0])
+    np.testing.assert_array_equal(decode_gray16(data), img)
+    np.testing.assert_array_equal(decode_gray16(data, 2), img[::2, ::2])
 
 
 def test_other_filters_and_formats_go_to_opencv(tmp_path):
@@ -65,6 +68,7 @@ def test_other_filters_and_formats_go_to_opencv(tmp_path):
         p = tmp_path / name
         p.write_bytes(data)
         np.testing.assert_allclose(read_depth_png(p, 0.001), img.astype(np.float32) * np.float32(0.001))
+        np.testing.assert_allclose(read_depth_png(p, 0.001, 2), img[::2, ::2].astype(np.float32) * np.float32(0.001))
     ok, buf = cv2.imencode(".png", (img // 256).astype(np.uint8))
     assert decode_gray16(buf.tobytes()) is None   # 8 bits
     p8 = tmp_path / "eight.png"
