@@ -357,6 +357,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     meta = {"mode": "quick" if quick else "full", "seeds": n_seeds, "profiles": profiles, "repeats": a.repeats,
             "paper_repeats": a.paper_repeats or a.repeats}
+    if a.cli_repeats > 0 and "d435i" in profiles:
+        # First, while this process is fresh: run after the in-process localisations below, the same
+        # commands took a quarter longer (median 3.65 s against 2.86 s from a fresh process).
+        meta["cli_s"] = {"d435i": cli_times("d435i", list(range(min(3, n_seeds))), a.cli_repeats)}
     cases: list[dict] = []
     t0 = time.perf_counter()
     for p, s in order:
@@ -368,8 +372,6 @@ def main(argv: list[str] | None = None) -> int:
                               n_repeat_paper=a.paper_repeats))
         meta["elapsed_s"] = time.perf_counter() - t0
         atomic_write_json(a.output, summarize(cases, meta))   # after every case: a partial run keeps its results
-    if a.cli_repeats > 0 and "d435i" in profiles:
-        meta["cli_s"] = {"d435i": cli_times("d435i", list(range(min(3, n_seeds))), a.cli_repeats)}
     summary = summarize(cases, meta)
     atomic_write_json(a.output, summary)
     print(tables(summary))

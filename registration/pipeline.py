@@ -68,7 +68,8 @@ class RegistrationConfig:
     def paper(cls) -> "RegistrationConfig":
         """The paper's pipeline: best frame, Gaussian, DBSCAN, voxel, pairwise FPFH+ICP stitching, FPFH+ICP alignment."""
         return cls(fusion="best", gaussian_sigma_px=1.0, dbscan=True, dbscan_per_view=True, dbscan_backend="open3d",
-                   view_voxel_m=0.003, couch_before_stitch=False, stitch=StitchConfig(method="fpfh"), align=AlignConfig.paper(), use_joint=False)
+                   view_voxel_m=0.003, couch_before_stitch=False, stitch=StitchConfig(method="fpfh"),
+                   align=AlignConfig.paper(), use_joint=False)
 
 
 @dataclass
@@ -216,9 +217,9 @@ def couch_plane(clouds_cam: list[Cloud], T_base_cam: list[np.ndarray], up: np.nd
                 sample_every: int = 8) -> np.ndarray | None:
     """The couch top in the base frame, from every view at its forward-kinematics pose.
 
-    The couch is most of what the camera sees (about 70 % of the points on the phantom), so it is
-    found once on a thin sample, before the views are voxelised and stitched, and cut from each.
-    FK is good to about a millimetre, well inside the cut's margin.
+    The couch is a large share of what the camera sees (a third of each view's points on the
+    phantom), so it is found once on a thin sample and cut from each view before the views are
+    voxelised and stitched. FK is good to about a millimetre, inside the cut's margin.
     """
     pts = np.vstack([c.points[::sample_every] @ T[:3, :3].T + T[:3, 3] for c, T in zip(clouds_cam, T_base_cam)])
     return remove_couch(Cloud(pts), up)[1]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics
+from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics, read_depth_png
 from ..robot.errors import DegenerateError
 
 FUSION_METHODS = ("weighted", "median", "best")
@@ -191,8 +191,6 @@ def depth_grid(intrinsics: CameraIntrinsics) -> StreamIntrinsics:
 
 def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int, fx_px: float) -> FusedDepth:
     """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too)."""
-    from ..datasets.session import read_depth_png
-
     return fuse_burst([read_depth_png(p, depth_units_m, stride) for p in paths], method, fx_px=fx_px)
 
 

@@ -129,6 +129,26 @@ def test_numpy_voxel_centroids_equal_open3d():
     assert e.shape == (0, 3) and ec is None
 
 
+def test_voxel_of_each_point_and_merge_index():
+    from ugrt.registration.filters import voxel_centroids
+    from ugrt.registration.rgbd import Cloud
+    from ugrt.registration.stitching import merge_indexed
+    from ugrt.robot.transforms import make_T, rot_z
+
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-0.05, 0.05, (5000, 3))
+    cen, _, where = voxel_centroids(p, 0.01, return_inverse=True)
+    for i in rng.choice(len(cen), 20, replace=False):      # a centroid is the mean of the points said to be in it
+        np.testing.assert_allclose(cen[i], p[where == i].mean(axis=0), atol=1e-12)
+    assert np.bincount(where).min() >= 1 and where.max() == len(cen) - 1
+    views = [Cloud(p[:2000]), Cloud(p[2000:])]
+    T = [np.eye(4), make_T(rot_z(0.3), [0.01, 0.0, 0.0])]
+    merged, idx = merge_indexed(views, T, 0.01)
+    assert [len(i) for i in idx] == [2000, 3000]
+    moved = views[1].points @ T[1][:3, :3].T + T[1][:3, 3]
+    assert np.abs(merged.points[idx[1]] - moved).max() <= 0.01 * np.sqrt(3)   # each point lies in its voxel
+
+
 def test_sample_view_keeps_the_first_point_of_each_voxel():
     from ugrt.registration.joint import _sample_view
 
