@@ -59,7 +59,7 @@ def decode_gray16(data: bytes, step: int = 1) -> np.ndarray | None:
         if depth != 16 or colour != 0 or interlace != 0 or width == 0 or height == 0:
             return None
         raw = _inflater.decompress(b"".join(idat))
-    except (struct.error, zlib.error, ValueError, OSError):
+    except (struct.error, zlib.error, _inflater.error, ValueError, OSError):
         return None
     stride = 2 * width + 1
     if len(raw) != stride * height:

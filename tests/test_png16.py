@@ -84,6 +84,9 @@ def test_damaged_files_are_refused(tmp_path):
     bad[60] ^= 0xFF                     # inside IDAT: its CRC no longer holds
     assert decode_gray16(bytes(bad)) is None
     assert decode_gray16(bytes(data[:len(data) // 2])) is None
+    ihdr = struct.pack(">IIBBBBB", 30, 20, 16, 0, 0, 0, 0)
+    garbled = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", b"not a zlib stream") + _chunk(b"IEND", b"")
+    assert decode_gray16(garbled) is None        # CRCs right, stream wrong
     p = tmp_path / "cut.png"
     p.write_bytes(bytes(data[:len(data) // 2]))
     with pytest.raises(FormatError, match="cut.png"):
