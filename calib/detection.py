@@ -19,7 +19,14 @@ from .targets import Target
 class DetectionConfig:
     min_corners: int = 8                 # fewer corners cannot give a stable board pose
     max_homography_rms_px: float = 1.0   # refuse images whose corners do not fit a plane
-    subpix: bool = True
+    # With the camera's intrinsics, markers the first pass missed are searched where the board's
+    # layout puts them (OpenCV's refineDetectedMarkers): measured on rendered views, 5 % more
+    # ChArUco corners at d435i noise and 35 % more on `hard`, whose steep, blurred views lose markers.
+    refine_markers: bool = True
+    # A second cornerSubPix over the detector's own: measured on rendered ChArUco views it moved
+    # 1.4 % of the corners over 1 px off (against 0.1 % without) and raised the median error
+    # 0.085 -> 0.102 px, so it is off; kept for comparison.
+    subpix: bool = False
 
 
 @dataclass
@@ -32,6 +39,7 @@ class Detection:
     accepted: bool = False
     reason: str = ""
     image_size: tuple[int, int] = (0, 0)
+    frames: int = 1          # colour frames averaged into these corners
 
     @property
     def n(self) -> int:
@@ -48,6 +56,16 @@ def _refine(gray: np.ndarray, corners: np.ndarray, target: Target) -> np.ndarray
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     c = corners.reshape(-1, 1, 2).astype(np.float32)
     return cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit).reshape(-1, 2).astype(float)
+
+
+def _charuco_detector(target: Target, K: np.ndarray | None, dist: np.ndarray | None,
+                      cfg: DetectionConfig) -> "cv2.aruco.CharucoDetector":
+    params = cv2.aruco.CharucoParameters()
+    if cfg.refine_markers and K is not None:
+        params.cameraMatrix = np.asarray(K, float)
+        params.distCoeffs = np.zeros(5) if dist is None else np.asarray(dist, float)
+        params.tryRefineMarkers = True
+    return cv2.aruco.CharucoDetector(target.board, params)
 
 
 def _orient_chessboard(gray: np.ndarray, corners: np.ndarray, inner: tuple[int, int]) -> np.ndarray:
@@ -89,7 +107,7 @@ def detect(target: Target, img_bgr: np.ndarray, station_id: int = -1, image: str
     gray = img_bgr if img_bgr.ndim == 2 else cv2.cvtColor(img_bgr, cv2.COLOR_BGR2GRAY)
     det = Detection(station_id, image, image_size=(gray.shape[1], gray.shape[0]))
     if target.board is not None:
-        cc, ci, _, mi = cv2.aruco.CharucoDetector(target.board).detectBoard(gray)
+        cc, ci, _, mi = _charuco_detector(target, K, dist, cfg).detectBoard(gray)
         if ci is None or len(ci) == 0:
             det.reason = "no board found" if mi is None or len(mi) == 0 else f"{len(mi)} markers but no ChArUco corners"
             return det
@@ -112,3 +130,31 @@ def detect(target: Target, img_bgr: np.ndarray, station_id: int = -1, image: str
     else:
         det.accepted = True
     return det
+
+
+
+def merge_frames(target: Target, frames: list[Detection], K: np.ndarray | None = None, dist: np.ndarray | None = None,
+                 config: DetectionConfig | None = None) -> Detection:
+    """One station's detection from a burst taken with the arm still.
+
+    At steep or distant views the markers are marginal, and each frame finds a different subset
+    of the corners: the station keeps every corner any accepted frame found, at its median over
+    the frames that found it (a corner misplaced in one frame does not move it). The homography
+    error is measured again on the merged corners. A single accepted frame is returned as it is.
+    """
+    cfg = config or DetectionConfig()
+    ok = [d for d in frames if d.accepted]
+    if len(ok) <= 1:
+        return ok[0] if ok else frames[0]
+    ids = np.unique(np.concatenate([d.ids for d in ok]))
+    stack = np.full((len(ok), ids.size, 2), np.nan)
+    for k, d in enumerate(ok):
+        stack[k, np.searchsorted(ids, d.ids)] = d.corners_px
+    merged = np.nanmedian(stack, axis=0)
+    out = Detection(ok[0].station_id, ok[0].image, ids.astype(int), merged, image_size=ok[0].image_size, frames=len(ok))
+    out.homography_rms_px = homography_rms(target.corners_board[ids], merged, K, dist)
+    if not out.homography_rms_px <= cfg.max_homography_rms_px:
+        out.reason = f"homography error {out.homography_rms_px:.2f} px over {cfg.max_homography_rms_px} px"
+    else:
+        out.accepted = True
+    return out

@@ -21,9 +21,10 @@ from . import keys as K
 from .arm_noise import ENCODER_SIGMA_RAD, flange_prior_cov as arm_flange_prior_cov
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
 from .depth_fit import camera_in_board, fit_depth, fit_sensitivity
-from .detection import Detection, DetectionConfig, detect
+from .detection import Detection, DetectionConfig, detect, merge_frames
 from .graph import CalibrationGraph, GraphConfig, GraphSolution, build_calibration_graph, depth_residuals_sigma, residuals_px
 from .intrinsics import IntrinsicsResult, calibrate, from_camera
+from .jackknife import station_jackknife
 from .observability import ObservabilityConfig, ObservabilityReport, require_observable
 from .observations import DepthSamples, StationObservation
 from .result import Calibration
@@ -127,15 +128,18 @@ def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings:
     intr = session.intrinsics.color
     dets, images_ok = [], {}
     for st in session.stations:
-        try:
-            img = session.load_color(st.color)
-        except FormatError as e:
-            warnings.append(f"station {st.id}: skipped, {e}")
-            dets.append(Detection(st.id, st.color, reason=str(e)))
-            continue
-        d = detect(target, img, st.id, st.color, intr.K, intr.coeffs, cfg.detection)
+        frames = []
+        for rel in st.colors:
+            try:
+                d = detect(target, session.load_color(rel), st.id, rel, intr.K, intr.coeffs, cfg.detection)
+            except FormatError as e:
+                d = Detection(st.id, rel, reason=str(e))
+            if not d.accepted and len(st.colors) > 1:
+                warnings.append(f"station {st.id} ({rel}): frame skipped, {d.reason}")
+            frames.append(d)
+        d = merge_frames(target, frames, intr.K, intr.coeffs, cfg.detection)
         if not d.accepted:
-            warnings.append(f"station {st.id} ({st.color}): skipped, {d.reason}")
+            warnings.append(f"station {st.id} ({d.image}): skipped, {d.reason}")
         dets.append(d)
     return dets, images_ok
 
@@ -307,10 +311,19 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     cov = None
     if sol is not None:
         keys = [cg.hand_eye_key, cg.target_key]
-        J = sol.joint_covariance(keys)
+        J_model = sol.joint_covariance(keys)
+        J = J_model
+        jk = station_jackknife(sol.graph, sol.values, {sid: [i] + ([cg.depth[sid]] if sid in cg.depth else [])
+                                                       for sid, i in cg.reprojection.items()}, keys)
+        if jk is not None:
+            J = jk.cov
+            cal.extra["uncertainty"] = {"method": "envelope of the graph's marginals and a station jackknife",
+                                        "jackknife_inflation": jk.inflation, "stations": jk.stations,
+                                        f"cov_{he_name}_model": J_model[:6, :6].tolist()}
         cov = J[:6, :6]
         run.sigmas = [pose_sigmas(he_name, "cam", cov), pose_sigmas(tg_name, "board", J[6:, 6:])]
-        for a, b, c in strong_correlations(J, pose_param_names(he_name) + pose_param_names(tg_name), cfg.correlation_threshold):
+        # the model's correlations: they say how the stations were chosen, not how noisy they were
+        for a, b, c in strong_correlations(J_model, pose_param_names(he_name) + pose_param_names(tg_name), cfg.correlation_threshold):
             warnings.append(f"correlation {c:+.2f} between {a} and {b}: the stations vary too little to separate them "
                             "(add stations with other tilts and distances)")
         if K.BOARD_SCALE in [int(x) for x in sol.values.keys()]:
@@ -332,7 +345,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 # the fit's sensitivity to them. The hand-eye's share is kept apart: in a scan it
                 # cancels (the depth was made to agree with that hand-eye), the board's does not.
                 Jd = fit_sensitivity(obs, mount, X, W, flange, fit)
-                S = sol.joint_covariance([cg.hand_eye_key, cg.target_key])
+                S = J
                 cov_board = Jd[:, 6:] @ S[6:, 6:] @ Jd[:, 6:].T
                 cov_all = fit.cov + Jd @ S @ Jd.T
                 cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cov_all[0, 0])), "offset_m": float(np.sqrt(cov_all[1, 1]))}

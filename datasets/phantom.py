@@ -105,6 +105,7 @@ class PhantomConfig:
     n_stations: int = 25
     n_views: int = 8
     frames_per_view: int = 10
+    frames_per_station: int = 1   # colour frames at each calibration station, the arm still
     noise: str = "d435i"
     mount: str = "eye-in-hand"
     from_ct: Path | None = None
@@ -313,6 +314,8 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
         raise FormatError("--mount", None, f"expected 'eye-in-hand' or 'eye-to-hand', got {cfg.mount!r}")
     if cfg.n_stations < 3 and cfg.n_stations != 0:
         raise FormatError("--stations", None, f"need 0 or >= 3 calibration stations, got {cfg.n_stations}")
+    if cfg.frames_per_station < 1:
+        raise FormatError("--station-frames", None, f"need >= 1 colour frame a station, got {cfg.frames_per_station}")
     prof = NoiseProfile.named(cfg.noise)
     report = progress or (lambda step, frac: None)
     timing: dict[str, float] = {}
@@ -321,7 +324,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     out = Path(out_dir)
     sdir, tdir = out / "session", out / "truth"
     _clear_previous(sdir, tdir)
-    (r_body, r_setup, r_cam, r_board, r_stations, r_views, r_noise, r_ct, r_enc, r_colour) = _rngs(cfg.seed, 10)
+    # one stream per concern: a station's extra frames draw from their own, so the rest stays as it was
+    (r_body, r_setup, r_cam, r_board, r_stations, r_views, r_noise, r_ct, r_enc, r_colour,
+     r_frames) = _rngs(cfg.seed, 11)
 
     report("world", 0.0)
     if cfg.from_ct is not None:
@@ -419,16 +424,20 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
                 plate._texture = p_i.texture()
             hit, albedo = _render(world, p_i, T_cam, rays)
             exp = ColourNoise(prof.colour_sigma, prof.blur_px, r_colour.uniform(*prof.exposure_range))
-            colour = expose(shade(hit, world.scene, albedo), exp, r_colour)
+            radiance = shade(hit, world.scene, albedo)
             c_rel = f"calib/{i:03d}_color.png"
-            writes.append(pool.submit(write_png, sdir / c_rel, colour))
+            writes.append(pool.submit(write_png, sdir / c_rel, expose(radiance, exp, r_colour)))
+            # a still arm's burst: same view and exposure, fresh sensor noise
+            extra = tuple(f"calib/{i:03d}_color_{k}.png" for k in range(1, cfg.frames_per_station))
+            for rel in extra:
+                writes.append(pool.submit(write_png, sdir / rel, expose(radiance, exp, r_frames)))
             d_rel = None
             if cfg.station_depth:
                 d_rel = f"calib/{i:03d}_depth.png"
                 writes.append(pool.submit(write_depth_png, sdir / d_rel, measure_depth(hit, prof.depth, r_noise),
                                           prof.depth_units_m))
             qr, Tr = recorded(pl.q)
-            stations.append(Station(i, qr, Tr, c_rel, d_rel))
+            stations.append(Station(i, qr, Tr, c_rel, d_rel, extra))
         write_stations(sdir, stations)
     timing["render_stations"] = time.perf_counter() - t0 - sum(timing.values())
 

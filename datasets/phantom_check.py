@@ -58,7 +58,8 @@ def check_session(root: Path | str) -> dict[str, object]:
         summary["color"] = f"{c.width}x{c.height} fx {c.fx:.1f}"
     sp = root / "calib" / "stations.jsonl"
     for st in s.stations:
-        _check_image(s.path(st.color), size, False)
+        for c_rel in st.colors:
+            _check_image(s.path(c_rel), size, False)
         if st.depth:
             _check_image(s.path(st.depth), dsize, True)
         _check_fk(s.info.robot, st.joints_rad, st.T_base_flange, sp, f"stations[{st.id}].T_base_flange")

@@ -106,17 +106,27 @@ class BoardSpec:
 
 @dataclass
 class Station:
-    """One calibration station: the arm's reported pose and the images taken there."""
+    """One calibration station: the arm's reported pose and the images taken there.
+
+    `color` is the first colour frame; `extra_colors` are more frames taken with the arm still
+    (in stations.jsonl, "color" is then a list): their corners average, the arm's pose is one.
+    """
 
     id: int
     joints_rad: np.ndarray | None
     T_base_flange: np.ndarray
     color: str
     depth: str | None = None
+    extra_colors: tuple[str, ...] = ()
+
+    @property
+    def colors(self) -> tuple[str, ...]:
+        return (self.color,) + tuple(self.extra_colors)
 
     def to_json(self) -> dict:
         d = {"id": self.id, "joints_rad": None if self.joints_rad is None else list(map(float, self.joints_rad)),
-             "T_base_flange": self.T_base_flange.tolist(), "color": self.color}
+             "T_base_flange": self.T_base_flange.tolist(),
+             "color": list(self.colors) if self.extra_colors else self.color}
         if self.depth:
             d["depth"] = self.depth
         return d
@@ -303,12 +313,17 @@ def read_session(root: Path | str) -> Session:
     sp = root / "calib" / "stations.jsonl"
     if sp.exists():
         for sid, q, T, r in _read_pose_list(read_jsonl(sp), sp, "stations"):
-            color = str(get(r, "color", sp, f"stations[{sid}]."))
-            resolve_inside(root, color, sp, f"stations[{sid}].color")
+            colors = get(r, "color", sp, f"stations[{sid}].")
+            if isinstance(colors, str):
+                colors = [colors]
+            if not isinstance(colors, list) or not colors or not all(isinstance(c, str) and c for c in colors):
+                raise FormatError(sp, f"stations[{sid}].color", "expected an image path or a non-empty list of image paths")
+            for c in colors:
+                resolve_inside(root, c, sp, f"stations[{sid}].color")
             depth = r.get("depth")
             if depth:
                 resolve_inside(root, depth, sp, f"stations[{sid}].depth")
-            s.stations.append(Station(sid, q, T, color, depth))
+            s.stations.append(Station(sid, q, T, colors[0], depth, tuple(colors[1:])))
         if s.board is None:
             raise FormatError(bp, None, "calib/stations.jsonl is present but calib/board.json is missing")
 

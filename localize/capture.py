@@ -128,12 +128,15 @@ class SessionWriter:
         return {r["id"] for r in self._complete_rows(VIEWS_REL)}
 
     # -- writing --
-    def write_station(self, sid: int, frame: RGBDFrame, joints_rad, T_base_flange, extra: dict) -> None:
-        color_rel, depth_rel = f"calib/{sid:03d}_color.png", f"calib/{sid:03d}_depth.png"
-        write_png(self.root / color_rel, frame.color_bgr)
-        write_png(self.root / depth_rel, frame.depth_counts)
+    def write_station(self, sid: int, frames: Sequence[RGBDFrame], joints_rad, T_base_flange, extra: dict) -> None:
+        """The station's colour frames (a list in stations.jsonl when more than one) and its first depth."""
+        colors = [f"calib/{sid:03d}_color.png"] + [f"calib/{sid:03d}_color_{k}.png" for k in range(1, len(frames))]
+        depth_rel = f"calib/{sid:03d}_depth.png"
+        for rel, frame in zip(colors, frames):
+            write_png(self.root / rel, frame.color_bgr)
+        write_png(self.root / depth_rel, frames[0].depth_counts)
         row = {"id": sid, "joints_rad": _list(joints_rad), "T_base_flange": np.asarray(T_base_flange).tolist(),
-               "color": color_rel, "depth": depth_rel, **extra}
+               "color": colors if len(colors) > 1 else colors[0], "depth": depth_rel, **extra}
         append_jsonl(self.root / STATIONS_REL, row)
 
     @contextlib.contextmanager
@@ -263,9 +266,13 @@ def _guard(arm: Arm) -> contextlib.AbstractContextManager:
 def capture_calibration(session_dir: Path | str, arm: Arm, camera: RealSenseCamera,
                         stations: Sequence[np.ndarray], board: BoardSpec | None = None,
                         config: CaptureConfig | None = None,
-                        progress: Callable[[int, int], None] | None = None) -> CaptureResult:
-    """Take one RGBD frame at each station; `calib/stations.jsonl` grows a line a station."""
+                        progress: Callable[[int, int], None] | None = None,
+                        frames_per_station: int = 1) -> CaptureResult:
+    """Take `frames_per_station` RGBD frames at each station (the calibration keeps every corner
+    any of them found); `calib/stations.jsonl` grows a line a station."""
     cfg = config or CaptureConfig()
+    if frames_per_station < 1:
+        raise CaptureError("frames_per_station must be at least 1")
     plan = _plan_array(stations, "stations")
     _check_limits(arm, plan, "station")
     camera.start()
@@ -277,8 +284,8 @@ def capture_calibration(session_dir: Path | str, arm: Arm, camera: RealSenseCame
     res.resumed = sorted(done)
     with _guard(arm):
         for sid, q_cmd, st, T in _visit(arm, plan, done, cfg, res, "station", progress):
-            frame = camera.grab_burst(1, not_before_s=time.time() - cfg.settle_time_s)[0]
-            w.write_station(sid, frame, st.joints_rad, T, _extra(q_cmd, st))
+            frames = camera.grab_burst(frames_per_station, not_before_s=time.time() - cfg.settle_time_s)
+            w.write_station(sid, frames, st.joints_rad, T, _extra(q_cmd, st))
     return res
 
 

@@ -66,8 +66,10 @@ def calib_capture(
     recording: Optional[Path] = typer.Option(None, "--recording", help="play a .db3/.bag recording instead of a camera"),
     stations: Optional[Path] = typer.Option(None, "--stations", help="joint plan: JSON lines with joints_rad/joints_deg"),
     speed: float = typer.Option(0.2, "--speed", min=0.01, max=1.0, help="fraction of the arm's top speed"),
+    frames: int = typer.Option(1, "--frames", min=1, max=30, help="colour frames at each station (steep views find "
+                               "different corners in each)"),
 ) -> None:
-    """Drive the arm through the calibration stations and take an RGBD frame at each."""
+    """Drive the arm through the calibration stations and take RGBD frames at each."""
     from .capture import CaptureConfig, capture_calibration
 
     plan, _ = _plan(stations, recording, "--stations")
@@ -75,7 +77,7 @@ def calib_capture(
     with _connect(robot) as arm, cam, _progress() as bar:
         task = bar.add_task("stations", total=len(plan))
         res = capture_calibration(session, arm, cam, plan, config=CaptureConfig(speed_frac=speed),
-                                  progress=lambda i, n: bar.update(task, completed=i + 1))
+                                  progress=lambda i, n: bar.update(task, completed=i + 1), frames_per_station=frames)
     _report(res, "calibration stations")
 
 

@@ -18,6 +18,7 @@ def make(out: Path = typer.Argument(..., help="output folder: OUT/session and OU
          stations: int = typer.Option(25, help="calibration stations (0: none)"),
          views: int = typer.Option(8, help="scan views (eye-in-hand only; 0: none)"),
          frames: int = typer.Option(10, help="frames per scan view burst"),
+         station_frames: int = typer.Option(1, "--station-frames", help="colour frames at each calibration station"),
          noise: str = typer.Option("d435i", help="noise profile: ideal | d435i | hard"),
          mount: str = typer.Option("eye-in-hand", help="eye-in-hand | eye-to-hand"),
          from_ct: Optional[Path] = typer.Option(None, "--from-ct", help="build the world around this CT volume"),
@@ -32,7 +33,7 @@ def make(out: Path = typer.Argument(..., help="output folder: OUT/session and OU
     if labels is not None and from_ct is None:
         raise FormatError("--labels", None, "--labels needs --from-ct")
     cfg = PhantomConfig(seed=seed, n_stations=stations, n_views=views, frames_per_view=frames, noise=noise,
-                        mount=mount, from_ct=from_ct, labels=labels)
+                        frames_per_station=station_frames, mount=mount, from_ct=from_ct, labels=labels)
     with Progress(TextColumn("[bold]{task.description:<16}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                   TimeElapsedColumn(), console=console, transient=False) as bar:
         task = bar.add_task("phantom", total=1.0)

@@ -191,7 +191,7 @@ def session_to_recording(session_dir: Path | str, path: Path | str, part: str = 
     if part == "scan":
         items = [(v.id, v.joints_rad, v.T_base_flange, [(f.color, f.depth) for f in v.frames]) for v in s.views]
     elif part == "calib":
-        items = [(st.id, st.joints_rad, st.T_base_flange, [(st.color, st.depth)]) for st in s.stations]
+        items = [(st.id, st.joints_rad, st.T_base_flange, [(c, st.depth) for c in st.colors]) for st in s.stations]
     else:
         raise ValueError(f"part must be 'scan' or 'calib', not {part!r}")
     if not items:

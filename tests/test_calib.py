@@ -381,3 +381,94 @@ def test_calibration_reports_each_images_noise_and_dropped_corners(eih_session):
     # the images' own sigmas scatter around the pooled one (same renderer, varying views)
     pooled = cal.extra["noise"]["corner_sigma_px"]
     assert 0.3 < np.median([r["corner_sigma_px"] for r in rows]) / pooled < 3.0
+
+
+# ---- the station jackknife ----------------------------------------------------------------
+
+def _with_flange_noise(obs, rng, sigma_rad=np.deg2rad(0.01), sigma_m=0.03e-3):
+    for o in obs:
+        xi = np.r_[rng.normal(0, sigma_rad, 3), rng.normal(0, sigma_m, 3)]
+        o.T_base_flange = o.T_base_flange @ gtsam.Pose3.Expmap(xi).matrix()
+        o.flange_cov6 = np.diag([sigma_rad ** 2] * 3 + [sigma_m ** 2] * 3)
+    return obs
+
+
+def test_linearised_jackknife_matches_solves_without_each_station():
+    """The jackknife's one-step 'without station c' equals re-solving the graph without it, and
+    its model covariance equals GTSAM's marginals."""
+    from ugrt.calib.jackknife import station_jackknife
+    t, X, W, obs = _world("eye-in-hand", 10, 7, 0.2)
+    obs = _with_flange_noise(obs, np.random.default_rng(7))
+    cfg = GraphConfig(refine_intrinsics=False, estimate_board_scale=False)
+    cg = build_calibration_graph(obs, KP, t, "eye-in-hand", cfg)
+    sol = cg.optimize()
+    keys = [K.T_FLANGE_CAM, K.T_BASE_BOARD]
+    jk = station_jackknife(sol.graph, sol.values, {sid: [i] for sid, i in cg.reprojection.items()}, keys)
+    assert jk is not None and jk.stations == 10
+    assert np.allclose(jk.cov_model, sol.joint_covariance(keys), rtol=1e-6, atol=1e-14)
+    # leave-one-out by hand: the solved graph (its noise estimates kept) without station c's
+    # factors and flange pose, optimised again
+    moves = []
+    for c in range(10):
+        g2 = gtsam.NonlinearFactorGraph()
+        v2 = gtsam.Values()
+        for i in range(sol.graph.size()):
+            f = sol.graph.at(i)
+            if K.T_BASE_FLANGE(c) not in [int(k) for k in f.keys()]:
+                g2.add(f)
+        for k in sol.values.keys():
+            if int(k) == K.T_BASE_FLANGE(c):
+                continue
+            v2.insert(k, sol.values.atPose3(k))
+        s2 = gtsam.LevenbergMarquardtOptimizer(g2, v2).optimize()
+        moves.append(gtsam.Pose3.Logmap(sol.values.atPose3(K.T_FLANGE_CAM).between(s2.atPose3(K.T_FLANGE_CAM))))
+    moves = np.array(moves)
+    D = moves - moves.mean(axis=0)
+    jack_true = 9 / 10 * D.T @ D
+    sd_true, sd_lin = np.sqrt(np.diag(jack_true)), np.sqrt(np.diag(jk.cov_jackknife[:6, :6]))
+    assert np.allclose(sd_lin, sd_true, rtol=0.05), (sd_lin, sd_true)
+
+
+def test_envelope_contains_both_covariances():
+    from ugrt.calib.jackknife import envelope
+    rng = np.random.default_rng(1)
+    A, B = rng.normal(size=(6, 6)), rng.normal(size=(6, 6))
+    Cm, Cj = A @ A.T + 0.1 * np.eye(6), B @ B.T + 0.1 * np.eye(6)
+    C, infl = envelope(Cm, Cj)
+    assert np.linalg.eigvalsh(C - Cm).min() > -1e-9 and np.linalg.eigvalsh(C - Cj).min() > -1e-9
+    assert infl > 1.0
+    C_same, infl_same = envelope(Cm, 0.5 * Cm)   # a jackknife inside the model changes nothing
+    assert np.allclose(C_same, Cm) and infl_same == 1.0
+
+
+def test_reported_covariance_is_the_envelope(eih_session):
+    root, _ = eih_session
+    cal = calibrate_session(read_session(root), "graph").calibration
+    u = cal.extra["uncertainty"]
+    model = np.array(u["cov_T_flange_cam_model"])
+    assert u["stations"] == 12 and u["jackknife_inflation"] >= 1.0
+    assert np.linalg.eigvalsh(cal.cov_T_flange_cam - model).min() > -1e-15
+
+
+def test_burst_keeps_every_corner_found_at_its_median():
+    """Frames at one station find different corners: all are kept, each at its median over the
+    frames that found it, so a corner misplaced in one frame does not move."""
+    from ugrt.calib.detection import Detection, merge_frames
+    t = make_target(BoardSpec())
+    T_cb = make_T(rot_x(np.pi + 0.3), [-0.13, -0.08, 0.5])
+    uv = project(KM, T_cb, t.corners_board)
+    ids = [np.arange(0, 30), np.arange(10, 40), np.arange(5, 35)]
+    frames = []
+    for k, i in enumerate(ids):
+        c = uv[i] + 0.01 * k
+        if k == 1:
+            c[np.flatnonzero(i == 20)] += 3.0   # one bad corner in one frame
+        frames.append(Detection(3, f"f{k}.png", i, c, accepted=True))
+    frames.append(Detection(3, "f3.png", reason="no board found"))
+    m = merge_frames(t, frames, KM, np.zeros(5))
+    assert m.accepted and m.frames == 3 and np.array_equal(m.ids, np.arange(40))
+    assert np.abs(m.corners_px[20] - uv[20]).max() < 0.03      # the median of 3 ignores the 3 px frame
+    assert np.abs(m.corners_px[2] - uv[2]).max() < 1e-9        # seen only in frame 0
+    assert m.homography_rms_px < 0.05
+    assert merge_frames(t, frames[:1] + frames[3:], KM, np.zeros(5)) is frames[0]   # one good frame: itself
+    assert not merge_frames(t, frames[3:], KM, np.zeros(5)).accepted

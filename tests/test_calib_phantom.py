@@ -65,3 +65,37 @@ def test_phantom_stations_are_informative(ideal_phantom):
     C = hand_eye_cov(sum(infos))
     sd = np.sqrt(np.diag(C))
     assert np.rad2deg(sd[:3]).max() < 0.02 and sd[3:].max() < 0.2e-3
+
+
+def test_station_bursts_recover_corners_single_frames_lose(tmp_path):
+    """`hard` noise, 3 colour frames a station: the first frame is the one a single-frame world
+    has (its own noise stream), the others differ by sensor noise only, and the merged station
+    holds at least the corners of any one frame."""
+    from ugrt.calib.detection import detect
+    from ugrt.calib.pipeline import CalibConfig, detect_session
+    from ugrt.calib.targets import make_target
+    kw = dict(seed=4, noise="hard", n_views=0, n_stations=8, write_ct=False)
+    one = read_session(phantom.make_phantom(tmp_path / "one", phantom.PhantomConfig.small(**kw)).session_dir)
+    three = read_session(phantom.make_phantom(tmp_path / "three", phantom.PhantomConfig.small(frames_per_station=3, **kw)).session_dir)
+    target = make_target(three.board)
+    intr = three.intrinsics.color
+    gained = 0
+    for st1, st3 in zip(one.stations, three.stations):
+        assert len(st3.colors) == 3 and st1.colors == (st3.color,)
+        first = three.load_color(st3.color).astype(int)
+        assert np.array_equal(first, one.load_color(st1.color))
+        for extra in st3.colors[1:]:
+            d = three.load_color(extra).astype(int) - first
+            assert 2.0 < d.std() < 12.0 and abs(d.mean()) < 0.5   # fresh sensor noise, same view and exposure
+    warnings: list[str] = []
+    merged, _ = detect_session(three, target, CalibConfig(), warnings)
+    for st, m in zip(three.stations, merged):
+        singles = [detect(target, three.load_color(c), st.id, c, intr.K, intr.coeffs) for c in st.colors]
+        if not any(s.accepted for s in singles):
+            continue
+        best = max(s.n for s in singles if s.accepted)
+        assert m.frames == sum(s.accepted for s in singles) and m.n >= best
+        gained += m.n - singles[0].n
+    assert gained > 0
+    cal = calibrate_session(three, "graph").calibration
+    assert len(cal.stations_used) >= 6

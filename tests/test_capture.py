@@ -322,3 +322,25 @@ def test_joint_plans_from_files(tmp_path):
     deg.write_text(json.dumps([np.degrees(q).tolist() for q in PLAN]))   # degrees given as radians
     with pytest.raises(CaptureError, match="look like degrees"):
         read_joint_plan(deg)
+
+
+def test_calibration_burst_at_each_station(source, tmp_path):
+    """`--frames 2`: both colour frames of each station land in stations.jsonl as a list, in order."""
+    src = tmp_path / "src"
+    import shutil
+    shutil.copytree(source.root, src)
+    write_stations(src, [Station(v.id, v.joints_rad, v.T_base_flange, v.frames[0].color, v.frames[0].depth,
+                                 (v.frames[1].color,)) for v in source.views])
+    burst = read_session(src)
+    rec = session_to_recording(src, tmp_path / "burst.db3", part="calib")[0]
+    with ArmSimulator(host="127.0.0.1", port=0, q0_rad=Q0, time_scale=0.1) as sim, \
+            RealmanArm.connect(sim.uri, timeout_s=0.5) as arm, RealSenseCamera(recording=rec) as cam:
+        res = capture_calibration(tmp_path / "c", arm, cam, PLAN, config=FAST, frames_per_station=2)
+    assert res.captured == [0, 1, 2, 3]
+    s = read_session(tmp_path / "c")
+    for st, st_src in zip(s.stations, burst.stations):
+        assert len(st.colors) == 2
+        for c, c_src in zip(st.colors, st_src.colors):
+            assert np.array_equal(s.load_color(c), burst.load_color(c_src))
+    with pytest.raises(CaptureError, match="at least 1"):
+        capture_calibration(tmp_path / "d", None, None, PLAN, frames_per_station=0)

@@ -178,6 +178,22 @@ def test_pose_disagreeing_with_joints_found_by_check(session):
     _raises(root, "stations.jsonl", "stations[1].T_base_flange", "forward kinematics", reader=check_session)
 
 
+def test_station_burst_round_trip_and_validation(session):
+    """A station may list several colour frames (the arm still); each is read, validated, checked."""
+    root, _ = session
+    write_png(root / "calib/001_color_1.png", np.zeros((48, 64, 3), np.uint8))
+    _edit_jsonl(root / "calib" / "stations.jsonl", 1, lambda r: r.update(color=[r["color"], "calib/001_color_1.png"]))
+    st = read_session(root).stations[1]
+    assert st.colors == ("calib/001_color.png", "calib/001_color_1.png") and st.color == "calib/001_color.png"
+    assert Station(**{**st.__dict__}).to_json()["color"] == list(st.colors)   # written back as a list
+    assert read_session(root).stations[0].colors == ("calib/000_color.png",)
+    (root / "calib/001_color_1.png").unlink()
+    _raises(root, "001_color_1.png", None, "not found", reader=check_session)
+    for bad in ([], ["calib/001_color.png", 3]):
+        _edit_jsonl(root / "calib" / "stations.jsonl", 1, lambda r: r.update(color=bad))
+        _raises(root, "stations.jsonl", "stations[1].color", "list of image paths")
+
+
 def test_path_cannot_leave_session(session):
     root, _ = session
     _edit_jsonl(root / "calib" / "stations.jsonl", 0, lambda r: r.update(color="../truth/truth.json"))
