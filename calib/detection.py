@@ -39,7 +39,7 @@ class Detection:
     accepted: bool = False
     reason: str = ""
     image_size: tuple[int, int] = (0, 0)
-    frames: int = 1          # colour frames averaged into these corners
+    frames: int = 1          # colour frames merged into these corners
 
     @property
     def n(self) -> int:
@@ -130,7 +130,6 @@ def detect(target: Target, img_bgr: np.ndarray, station_id: int = -1, image: str
     else:
         det.accepted = True
     return det
-
 
 
 def merge_frames(target: Target, frames: list[Detection], K: np.ndarray | None = None, dist: np.ndarray | None = None,

@@ -13,9 +13,10 @@ by eliminating the station's own flange pose (Schur complement), and the solutio
 station c moves by (H - H_c)^-1 g_c (H: the reduced information of all, g_c: station c's
 reduced gradient). Jackknife covariance (G - 1) / G * sum_c (d_c - mean)(d_c - mean)^T.
 
-With 25 stations the jackknife alone is noisy (its ellipsoid held the truth in 65-70 %), so the
-reported covariance is the envelope: the model's, widened in every direction where the
-jackknife's is larger (95 % held on both noise profiles, mean Mahalanobis^2 5.7-6.0 of 6).
+With 25 stations the jackknife alone is noisy (its ellipsoid held the truth in 65-70 % of the
+phantom's runs), so the reported covariance is the envelope: the model's, widened in every
+direction where the jackknife's is larger (bench/calib.py: 96 % of 50 runs, mean
+Mahalanobis^2 5.6 against chi2(6)'s 6).
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ def _dim(values: gtsam.Values, key: int) -> int:
 
 
 def envelope(cov_model: np.ndarray, cov_other: np.ndarray) -> tuple[np.ndarray, float]:
-    """The smallest covariance that contains both ellipsoids' axes of the model: the model's,
-    widened along each whitened direction where `cov_other` is larger."""
+    """The model's covariance widened along each of its whitened directions where `cov_other` is
+    larger (so it holds both ellipsoids), and the largest variance ratio other / model (>= 1)."""
     L = np.linalg.cholesky(cov_model)
     M = np.linalg.solve(L, np.linalg.solve(L, cov_other).T)   # L^-1 C L^-T
     w, V = np.linalg.eigh(0.5 * (M + M.T))

@@ -109,7 +109,7 @@ class Station:
     """One calibration station: the arm's reported pose and the images taken there.
 
     `color` is the first colour frame; `extra_colors` are more frames taken with the arm still
-    (in stations.jsonl, "color" is then a list): their corners average, the arm's pose is one.
+    (in stations.jsonl, "color" is then a list): their corners merge, the arm's pose is one.
     """
 
     id: int

@@ -279,6 +279,7 @@ def test_cli_solve_all_writes_outputs(eih_session, tmp_path):
     assert p.returncode == 0, p.stderr
     for m in ("graph", *CLASSICAL_METHODS):
         assert m in p.stdout
+    assert "jackknife over the 12 stations" in p.stdout
     cal = read_calibration(out)
     assert cal.method == "graph" and pose_error(cal.T_flange_cam, world.T_hand_eye)[1] < 0.1e-3
     assert (tmp_path / "calibration.yaml").is_file() and (tmp_path / "calibration_residuals.png").stat().st_size > 1000
