@@ -113,6 +113,13 @@ def run_case(case: Case) -> dict:
     row["sigma_rot_deg"], row["sigma_trans_mm"] = np.rad2deg(sd[:3]).tolist(), (sd[3:] * 1e3).tolist()
     row["crb_trans_rms_mm"] = float(np.linalg.norm(sd[3:]) * 1e3)
     row["crb_rot_rms_deg"] = float(np.rad2deg(np.linalg.norm(sd[:3])))
+    # the graph's marginals alone (the reported covariance is their envelope with a station jackknife)
+    u = cal.extra.get("uncertainty")
+    if u:
+        C = np.array(u["cov_T_flange_cam_model"])
+        row["model_trans_rms_mm"] = float(np.sqrt(np.trace(C[3:, 3:])) * 1e3)
+        row["mahalanobis2_model"] = float(xi @ np.linalg.solve(C, xi))
+        row["jackknife_inflation"] = u["jackknife_inflation"]
     row["board_scale_sigma"] = cal.extra.get("board_scale_sigma")
     row["depth_scale"] = cal.depth_scale
     row["depth_scale_ref"] = case.depth_scale
@@ -143,6 +150,7 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
             "crb_trans_rms_mm_median": float(np.median([r["crb_trans_rms_mm"] for r in pr])),
             "crb_rot_rms_deg_median": float(np.median([r["crb_rot_rms_deg"] for r in pr])),
+            "model_trans_rms_mm_median": float(np.median([r.get("model_trans_rms_mm", np.nan) for r in pr])),
             "sigma_trans_mm_median": np.median([r["sigma_trans_mm"] for r in pr], axis=0).tolist(),
             "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
             "solve_s_median": float(np.median([r["solve_s"] for r in pr])),
@@ -151,8 +159,10 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "solve_cpu_s_max": float(np.max([r["solve_cpu_s"] for r in pr])),
         }
     d2 = np.array([r["mahalanobis2"] for r in cover_rows])
+    d2m = np.array([r.get("mahalanobis2_model", np.nan) for r in cover_rows])
     out["coverage"] = {"runs": int(d2.size), "inside_95": float(np.mean(d2 < CHI2_6_95)) if d2.size else float("nan"),
                        "mean_mahalanobis2": float(d2.mean()) if d2.size else float("nan"),
+                       "inside_95_model_only": float(np.mean(d2m < CHI2_6_95)) if d2.size else float("nan"),
                        "profiles": sorted({r["profile"] for r in cover_rows})}
     return out
 
@@ -165,14 +175,16 @@ def print_tables(summary: dict) -> None:
             print(f"{m:<11} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
         print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
         print(f"graph's own sigma of T_flange_cam (median over seeds): trans {np.round(s['sigma_trans_mm_median'], 3)} mm "
-              f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm), rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
+              f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm; the marginals alone {s['model_trans_rms_mm_median']:.3f} mm), "
+              f"rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
         print(f"graph solve (classical init + noise pre-solves + solve + marginals), {s['runs']} runs: CPU median "
               f"{s['solve_cpu_s_median']:.3f} s, max {s['solve_cpu_s_max']:.3f} s; wall median {s['solve_s_median']:.3f} s, "
               f"max {s['solve_s_max']:.3f} s (shared, loaded 2-core machine: wall time is noisy)")
     c = summary["coverage"]
     print(f"\n95 % ellipsoid of T_flange_cam holds the truth in {100 * c['inside_95']:.1f} % of {c['runs']} runs "
-          f"(mean Mahalanobis^2 {c['mean_mahalanobis2']:.2f}, chi2(6) mean is 6)")
+          f"(mean Mahalanobis^2 {c['mean_mahalanobis2']:.2f}, chi2(6) mean is 6); the graph's marginals alone: "
+          f"{100 * c['inside_95_model_only']:.1f} %")
 
 
 def main() -> None:
