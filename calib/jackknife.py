@@ -3,9 +3,9 @@
 The graph's marginals are right when its noise model is: independent corners with each image's
 own sigma, and the arm's noise through its Jacobian. Real corner errors are not independent
 within an image (blur, aliasing and the view's perspective bias neighbouring corners alike), and
-then the marginals are too small: on the phantom, the 95 % ellipsoid held the truth in 80-90 %
-of the runs. The jackknife needs no noise model: the spread of the solutions without one
-station each measures what the data really pin down.
+then the marginals are too small: on the phantom, their 95 % ellipsoid held the real hand-eye
+in 80-90 % of the runs. The jackknife needs no noise model: the spread of the solutions without
+one station each measures what the data really pin down.
 
 Linearised at the solution, so it costs one small solve a station, not a re-optimisation:
 each station's factors (corners, depth, its flange prior) are reduced to the global unknowns
@@ -13,10 +13,10 @@ by eliminating the station's own flange pose (Schur complement), and the solutio
 station c moves by (H - H_c)^-1 g_c (H: the reduced information of all, g_c: station c's
 reduced gradient). Jackknife covariance (G - 1) / G * sum_c (d_c - mean)(d_c - mean)^T.
 
-With 25 stations the jackknife alone is noisy (its ellipsoid held the truth in 65-70 % of the
-phantom's runs), so the reported covariance is the envelope: the model's, widened in every
-direction where the jackknife's is larger (bench/calib.py: 96 % of 50 runs, mean
-Mahalanobis^2 5.6 against chi2(6)'s 6).
+With 25 stations the jackknife alone is noisy (its ellipsoid held the real hand-eye in 65-70 %
+of the phantom's runs), so the reported covariance is the envelope: the model's, widened in
+every direction where the jackknife's is larger (bench/calib.py: 96 % of 50 runs against 86 %
+for the marginals alone, mean Mahalanobis^2 5.6 against chi2(6)'s 6).
 """
 
 from __future__ import annotations
