@@ -99,3 +99,25 @@ def test_station_bursts_recover_corners_single_frames_lose(tmp_path):
     assert gained > 0
     cal = calibrate_session(three, "graph").calibration
     assert len(cal.stations_used) >= 6
+
+
+def test_eye_to_hand_phantom_board_on_the_flange(tmp_path):
+    """A static camera and the board on the flange (`hard`: blur, print scale, intrinsics 0.4 %
+    off), 12 stations, detection on the rendered images, solved from the session folder alone."""
+    res = phantom.make_phantom(tmp_path / "world", phantom.PhantomConfig.small(
+        seed=4, noise="hard", n_views=0, n_stations=12, mount="eye-to-hand", write_ct=False))
+    alone = tmp_path / "alone" / "session"
+    shutil.copytree(res.session_dir, alone)
+    truth = read_truth(res.truth_dir)
+    run = calibrate_session(read_session(alone), "all")
+    cal = run.calibration
+    assert cal.mount == "eye-to-hand" and cal.T_flange_cam is None and len(cal.stations_used) >= 10
+    T_base_cam, T_flange_board = np.array(truth.extra["T_base_cam"]), np.array(truth.extra["T_flange_board"])
+    rot, trans = pose_error(cal.T_base_cam, T_base_cam)
+    assert np.rad2deg(rot) < 0.05 and trans < 0.5e-3
+    rot_b, trans_b = pose_error(np.array(cal.extra["T_flange_board"]), T_flange_board)
+    assert np.rad2deg(rot_b) < 0.1 and trans_b < 0.5e-3
+    xi = gtsam.Pose3.Logmap(gtsam.Pose3(T_base_cam).between(gtsam.Pose3(cal.T_base_cam)))
+    assert ellipsoid_mahalanobis2(cal.cov_T_base_cam, xi) < 22.46   # chi2(6) at 99.9 %
+    classical = [pose_error(m.T_hand_eye, T_base_cam)[1] for m in run.methods if m.method != "graph" and m.T_hand_eye is not None]
+    assert len(classical) == 7 and trans < 0.3 * min(classical)   # they take the board as printed to spec
