@@ -84,16 +84,17 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
         sid = owner.get(i, next((own[k] for k in fkeys if k in own), None))
         lin.setdefault(sid, []).append((fkeys, np.asarray(A), np.asarray(b)))
         global_keys += [k for k in fkeys if k not in own and k not in global_keys]
+    dims = {k: _dim(values, k) for k in global_keys + list(own)}
     offset, n = {}, 0
     for k in global_keys:
         offset[k] = n
-        n += _dim(values, k)
+        n += dims[k]
 
     def columns(fkeys, A):
         """A split into the global unknowns' columns and the station's own flange pose's."""
         Ag, Af, c = np.zeros((A.shape[0], n)), np.zeros((A.shape[0], 6)), 0
         for k in fkeys:
-            d = _dim(values, k)
+            d = dims[k]
             if k in own:
                 Af = A[:, c:c + d]
             else:
@@ -129,7 +130,7 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     G = len(D)
     D = D - D.mean(axis=0)
     jack_all = (G - 1) / G * D.T @ D
-    idx = np.concatenate([np.arange(offset[k], offset[k] + _dim(values, k)) for k in keys])
+    idx = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in keys])
     cov_model, cov_jack = cov_all[np.ix_(idx, idx)], jack_all[np.ix_(idx, idx)]
     cov, inflation = envelope(cov_model, cov_jack)
     return JackknifeResult(cov_model, cov_jack, cov, inflation, G)
