@@ -1,5 +1,8 @@
 """Corner detection per image: ids, sub-pixel corners, homography error, and a reason when refused.
 
+OpenCV finds the board (CharucoDetector, or findChessboardCornersSB for a plain chessboard); each
+corner is then refitted as a blurred saddle (saddle.py), which halves the sub-pixel error.
+
 The homography error (RMS of the best plane-to-image homography, on undistorted corners) measures
 detection quality independently of any calibration: a planar target seen through a pinhole maps
 by a homography, so a large residual means a bad corner, motion blur or a wrong distortion model.
@@ -12,6 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from .saddle import refine_saddles
 from .targets import Target
 
 
@@ -23,10 +27,9 @@ class DetectionConfig:
     # layout puts them (OpenCV's refineDetectedMarkers): measured on rendered views, 5 % more
     # ChArUco corners at d435i noise and 35 % more on `hard`, whose steep, blurred views lose markers.
     refine_markers: bool = True
-    # A second cornerSubPix over the detector's own: measured on rendered ChArUco views it moved
-    # 1.4 % of the corners over 1 px off (against 0.1 % without) and raised the median error
-    # 0.085 -> 0.102 px, so it is off; kept for comparison.
-    subpix: bool = False
+    # Each corner refitted as a blurred saddle (calib/saddle.py): about half the error of the
+    # detector's cornerSubPix on rendered views; off gives OpenCV's corners as they are.
+    saddle_fit: bool = True
 
 
 @dataclass
@@ -44,18 +47,6 @@ class Detection:
     @property
     def n(self) -> int:
         return int(self.ids.shape[0])
-
-
-def _refine(gray: np.ndarray, corners: np.ndarray, target: Target) -> np.ndarray:
-    """cornerSubPix with a window of about a quarter of the imaged square (larger ones see neighbouring edges; measured on rendered boards: 0.12 x spacing halves the error of 0.3 x)."""
-    if corners.shape[0] < 2:
-        return corners
-    d = np.linalg.norm(corners[:, None] - corners[None], axis=-1)
-    d[d == 0] = np.inf
-    half = int(np.clip(np.median(d.min(axis=1)) * 0.12, 2, 8))
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    c = corners.reshape(-1, 1, 2).astype(np.float32)
-    return cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit).reshape(-1, 2).astype(float)
 
 
 def _charuco_detector(target: Target, K: np.ndarray | None, dist: np.ndarray | None,
@@ -119,8 +110,8 @@ def detect(target: Target, img_bgr: np.ndarray, station_id: int = -1, image: str
             return det
         corners = _orient_chessboard(gray, cc.reshape(-1, 2).astype(float), target.inner)
         ids = np.arange(corners.shape[0])
-    if cfg.subpix:
-        corners = _refine(gray, corners, target)
+    if cfg.saddle_fit:
+        corners = refine_saddles(gray, corners, target.corners_board[ids], target.spec.square_m)
     det.ids, det.corners_px = ids, corners
     det.homography_rms_px = homography_rms(target.corners_board[ids], corners, K, dist)
     if det.n < cfg.min_corners:

@@ -232,6 +232,32 @@ def test_detection_charuco_chessboard_and_rejection():
     assert not blank.accepted and "no chessboard" in blank.reason
 
 
+def test_saddle_model_jacobian_matches_numerical():
+    from ugrt.calib.saddle import N_PARAMS, saddle_model
+    rng = np.random.default_rng(3)
+    n = 6
+    p = np.c_[rng.normal(0, 0.3, (n, 2)), rng.uniform(0, np.pi, (n, 2)), rng.uniform(0.5, 2.0, n),
+              rng.uniform(50, 150, n), rng.uniform(-80, 80, n)]
+    P = rng.uniform(-4, 4, (n, 40, 2))
+    _, J = saddle_model(p, P)
+    for k in range(N_PARAMS):
+        h = np.zeros_like(p)
+        h[:, k] = 1e-6
+        Jk = (saddle_model(p + h, P)[0] - saddle_model(p - h, P)[0]) / 2e-6
+        assert np.allclose(J[..., k], Jk, rtol=1e-5, atol=1e-6 * np.abs(J).max()), k
+
+
+def test_saddle_fit_keeps_corners_it_cannot_fit():
+    """No saddle in the window (a blank image, or a window off the image): the input corners stay."""
+    from ugrt.calib.saddle import refine_saddles
+    t = make_target(BoardSpec("chessboard", (8, 5), 0.03))
+    board_xy = t.corners_board[:8]
+    corners = np.c_[100 + board_xy[:, 0] * 1000, 80 + board_xy[:, 1] * 1000]
+    corners[0] = [1.0, 1.0]
+    out = refine_saddles(np.full((480, 640), 128, np.uint8), corners, board_xy, 0.03)
+    assert np.array_equal(out, corners)
+
+
 def test_intrinsics_calibrated_from_board_images(eih_session):
     root, _ = eih_session
     s = read_session(root)

@@ -68,6 +68,28 @@ def test_charuco_corners_match_projected_truth(world):
     assert np.median(np.concatenate(errs)) < 0.3
 
 
+def test_saddle_fit_beats_the_detectors_corners_against_truth(world):
+    """Refitting each corner as a blurred saddle roughly halves OpenCV's sub-pixel error on our renders."""
+    from ugrt.calib.detection import DetectionConfig, detect
+    from ugrt.calib.targets import make_target
+    _, s, t = world
+    intr = _true_intrinsics(t)
+    target = make_target(s.board)
+    K, dist = s.intrinsics.color.K, s.intrinsics.color.coeffs
+    rms = {}
+    for fit in (False, True):
+        errs = []
+        for i, st in enumerate(s.stations):
+            d = detect(target, s.load_color(st.color), st.id, st.color, K, dist, DetectionConfig(saddle_fit=fit))
+            T_cam_board = inv_T(t.stations_T_base_flange[i] @ t.T_flange_cam) @ t.T_base_board
+            obj = target.corners_board[d.ids] * t.extra["board_print_scale"]
+            uv, _ = cv2.projectPoints(apply_T(T_cam_board, obj), np.zeros(3), np.zeros(3), intr.K, intr.coeffs)
+            errs.append(np.linalg.norm(d.corners_px - uv.reshape(-1, 2), axis=1))
+        e = np.concatenate(errs)
+        rms[fit] = np.sqrt(np.mean(e[e < 1.0] ** 2))
+    assert rms[True] < 0.7 * rms[False] and rms[True] < 0.09, rms
+
+
 def test_ct_body_label_surface_within_one_voxel(world):
     """Marching cubes on the body label lies within one voxel of the analytic skin (an independent mesh)."""
     import open3d as o3d
