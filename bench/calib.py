@@ -3,6 +3,9 @@
 Detection runs on the rendered images (never on synthetic corner noise). For each noise profile
 and seed: rotation and translation error of T_flange_cam for the graph and each OpenCV method,
 depth-scale recovery, whether the graph's 95 % ellipsoid holds the truth, and the solve time.
+The graph estimates the board's print scale; where the phantom's board is exactly as specified
+(`d435i`), `graph_certified` is the graph again with board.json saying so (print_scale_sigma),
+the fact OpenCV's methods assume. The targets are judged on `graph`.
 
   .venv/bin/python bench/calib.py            full: 20 seeds x {d435i, hard}, coverage over >= 50 runs
   .venv/bin/python bench/calib.py --quick    a smoke run (or UGRT_BENCH_QUICK=1)
@@ -16,7 +19,7 @@ import argparse
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import gtsam
@@ -32,7 +35,8 @@ DEFAULT_CACHE = Path("/tmp/ugrt-bench-cache/calib")
 CACHE = DEFAULT_CACHE
 RESULTS = Path(__file__).resolve().parent / "results" / "calib.json"
 CHI2_6_95 = 12.5916
-METHODS = ("graph",) + CLASSICAL_METHODS
+METHODS = ("graph", "graph_certified") + CLASSICAL_METHODS
+CERTIFIED_SIGMA = 1e-4   # board.json print_scale_sigma of a certified target (what OpenCV's methods assume: exact)
 
 
 @dataclass
@@ -44,6 +48,7 @@ class Case:
     T_flange_cam: np.ndarray
     depth_scale: float
     depth_offset_m: float
+    board_print_scale: float = 1.0
 
 
 def make_case(profile: str, seed: int, n_stations: int, small: bool = False) -> Case:
@@ -60,7 +65,8 @@ def make_case(profile: str, seed: int, n_stations: int, small: bool = False) -> 
     session_dir, truth_dir = (Path(p) for p in (out / "done").read_text().split())
     t = read_truth(truth_dir)
     # the phantom writes measured = scale * true + offset; calibration.json gives true = scale * measured + offset
-    return Case(profile, seed, n_stations, session_dir, t.T_flange_cam, 1.0 / t.depth_scale, -t.depth_offset_m / t.depth_scale)
+    return Case(profile, seed, n_stations, session_dir, t.T_flange_cam, 1.0 / t.depth_scale, -t.depth_offset_m / t.depth_scale,
+                float(t.extra.get("board_print_scale", 1.0)))
 
 
 SYNTH_PROFILES = {  # fallback world without the phantom body: rendered board views only
@@ -76,7 +82,8 @@ def make_synthetic_case(profile: str, seed: int, n_stations: int, small: bool = 
     out = CACHE / f"synth_{profile}_s{seed}_n{n_stations}"
     w = write_synthetic_session(out, n_stations, seed + (7919 if profile == "hard" else 0), "eye-in-hand",
                                 **SYNTH_PROFILES[profile])
-    return Case(profile, seed, n_stations, out, w.T_hand_eye, w.depth_scale, w.depth_offset_m)
+    return Case(profile, seed, n_stations, out, w.T_hand_eye, w.depth_scale, w.depth_offset_m,
+                SYNTH_PROFILES[profile].get("print_scale", 1.0))
 
 
 def warm_cache(n_seeds: int, n_stations: int, n_small: int) -> None:
@@ -104,6 +111,13 @@ def run_case(case: Case) -> dict:
             continue
         dr, dt = pose_error(m.T_hand_eye, case.T_flange_cam)
         row["methods"][m.method] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": m.rms_px}
+    if case.board_print_scale == 1.0:
+        # the board is exactly as specified, so a certificate saying so is true: the graph told what
+        # OpenCV's methods take for granted (never on `hard`, whose print is 0.3 % large)
+        s.board = replace(s.board, print_scale_sigma=CERTIFIED_SIGMA)
+        cert = calibrate_session(s, "graph", "eye-in-hand", CalibConfig()).calibration
+        dr, dt = pose_error(cert.T_flange_cam, case.T_flange_cam)
+        row["methods"]["graph_certified"] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": cert.rms_px}
     cal = run.calibration
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
     row["mahalanobis2"] = float(xi @ np.linalg.solve(cal.cov_T_flange_cam, xi))
@@ -147,6 +161,7 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
         out["profiles"][p] = {
             "runs": len(pr), "methods": table, "best_opencv": best_cv[1],
             "graph_over_best_opencv_trans": table["graph"]["median_trans_mm"] / best_cv[0],
+            "graph_certified_over_best_opencv_trans": table["graph_certified"]["median_trans_mm"] / best_cv[0],
             "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
             "crb_trans_rms_mm_median": float(np.median([r["crb_trans_rms_mm"] for r in pr])),
             "crb_rot_rms_deg_median": float(np.median([r["crb_rot_rms_deg"] for r in pr])),
@@ -170,10 +185,15 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
 def print_tables(summary: dict) -> None:
     for p, s in summary["profiles"].items():
         print(f"\nT_flange_cam error, profile {p} ({s['runs']} seeds), detection on rendered images")
-        print(f"{'method':<11} {'rot med deg':>12} {'rot p90':>9} {'trans med mm':>13} {'trans p90':>10}")
+        print(f"{'method':<16} {'rot med deg':>12} {'rot p90':>9} {'trans med mm':>13} {'trans p90':>10}")
         for m, t in s["methods"].items():
-            print(f"{m:<11} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
+            if t["n"] == 0:
+                continue
+            print(f"{m:<16} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
         print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
+        if s["methods"]["graph_certified"]["n"]:
+            print(f"graph_certified: board.json declares print_scale_sigma {CERTIFIED_SIGMA:g} (the board is as specified, "
+                  f"as OpenCV assumes): / best OpenCV {s['graph_certified_over_best_opencv_trans']:.3f}")
         print(f"graph's own sigma of T_flange_cam (median over seeds): trans {np.round(s['sigma_trans_mm_median'], 3)} mm "
               f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm; the marginals alone {s['model_trans_rms_mm_median']:.3f} mm), "
               f"rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")

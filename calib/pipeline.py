@@ -6,6 +6,7 @@ with a warning naming the file and the reason; too few remaining stations is a r
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -182,6 +183,8 @@ def calibrate_session(session: Session, method: str = "graph", mount: str | None
         raise FormatError(session.root / "calib", None, "the session has no calibration stations (calib/stations.jsonl)")
     if session.intrinsics is None:
         raise FormatError(session.root / "camera" / "intrinsics.json", None, "missing: needed to calibrate")
+    if session.board.print_scale_sigma is not None:   # the board's own certificate replaces the loose prior
+        cfg = dataclasses.replace(cfg, graph=dataclasses.replace(cfg.graph, board_scale_sigma=session.board.print_scale_sigma))
     t0 = time.perf_counter()
     warnings: list[str] = []
     target = make_target(session.board)
@@ -220,7 +223,6 @@ def _choose_intrinsics_refinement(obs, intr, mount, cfg: CalibConfig, warnings: 
     (measured on the phantom: +0.005 deg). A factory calibration that is off shows as a much
     larger drop (the `hard` phantom: corner sigma 0.33 -> 0.07 px).
     """
-    import dataclasses
     probe = build_calibration_graph(obs, intr, None, mount, dataclasses.replace(cfg.graph, refine_intrinsics=False,
                                                                                    noise_iterations=1))
     refined = build_calibration_graph(obs, intr, None, mount, dataclasses.replace(cfg.graph, refine_intrinsics=True,

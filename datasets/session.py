@@ -80,10 +80,16 @@ class BoardSpec:
     square_m: float = 0.030
     marker_m: float = 0.022
     dictionary: str = "DICT_5X5_100"
+    # Relative 1-sigma of the board's true scale against square_m (a certified target: 1e-4); None:
+    # unknown, as for a paper print, and the calibration estimates it under a loose prior.
+    print_scale_sigma: float | None = None
 
     def to_json(self) -> dict:
-        return {"type": self.type, "squares": list(self.squares), "square_m": self.square_m,
-                "marker_m": self.marker_m, "dictionary": self.dictionary}
+        d = {"type": self.type, "squares": list(self.squares), "square_m": self.square_m,
+             "marker_m": self.marker_m, "dictionary": self.dictionary}
+        if self.print_scale_sigma is not None:
+            d["print_scale_sigma"] = self.print_scale_sigma
+        return d
 
     @classmethod
     def from_json(cls, d: Any, path: Path) -> "BoardSpec":
@@ -101,7 +107,11 @@ class BoardSpec:
         dictionary = str(d.get("dictionary", "DICT_5X5_100"))
         if kind == "charuco" and not hasattr(cv2.aruco, dictionary):
             raise FormatError(path, "dictionary", f"unknown ArUco dictionary {dictionary!r}")
-        return cls(kind, (int(sq[0]), int(sq[1])), square, marker, dictionary)
+        sigma = d.get("print_scale_sigma")
+        if sigma is not None:
+            sigma = as_float(sigma, path, "print_scale_sigma", lo=1e-6, hi=0.1,
+                             hint=" (a fraction of the scale: 1e-4 is 0.01 %)")
+        return cls(kind, (int(sq[0]), int(sq[1])), square, marker, dictionary, sigma)
 
 
 @dataclass

@@ -367,6 +367,21 @@ def test_station_information_marginalises_the_flange_pose():
     assert logdet(chosen) <= logdet([0, 1, 2, 3]) + 1e-9
 
 
+def test_certified_board_scale_replaces_the_loose_prior(eih_session, tmp_path):
+    """board.json's print_scale_sigma (a certified target) bounds the estimated scale; without it the
+    scale is estimated from the data alone."""
+    import shutil
+    root, _ = eih_session
+    free = calibrate_session(read_session(root), "graph").calibration.extra["board_scale_sigma"]
+    certified = tmp_path / "session"
+    shutil.copytree(root, certified)
+    board = json.loads((certified / "calib" / "board.json").read_text())
+    board["print_scale_sigma"] = 0.1 * free
+    (certified / "calib" / "board.json").write_text(json.dumps(board))
+    sigma = calibrate_session(read_session(certified), "graph").calibration.extra["board_scale_sigma"]
+    assert sigma < 0.1 * free and free > 1e-5
+
+
 def test_graph_weighs_each_image_by_its_noise_and_drops_outlier_corners():
     """Images with 0.1 px and 0.5 px corner noise, a few corners 4 px off: each image's sigma is
     recovered, the bad corners leave the graph, and the hand-eye is closer than with one sigma and Huber."""

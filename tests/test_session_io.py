@@ -166,6 +166,17 @@ def test_millimetres_for_metres(session):
     _raises(root2, "board.json", "square_m", "millimetres")
 
 
+def test_board_print_scale_sigma_round_trip_and_range(session, tmp_path):
+    root, _ = session
+    spec = BoardSpec(print_scale_sigma=1e-4)
+    write_board(tmp_path, spec)
+    d = json.loads((tmp_path / "calib" / "board.json").read_text())
+    assert BoardSpec.from_json(d, tmp_path / "calib" / "board.json") == spec
+    assert "print_scale_sigma" not in BoardSpec().to_json()
+    _edit_json(root / "calib" / "board.json", lambda d: d.update(print_scale_sigma=0.5))
+    _raises(root, "board.json", "print_scale_sigma", "fraction")
+
+
 def test_degrees_for_radians(session):
     root, _ = session
     _edit_jsonl(root / "calib" / "stations.jsonl", 0, lambda r: r.update(joints_rad=[float(np.degrees(v)) + 400 for v in r["joints_rad"]]))
