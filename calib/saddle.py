@@ -13,7 +13,8 @@ Levenberg-Marquardt with analytic derivatives, every corner of an image at once.
 The window is 0.12 x the imaged square around the corner: it sees the two edges through the
 corner and stays clear of the markers (inset (square - marker) / 2 from the edges).
 Measured against the true projections on rendered ChArUco views (3 seeds x 25 stations), the
-RMS corner error falls from 0.125 px to 0.068 px on `d435i` and from 0.134 to 0.068 on `hard`.
+RMS corner error falls from 0.122 px to 0.063 px on `d435i` (median 0.081 -> 0.035) and from 0.133
+to 0.061 px on `hard`; what is left is mostly the renderer's 3 x 3 anti-aliasing.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ WINDOW_FRACTION = 0.12   # of the imaged square: larger windows reach the marker
 MAX_HALF_PX = 10
 MIN_HALF_PX = 2
 MAX_SHIFT_PX = 1.0       # a fit that moves the corner further than this has locked on something else
-ITERATIONS = 15
+ITERATIONS = 8            # converged by 5 on rendered views
 N_PARAMS = 7             # cx, cy, t1, t2, s, a, b
 
 
