@@ -33,8 +33,9 @@ def test_ideal_phantom_recovered_almost_exactly(ideal_phantom):
     cal = run.calibration
     dr, dt = pose_error(cal.T_flange_cam, truth.T_flange_cam)
     # ideal = no image, depth or encoder noise; what is left is the detector's sub-pixel error
-    # (~0.09 px RMS, mostly the render's 3 x 3 anti-aliasing) through 10 stations: the graph's own sigma is ~0.01 deg and 0.03 mm across the
-    # optical axis, ~0.07 mm along it (the board's print scale is an unknown: 0.015 % at 0.4 m)
+    # (~0.09 px RMS, mostly the render's 3 x 3 anti-aliasing) through 10 stations: the graph's own
+    # sigma is ~0.01 deg and 0.03 mm across the optical axis, ~0.07 mm along it (the board's print
+    # scale is an unknown: 0.015 % at 0.4 m)
     assert np.rad2deg(dr) < 0.03 and dt < 0.15e-3
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(truth.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
     sd = np.sqrt(np.diag(cal.cov_T_flange_cam))
