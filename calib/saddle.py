@@ -85,8 +85,8 @@ def refine_saddles(gray: np.ndarray, corners_px: np.ndarray, corners_board: np.n
     weight = (np.abs(off)[None].max(axis=2) <= half[:, None]).astype(float)   # each corner's own square window
     I = gray[np.clip(P[..., 1], 0, h - 1), np.clip(P[..., 0], 0, w - 1)].astype(float)
     Pf = P.astype(float)
-    lo = np.array([np.percentile(I[i][weight[i] > 0], 5) for i in range(n)])
-    hi = np.array([np.percentile(I[i][weight[i] > 0], 95) for i in range(n)])
+    inwin = weight > 0
+    lo, hi = np.where(inwin, I, np.inf).min(axis=1), np.where(inwin, I, -np.inf).max(axis=1)
     p = np.c_[corners_px, t1, t2, np.ones(n), 0.5 * (lo + hi), 0.5 * (hi - lo)]
     # which diagonal pair of quadrants is dark decides the sign of the contrast
     m0, _ = saddle_model(p, Pf)
@@ -100,8 +100,9 @@ def refine_saddles(gray: np.ndarray, corners_px: np.ndarray, corners_board: np.n
     cost = (r ** 2).sum(axis=1)
     lam = np.full(n, 1e-3)
     for _ in range(ITERATIONS):
-        A = np.einsum("nmi,nmj->nij", J, J)
-        g = np.einsum("nmi,nm->ni", J, r)
+        Jt = J.transpose(0, 2, 1)
+        A = Jt @ J
+        g = (Jt @ r[..., None])[..., 0]
         A_damped = A + lam[:, None, None] * np.eye(N_PARAMS) * np.maximum(np.einsum("nii->ni", A), 1e-12)[:, :, None]
         step = -np.linalg.solve(A_damped, g[..., None])[..., 0]
         q = p + step
