@@ -26,7 +26,7 @@ import gtsam
 import numpy as np
 
 from ugrt.calib.classical import CLASSICAL_METHODS
-from ugrt.calib.pipeline import CalibConfig, calibrate_session
+from ugrt.calib.pipeline import CalibConfig, calibrate_session, solve_observations
 from ugrt.datasets.io import atomic_write_json
 from ugrt.datasets.session import read_session
 from ugrt.robot.transforms import pose_error
@@ -114,8 +114,10 @@ def run_case(case: Case) -> dict:
     if case.board_print_scale == 1.0:
         # the board is exactly as specified, so a certificate saying so is true: the graph told what
         # OpenCV's methods take for granted (never on `hard`, whose print is 0.3 % large)
-        s.board = replace(s.board, print_scale_sigma=CERTIFIED_SIGMA)
-        cert = calibrate_session(s, "graph", "eye-in-hand", CalibConfig()).calibration
+        # (what board.json's print_scale_sigma sets; the run's detections are reused, not redone)
+        cfg = CalibConfig()
+        cfg = replace(cfg, graph=replace(cfg.graph, board_scale_sigma=CERTIFIED_SIGMA))
+        cert = solve_observations(run.observations, run.calibration.intrinsics, "eye-in-hand", "graph", cfg).calibration
         dr, dt = pose_error(cert.T_flange_cam, case.T_flange_cam)
         row["methods"]["graph_certified"] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": cert.rms_px}
     cal = run.calibration
