@@ -87,6 +87,7 @@ class CalibrationGraph:
         self.corner_inliers: dict[int, np.ndarray] = {}  # station id -> bool mask over its corners
         self.depth_sigma_scale = float("nan")
         self.flange_sigma_scale = 1.0
+        self.flange_prior: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # station id -> (reported T_base_flange, cov6)
 
     def insert_pose(self, key: int, T_4x4: np.ndarray) -> None:
         self.values.insert(key, gtsam.Pose3(np.asarray(T_4x4, float)))
@@ -182,8 +183,10 @@ def _factor_keys(cg: CalibrationGraph, cfg: GraphConfig, o: StationObservation) 
             K.INTRINSICS if cfg.refine_intrinsics else None, K.BOARD_SCALE if cfg.estimate_board_scale else None)
 
 
-def _default_flange_cov(cfg: GraphConfig) -> np.ndarray:
-    return np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
+def _flange_cov(o: StationObservation, cfg: GraphConfig, scale: float) -> np.ndarray:
+    """The station's flange prior: its own (arm noise through the Jacobian) or the repeatability's, rescaled."""
+    cov = o.flange_cov6 if o.flange_cov6 is not None else np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
+    return cov * scale ** 2
 
 
 def _flange_variance_factor(cg: CalibrationGraph, observations: list[StationObservation], cfg: GraphConfig,
@@ -197,7 +200,7 @@ def _flange_variance_factor(cg: CalibrationGraph, observations: list[StationObse
     q, red = 0.0, 0.0
     for o in observations:
         k = K.T_BASE_FLANGE(o.station_id)
-        P = (o.flange_cov6 if o.flange_cov6 is not None else _default_flange_cov(cfg)) * fscale ** 2
+        P = _flange_cov(o, cfg, fscale)
         xi = gtsam.Pose3.Logmap(gtsam.Pose3(o.T_base_flange).between(sol.values.atPose3(k)))
         Pinv = np.linalg.inv(P)
         q += float(xi @ Pinv @ xi)
@@ -226,8 +229,9 @@ def _populate(cg: CalibrationGraph, observations: list[StationObservation], cfg:
                 mount, fk, K.DEPTH, o.T_base_flange, o.depth.rays_cam, o.depth.depth_m,
                 o.depth.sigma_m * depth_scale, cfg.huber_k, o.depth.origin_cam))
         if kf is not None:
-            cov = (o.flange_cov6 if o.flange_cov6 is not None else _default_flange_cov(cfg)) * flange_scale ** 2
+            cov = _flange_cov(o, cfg, flange_scale)
             cg.add_pose_prior(kf, o.T_base_flange, cov)
+            cg.flange_prior[o.station_id] = (o.T_base_flange, cov)
     if ki is not None:
         cg.add_factor(gtsam.PriorFactorVector(ki, cg.k_pinhole, gtsam.noiseModel.Diagonal.Sigmas(
             np.asarray(cfg.intrinsics_sigma_px, float))))

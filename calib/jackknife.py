@@ -36,6 +36,7 @@ class JackknifeResult:
     cov: np.ndarray            # the envelope of the two
     inflation: float           # largest variance ratio jackknife / model (1: the model held)
     stations: int
+    shifts: dict[int, np.ndarray]   # station id -> how the keys' tangents move without that station
 
 
 def _dim(values: gtsam.Values, key: int) -> int:
@@ -106,7 +107,7 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     for fkeys, A, _ in lin.get(None, []):
         Ag, _ = columns(fkeys, A)
         H_shared += Ag.T @ Ag
-    Hs, gs = [], []
+    Hs, gs, sids = [], [], []
     for sid in station_factors:
         parts = [columns(fk, A) + (b,) for fk, A, b in lin.get(sid, [])]
         if not parts:
@@ -121,6 +122,7 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
             g = g - Hgf @ np.linalg.solve(Hff, Af.T @ b)
         Hs.append(H)
         gs.append(g)
+        sids.append(sid)
     H_all = H_shared + sum(Hs)
     try:
         D = np.array([np.linalg.solve(H_all - H, g) for H, g in zip(Hs, gs)])
@@ -128,9 +130,10 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     except np.linalg.LinAlgError:
         return None   # some station alone observes an unknown: no jackknife to be had
     G = len(D)
+    idx = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in keys])
+    shifts = {sid: d[idx] for sid, d in zip(sids, D)}
     D = D - D.mean(axis=0)
     jack_all = (G - 1) / G * D.T @ D
-    idx = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in keys])
     cov_model, cov_jack = cov_all[np.ix_(idx, idx)], jack_all[np.ix_(idx, idx)]
     cov, inflation = envelope(cov_model, cov_jack)
-    return JackknifeResult(cov_model, cov_jack, cov, inflation, G)
+    return JackknifeResult(cov_model, cov_jack, cov, inflation, G, shifts)

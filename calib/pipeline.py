@@ -29,6 +29,7 @@ from .jackknife import station_jackknife
 from .observability import ObservabilityConfig, ObservabilityReport, require_observable
 from .observations import DepthSamples, StationObservation
 from .result import Calibration
+from .station_check import check_arm_readings, station_warnings
 from .targets import Target, make_target
 from .uncertainty import PoseSigmas, pose_param_names, pose_sigmas, strong_correlations
 
@@ -322,6 +323,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
             cal.extra["uncertainty"] = {"method": "envelope of the graph's marginals and a station jackknife",
                                         "jackknife_inflation": jk.inflation, "stations": jk.stations,
                                         f"cov_{he_name}_model": J_model[:6, :6].tolist()}
+        warnings += station_warnings(check_arm_readings(cg, sol), jk, he_name, {r["id"]: r for r in per_station})
         cov = J[:6, :6]
         run.sigmas = [pose_sigmas(he_name, "cam", cov), pose_sigmas(tg_name, "board", J[6:, 6:])]
         # the model's correlations: they say how the stations were chosen, not how noisy they were

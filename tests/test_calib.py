@@ -514,3 +514,49 @@ def test_burst_keeps_every_corner_found_at_its_median():
     assert m.homography_rms_px < 0.05
     assert merge_frames(t, frames[:1] + frames[3:], KM, np.zeros(5)) is frames[0]   # one good frame: itself
     assert not merge_frames(t, frames[3:], KM, np.zeros(5)).accepted
+
+
+# ---- stations that stand out ----------------------------------------------------------------
+
+def _solve_with_bad_reading(seed: int, bad_deg: float, bad_station: int = 5):
+    t, X, W, obs = _world("eye-in-hand", 25, seed, 0.1)
+    obs = _with_flange_noise(obs, np.random.default_rng(seed), sigma_rad=np.deg2rad(0.005), sigma_m=0.02e-3)
+    if bad_deg:
+        obs[bad_station].T_base_flange = obs[bad_station].T_base_flange @ make_T(rot_x(np.deg2rad(bad_deg)), [0, 0, 0])
+    cg = build_calibration_graph(obs, KP, t, "eye-in-hand", GraphConfig(refine_intrinsics=False, estimate_board_scale=False))
+    return cg, cg.optimize()
+
+
+def test_arm_reading_test_finds_the_one_bad_station():
+    """A reading 0.1 deg off (20 x the arm's noise) is flagged, and only it; clean sets raise no alarm,
+    though the bad reading inflates the graph's own flange variance factor."""
+    from ugrt.calib.station_check import check_arm_readings
+    for seed in (1, 2, 3):
+        cg, sol = _solve_with_bad_reading(seed, 0.1)
+        assert cg.flange_sigma_scale > 1.5   # the graph's variance factor took up the bad reading
+        flagged = [c.station_id for c in check_arm_readings(cg, sol) if c.flagged]
+        assert flagged == [5], (seed, flagged)
+        cg, sol = _solve_with_bad_reading(seed, 0.0)
+        checks = check_arm_readings(cg, sol)
+        assert len(checks) == 25 and not any(c.flagged for c in checks)
+
+
+def test_session_warns_of_a_bad_arm_reading(eih_session, tmp_path):
+    import shutil
+    root, _ = eih_session
+    clean = calibrate_session(read_session(root), "graph")
+    assert not [w for w in clean.warnings if "arm reading" in w]
+    bad = tmp_path / "session"
+    shutil.copytree(root, bad)
+    lines = (bad / "calib" / "stations.jsonl").read_text().splitlines()
+    st = json.loads(lines[4])
+    st["T_base_flange"] = (np.array(st["T_base_flange"]) @ make_T(rot_x(np.deg2rad(0.2)), [0, 0, 0])).tolist()
+    lines[4] = json.dumps(st)
+    (bad / "calib" / "stations.jsonl").write_text("\n".join(lines) + "\n")
+    run = calibrate_session(read_session(bad), "graph")
+    named = [w for w in run.warnings if "arm reading" in w]
+    assert len(named) == 1 and named[0].startswith(f"station {st['id']}:"), run.warnings
+    rows = {r["id"]: r for r in run.calibration.per_station}
+    assert all("arm_test" in r and "leave_out" in r for r in rows.values())
+    flagged = [i for i, r in rows.items() if r["arm_test"]["statistic"] > r["arm_test"]["limit"]]
+    assert flagged == [st["id"]]
