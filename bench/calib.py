@@ -3,6 +3,9 @@
 Detection runs on the rendered images (never on synthetic corner noise). For each noise profile
 and seed: rotation and translation error of T_flange_cam for the graph and each OpenCV method,
 depth-scale recovery, whether the graph's 95 % ellipsoid holds the truth, and the solve time.
+The arm-reading test (calib/station_check.py) is scored twice: its false alarms on every clean
+run, and whether it names the station when one reading is made wrong (joint 6 read 0.1 deg off,
+20 x the d435i arm's noise and 5 x the hard one's).
 The graph estimates the board's print scale; where the phantom's board is exactly as specified
 (`d435i`), `graph_certified` is the graph again with board.json saying so (print_scale_sigma),
 the fact OpenCV's methods assume. The targets are judged on `graph`.
@@ -29,7 +32,7 @@ from ugrt.calib.classical import CLASSICAL_METHODS
 from ugrt.calib.pipeline import CalibConfig, calibrate_session, solve_observations
 from ugrt.datasets.io import atomic_write_json
 from ugrt.datasets.session import read_session
-from ugrt.robot.transforms import pose_error
+from ugrt.robot.transforms import make_T, pose_error, rot_z
 
 DEFAULT_CACHE = Path("/tmp/ugrt-bench-cache/calib")
 CACHE = DEFAULT_CACHE
@@ -37,6 +40,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "calib.json"
 CHI2_6_95 = 12.5916
 METHODS = ("graph", "graph_certified") + CLASSICAL_METHODS
 CERTIFIED_SIGMA = 1e-4   # board.json print_scale_sigma of a certified target (what OpenCV's methods assume: exact)
+BAD_READING_DEG, BAD_STATION = 0.1, 7
 
 
 @dataclass
@@ -120,6 +124,8 @@ def run_case(case: Case) -> dict:
         cert = solve_observations(run.observations, run.calibration.intrinsics, "eye-in-hand", "graph", cfg).calibration
         dr, dt = pose_error(cert.T_flange_cam, case.T_flange_cam)
         row["methods"]["graph_certified"] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": cert.rms_px}
+    row["arm_alarms"] = _arm_alarms(run.warnings)
+    row["bad_reading"] = _bad_reading(run, case)
     cal = run.calibration
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
     row["mahalanobis2"] = float(xi @ np.linalg.solve(cal.cov_T_flange_cam, xi))
@@ -143,6 +149,25 @@ def run_case(case: Case) -> dict:
     row["depth_offset_err_mm"] = float(1e3 * abs(cal.depth_offset_m - case.depth_offset_m))
     row["board_scale"] = cal.extra.get("board_scale")
     return row
+
+
+def _arm_alarms(warnings: list[str]) -> list[int]:
+    return [int(w.split(":")[0].split()[1]) for w in warnings if w.startswith("station ") and "arm reading" in w]
+
+
+def _bad_reading(run, case: Case) -> dict | None:
+    """The same detections with one station's joint 6 read BAD_READING_DEG off: which stations the
+    test names, and the graph's hand-eye error then."""
+    obs = [replace(o) for o in run.observations]
+    ids = [o.station_id for o in obs]
+    if BAD_STATION not in ids:
+        return None
+    o = obs[ids.index(BAD_STATION)]
+    # joint 6 turns the flange about its own z axis
+    o.T_base_flange = o.T_base_flange @ make_T(rot_z(np.deg2rad(BAD_READING_DEG)), [0.0, 0.0, 0.0])
+    bad = solve_observations(obs, run.calibration.intrinsics, "eye-in-hand", "graph", CalibConfig())
+    dr, dt = pose_error(bad.calibration.T_flange_cam, case.T_flange_cam)
+    return {"flagged": _arm_alarms(bad.warnings), "trans_mm": float(dt * 1e3), "rot_deg": float(np.rad2deg(dr))}
 
 
 def _med(rows, profile, method, key):
@@ -170,6 +195,13 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "model_trans_rms_mm_median": float(np.median([r.get("model_trans_rms_mm", np.nan) for r in pr])),
             "sigma_trans_mm_median": np.median([r["sigma_trans_mm"] for r in pr], axis=0).tolist(),
             "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
+            "arm_false_alarm_runs": int(sum(bool(r["arm_alarms"]) for r in pr)),
+            "bad_reading_runs": int(sum(r["bad_reading"] is not None for r in pr)),
+            "bad_reading_found": int(sum(r["bad_reading"] is not None and BAD_STATION in r["bad_reading"]["flagged"] for r in pr)),
+            "bad_reading_others_flagged": int(sum(len([i for i in r["bad_reading"]["flagged"] if i != BAD_STATION])
+                                                  for r in pr if r["bad_reading"] is not None)),
+            "bad_reading_trans_mm_median": float(np.median([r["bad_reading"]["trans_mm"] for r in pr if r["bad_reading"]]
+                                                           or [np.nan])),
             "solve_s_median": float(np.median([r["solve_s"] for r in pr])),
             "solve_s_max": float(np.max([r["solve_s"] for r in pr])),
             "solve_cpu_s_median": float(np.median([r["solve_cpu_s"] for r in pr])),
@@ -200,6 +232,10 @@ def print_tables(summary: dict) -> None:
               f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm; the marginals alone {s['model_trans_rms_mm_median']:.3f} mm), "
               f"rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
+        print(f"arm-reading test: false alarms in {s['arm_false_alarm_runs']} of {s['runs']} clean runs; station {BAD_STATION}'s "
+              f"joint 6 read {BAD_READING_DEG} deg off: named in {s['bad_reading_found']} of {s['bad_reading_runs']} runs "
+              f"({s['bad_reading_others_flagged']} other stations named), graph translation error then "
+              f"{s['bad_reading_trans_mm_median']:.4f} mm median")
         print(f"graph solve (classical init + noise pre-solves + solve + marginals), {s['runs']} runs: CPU median "
               f"{s['solve_cpu_s_median']:.3f} s, max {s['solve_cpu_s_max']:.3f} s; wall median {s['solve_s_median']:.3f} s, "
               f"max {s['solve_s_max']:.3f} s (shared, loaded 2-core machine: wall time is noisy)")
