@@ -55,8 +55,11 @@ class JointConfig:
     sigma_m: float = 0.0007              # a-priori point-to-plane noise; re-estimated from residuals
     huber_k: float = 2.5                 # in sigmas, per row (Scalar reweighting)
     estimate_noise: bool = True
-    # The residuals' spread misses the errors every view shares (depth scale, hand-eye): the floor
-    # stands for them. At 0.02 mm the hard profile's 95 % ellipsoids held only 84 % of targets.
+    # The residuals' spread misses the errors every view shares and the fit partly absorbs: the
+    # hand-eye and the depth correction are unknowns here, the CT skin's own error (partial volume,
+    # the isosurface's bias where the skin curves) is not, and the floor stands for it. On the
+    # phantom's d435i profile the residuals spread 0.07-0.13 mm; with the floor at 0.02 mm, 84 % of
+    # targets lay inside their 95 % ellipsoids, at 0.2 mm 96 % (the hard profile: 100 % either way).
     sigma_floor_m: float = 2e-4
     max_iterations: int = 50
     # Residuals of neighbouring points are correlated (CT surface, smoothed depth): one independent
