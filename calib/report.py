@@ -38,24 +38,27 @@ def write_residual_png(path: Path | str, cal: Calibration) -> Path:
     import matplotlib.pyplot as plt
 
     rows = cal.per_station
-    ids = [r["id"] for r in rows]
-    rms = [r.get("rms_px", np.nan) for r in rows]
+    ids = [str(r["id"]) for r in rows]
     has_depth = any("depth_rms_m" in r for r in rows)
-    fig, axes = plt.subplots(2 if has_depth else 1, 1, figsize=(max(6, 0.3 * len(ids) + 2), 5 if has_depth else 3),
-                             squeeze=False)
+    has_arm = any("arm_test" in r for r in rows)
+    n = 1 + has_depth + has_arm
+    fig, axes = plt.subplots(n, 1, figsize=(max(6, 0.3 * len(ids) + 2), 1 + 2 * n), squeeze=False)
     ax = axes[0, 0]
-    ax.bar([str(i) for i in ids], rms, color="tab:blue")
+    ax.bar(ids, [r.get("rms_px", np.nan) for r in rows], color="tab:blue")
     ax.axhline(cal.rms_px, color="k", lw=0.8, ls="--", label=f"overall {cal.rms_px:.3f} px")
     ax.set_ylabel("corner RMS (px)")
     ax.set_title(f"calibration residuals per station ({cal.method}, {cal.mount})")
     ax.legend(loc="upper right")
     if has_depth:
-        ax2 = axes[1, 0]
-        ax2.bar([str(i) for i in ids], [1e3 * r.get("depth_rms_m", np.nan) for r in rows], color="tab:orange")
-        ax2.set_ylabel("depth-to-board RMS (mm)")
-        ax2.set_xlabel("station")
-    else:
-        ax.set_xlabel("station")
+        axes[1, 0].bar(ids, [1e3 * r.get("depth_rms_m", np.nan) for r in rows], color="tab:orange")
+        axes[1, 0].set_ylabel("depth-to-board RMS (mm)")
+    if has_arm:
+        # the arm reading against the image (calib/station_check.py): above 1 is named in a warning
+        ratio = [r["arm_test"]["statistic"] / r["arm_test"]["limit"] if "arm_test" in r else np.nan for r in rows]
+        axes[-1, 0].bar(ids, ratio, color=["tab:red" if v > 1 else "tab:gray" for v in ratio])
+        axes[-1, 0].axhline(1.0, color="k", lw=0.8, ls="--")
+        axes[-1, 0].set_ylabel("arm test / limit")
+    axes[-1, 0].set_xlabel("station")
     fig.tight_layout()
     out = atomic_write_with(path, lambda p: fig.savefig(p, dpi=100))
     plt.close(fig)

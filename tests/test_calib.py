@@ -560,3 +560,6 @@ def test_session_warns_of_a_bad_arm_reading(eih_session, tmp_path):
     assert all("arm_test" in r and "leave_out" in r for r in rows.values())
     flagged = [i for i, r in rows.items() if r["arm_test"]["statistic"] > r["arm_test"]["limit"]]
     assert flagged == [st["id"]]
+    from ugrt.calib.report import write_residual_png
+    img = cv2.imread(str(write_residual_png(tmp_path / "res.png", run.calibration)))
+    assert img.shape[0] == 700   # corners, depth and arm-test panels, 2 in each at 100 dpi
