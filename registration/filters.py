@@ -212,8 +212,11 @@ def remove_couch(cloud: Cloud, up: np.ndarray = np.array([0.0, 0.0, 1.0]), dista
             continue
         h = pts @ n + d
         above = h > margin_m
-        below = h < -(distance_m + margin_m)   # couch sides, legs, floor: a few; a body under a plane: many
-        if below.sum() <= 0.12 * above.sum():
+        # A flat patch of skin has the body below it, several times what lies above; the couch has
+        # the body above it, and below it only what a view sees past its edge (its sides, legs,
+        # the floor), which from a low oblique view is a sizeable minority (seen: 12 %).
+        below = h < -(distance_m + margin_m)
+        if below.sum() <= 0.5 * above.sum():
             return cloud.select(above), np.array([*n, d])
         rest[idx[np.asarray(inl, dtype=int)]] = False
     return cloud, None

@@ -86,6 +86,23 @@ def test_couch_removed_not_the_flat_skin():
     assert (np.abs(out.points[:, 2] - 0.105) < 0.001).sum() > 2500   # the flat skin patch stays
 
 
+def test_couch_found_when_a_view_sees_the_floor_past_its_edge():
+    """Little couch in view, a flat skin patch the largest plane, and the floor below the couch's
+    edge at 13 % of the body: the skin patch is passed over, the couch found, the floor cut."""
+    rng = np.random.default_rng(4)
+    beside = rng.uniform(0.17, 0.3, 6000) * rng.choice([-1, 1], 6000)   # the couch on either side of the body
+    couch = np.column_stack([beside, rng.uniform(-0.15, 0.15, 6000), np.zeros(6000)])
+    th = rng.uniform(0.2, np.pi - 0.2, 15000)
+    zz = rng.uniform(-0.15, 0.15, 15000)
+    body = np.column_stack([0.15 * np.cos(th), zz, 0.10 * np.sin(th) + 0.005])
+    flat = np.column_stack([rng.uniform(-0.08, 0.08, 8000), rng.uniform(-0.1, 0.1, 8000), np.full(8000, 0.105)])
+    floor = np.column_stack([rng.uniform(0.35, 0.6, 3000), rng.uniform(-0.15, 0.15, 3000), np.full(3000, -0.3)])
+    out, plane = remove_couch(Cloud(np.vstack([couch, body, flat, floor])))
+    assert plane is not None and abs(plane[3]) < 0.002 and plane[2] > 0.99
+    assert out.points[:, 2].min() > 0.003
+    assert (np.abs(out.points[:, 2] - 0.105) < 0.001).sum() > 7000
+
+
 def test_dbscan_and_voxel():
     rng = np.random.default_rng(2)
     blob = rng.normal(0, 0.01, (3000, 3))
