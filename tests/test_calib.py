@@ -563,3 +563,24 @@ def test_session_warns_of_a_bad_arm_reading(eih_session, tmp_path):
     from ugrt.calib.report import write_residual_png
     img = cv2.imread(str(write_residual_png(tmp_path / "res.png", run.calibration)))
     assert img.shape[0] == 700   # corners, depth and arm-test panels, 2 in each at 100 dpi
+
+
+def test_a_station_the_result_rests_on_is_named():
+    """Leaving out station 3 alone would move the hand-eye 5 sigma (Mahalanobis^2 25 > 12.6):
+    named, with the shift; the others, a tenth of a sigma, are not."""
+    from ugrt.calib.jackknife import JackknifeResult
+    from ugrt.calib.station_check import ArmReadingCheck, station_warnings
+    cov = np.diag([1e-8] * 3 + [1e-10] * 3)                 # 0.0057 deg, 0.01 mm
+    shifts = {i: np.r_[0.1e-4, 0, 0, 0, 0, 0, np.zeros(6)] for i in range(6)}
+    shifts[3] = np.r_[0, 0, 0, 0, 0, 5e-5, np.zeros(6)]      # 0.05 mm along z
+    jk = JackknifeResult(np.eye(12) * 1e-8, np.eye(12) * 1e-8, np.eye(12) * 1e-8, 1.0, 6, shifts)
+    jk.cov_model[:6, :6] = cov
+    rows = {i: {"id": i} for i in range(6)}
+    checks = [ArmReadingCheck(i, 1.0, 20.0, 4, 0.001, 0.001) for i in range(6)]
+    out = station_warnings(checks, jk, "T_flange_cam", rows)
+    assert len(out) == 1 and out[0].startswith("station 3: the result rests on it") and "0.050 mm" in out[0]
+    assert rows[3]["leave_out"]["mahalanobis2"] == pytest.approx(25.0) and rows[0]["leave_out"]["mahalanobis2"] < 0.02
+    # a station whose arm reading failed its test is named for that, once
+    checks[3] = ArmReadingCheck(3, 90.0, 20.0, 4, 0.1, 0.4)
+    out = station_warnings(checks, jk, "T_flange_cam", rows)
+    assert len(out) == 1 and "arm reading disagrees" in out[0] and "moves 0.050 mm" in out[0]
