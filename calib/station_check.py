@@ -3,16 +3,18 @@
 A station whose flange pose was read at the wrong moment (the arm not yet settled, the reading of
 the station before) still looks fine in its image: its corners fit, because the station's flange
 pose is an unknown of the graph and takes up the error. The error shows in that pose's correction
-from the reading, and it pulls the hand-eye. A plain chi2 of the correction would miss it: the
+from the reading, and it can pull the hand-eye. A plain chi2 of the correction would miss it: the
 flange priors' variance factor is estimated from all stations, and one bad reading inflates it.
 
 So each station's correction v (the reading to the solved flange pose, in its tangent) is tested
-against its own covariance P - Sigma (P the prior, Sigma the posterior; Baarda's w-test), in the
-directions the image checks (whitened redundancy above 0.05):
+against its own covariance P - Sigma (P the prior, Sigma the posterior: Baarda's data snooping,
+in its multivariate form), in the directions the image checks (whitened redundancy above 0.05):
     w = v^T (P - Sigma)^+ v,
 divided by a variance factor taken from the median station, not from all, so the outlier cannot
 hide itself. A station is flagged when w exceeds chi2's (1 - alpha / G) quantile: with alpha 1 %,
-a set that fits the model raises a false alarm once in a hundred calibrations.
+a set that fits the model raises a false alarm once in a hundred calibrations. bench/calib.py:
+joint 6 of one station read 0.1 deg off is named in 20 of 20 d435i runs (20 x that arm's noise)
+and 10 of 20 hard ones (5 x), and none of the 40 clean runs raised an alarm.
 
 Apart from that test, a station whose leaving out alone would move the hand-eye outside the
 graph's 95 % ellipsoid is named: the result rests on it (the station jackknife's shifts,
