@@ -14,6 +14,9 @@ and scored with the paper's protocol (localize/evaluate.py): repeat positioning 
 against the true normal, share of true positions inside the reported 95 % ellipsoids. Errors of all
 seeds are pooled per region. A failed localisation counts as a failure (listed, never dropped
 silently). `ugrt localize` time = localisation of all 8 views + IK plan, as the CLI does it.
+The scan views' arm-reading test (calib/station_check.py in the joint graph) is scored too: its
+false alarms on the clean localisations, and whether it names view 3 when its joint 6 is read
+0.1 deg off (20 x the d435i arm's noise, 5 x the hard one's).
 
   .venv/bin/python bench/localize.py            full: 10 seeds x {d435i, hard}
   .venv/bin/python bench/localize.py --quick    2 seeds, d435i (or UGRT_BENCH_QUICK=1)
@@ -31,7 +34,7 @@ import shutil
 import sys
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +49,7 @@ from ugrt.localize.pipeline import LocalizeConfig, localize_session
 from ugrt.localize.planning import plan_localization
 from ugrt.registration.ct_cache import cached_ct_model
 from ugrt.registration.pipeline import RegistrationConfig
+from ugrt.robot.kinematics import MODELS, fk
 from ugrt.robot.safety import SafetyGates
 
 CACHE = Path("/tmp/ugrt-bench-cache/localize")
@@ -57,6 +61,7 @@ REGION_NAMES = {"1": "1 flat", "2": "2 concave", "3": "3 convex", "4": "4 strong
 TARGETS = {"d435i": {"mae_axis_mm": 0.4, "mae_t_mm": 0.6, "max_t_mm": 1.5, "axis_err_mean_deg": 1.0,
                      "coverage95": (0.90, 0.99), "localize_s": 3.0},
            "hard": {"mae_t_mm": 1.0, "localize_s": 3.0}}
+BAD_VIEW, BAD_VIEW_DEG = 3, 0.1
 
 
 @dataclass
@@ -114,6 +119,9 @@ def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) 
         out["plan"] = f"{type(e).__name__}: {e}"
     out["plan_s"] = time.perf_counter() - t
     out["warnings"] = full.warnings
+    if name == "ugrt":
+        out["arm_alarms"] = _view_alarms(full.warnings)
+        out["bad_view"] = _bad_view(session, cal, lc, graph)
     t = time.perf_counter()
     ev = evaluate_session(session, truth, cal, EvalConfig(n_repeat=n_repeat, seed=case.seed), lc, full=full, graph=graph)
     out["evaluate_s"] = time.perf_counter() - t
@@ -126,6 +134,24 @@ def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) 
     out["tumour"] = ev.tumour.to_json()
     out["n_repeat_failed"] = sum("failed" in r for r in ev.rows)
     return out
+
+
+def _view_alarms(warnings: list[str]) -> list[int]:
+    return [int(w.split(":")[0].split()[1]) for w in warnings if w.startswith("view ") and "arm reading" in w]
+
+
+def _bad_view(session, cal, lc, graph) -> dict:
+    """The session with view BAD_VIEW's joint 6 read BAD_VIEW_DEG off (its pose reported through FK): which view is named."""
+    views = list(session.views)
+    v = views[BAD_VIEW]
+    q = np.array(v.joints_rad, float)
+    q[5] += np.deg2rad(BAD_VIEW_DEG)
+    views[BAD_VIEW] = replace(v, joints_rad=q, T_base_flange=fk(MODELS[session.info.robot], q))
+    try:
+        full = localize_session(replace(session, views=views), cal, lc, graph=graph)
+    except Exception as e:
+        return {"failed": f"{type(e).__name__}: {e}"}
+    return {"named": _view_alarms(full.warnings), "id": v.id}
 
 
 def run_case(case: Case, n_repeat: int, save=lambda partial: None, n_repeat_paper: int | None = None) -> dict:
@@ -201,6 +227,11 @@ def aggregate(cases: list[dict], profile: str, name: str) -> dict:
     loc_s = [p["localize_s"] + p.get("plan_s", 0.0) for p in runs if "failed" not in p]
     out["localize_s"] = {"median": float(np.median(loc_s)), "max": float(np.max(loc_s))} if loc_s else None
     out["plans_refused"] = [p["plan"] for p in runs if "failed" not in p and p.get("plan") != "ok"]
+    ok = [p for p in runs if "failed" not in p and "bad_view" in p]
+    if ok:
+        bad = [p["bad_view"] for p in ok if "failed" not in p["bad_view"]]
+        out["view_test"] = {"sessions": len(ok), "false_alarm_sessions": sum(bool(p["arm_alarms"]) for p in ok),
+                            "bad_runs": len(bad), "bad_named": sum(b["named"] == [b["id"]] for b in bad)}
     return out
 
 
@@ -283,6 +314,11 @@ def tables(summary: dict) -> str:
         fails = [(n, f) for n in PIPELINES for f in per[n]["failed_sessions"]]
         if fails:
             lines += ["", "Failures:"] + [f"- {n} {f}" for n, f in fails]
+        vt = per["ugrt"].get("view_test")
+        if vt:
+            lines += ["", f"Scan views' arm-reading test, ugrt: false alarms in {vt['false_alarm_sessions']} of "
+                          f"{vt['sessions']} clean localisations; view {BAD_VIEW}'s joint 6 read {BAD_VIEW_DEG} deg off: "
+                          f"named (alone) in {vt['bad_named']} of {vt['bad_runs']}."]
         ok = summary["targets"].get(profile, {})
         if ok:
             lines += ["", f"ugrt targets on {profile}: " + ", ".join(f"{k}: {'PASS' if v else 'FAIL'}" for k, v in ok.items())]

@@ -24,17 +24,23 @@ the way it widens the jackknife's).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from . import keys as K
 from .graph import CalibrationGraph, GraphSolution
 from .jackknife import JackknifeResult
 
 MIN_REDUNDANCY = 0.05   # a direction the image pins less than this is not tested
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    # scipy.stats would do, but costs the command line half a second to import
+    return float(2.0 * gammaincinv(0.5 * dof, p))
 
 
 @dataclass
@@ -60,37 +66,66 @@ def _w_test(v: np.ndarray, P: np.ndarray, Sigma: np.ndarray) -> tuple[float, int
     return float(np.sum(z ** 2 / lam[keep])), int(keep.sum())
 
 
-def check_arm_readings(cg: CalibrationGraph, sol: GraphSolution, alpha: float = 0.01,
-                       min_stations: int = 8) -> list[ArmReadingCheck]:
-    """One check per station with a flange prior; empty with fewer than `min_stations` (no median to trust)."""
+def check_readings(priors: dict[int, tuple[np.ndarray, np.ndarray]], key_of: Callable[[int], int], sol: GraphSolution,
+                   alpha: float = 0.01, min_count: int = 8, variance_factor: float | None = None) -> list[ArmReadingCheck]:
+    """One check per pose prior (id -> (reported pose, covariance)) against the solved pose `key_of(id)`.
+
+    `variance_factor` None: the median's, and empty with fewer than `min_count` priors (no median
+    to trust); a number: the priors' own scale is trusted (it was measured elsewhere).
+    """
     rows = []
-    for sid, (T_reported, P) in cg.flange_prior.items():
-        v = gtsam.Pose3.Logmap(gtsam.Pose3(T_reported).between(sol.values.atPose3(K.T_BASE_FLANGE(sid))))
-        w, dof = _w_test(v, P, sol.covariance(K.T_BASE_FLANGE(sid)))
-        rows.append((sid, w, dof, v))
+    for i, (T_reported, P) in priors.items():
+        v = gtsam.Pose3.Logmap(gtsam.Pose3(T_reported).between(sol.values.atPose3(key_of(i))))
+        w, dof = _w_test(v, P, sol.covariance(key_of(i)))
+        rows.append((i, w, dof, v))
     rows = [r for r in rows if r[2] > 0]
-    if len(rows) < min_stations:
+    if not rows or (variance_factor is None and len(rows) < min_count):
         return []
-    factor = float(np.median([w / chi2.median(dof) for _, w, dof, _ in rows]))
+    factor = variance_factor
+    if factor is None:
+        factor = float(np.median([w / chi2_quantile(0.5, dof) for _, w, dof, _ in rows]))
     if not factor > 0:
         return []
     G = len(rows)
-    return [ArmReadingCheck(sid, w / factor, float(chi2.ppf(1 - alpha / G, dof)), dof,
+    return [ArmReadingCheck(i, w / factor, chi2_quantile(1 - alpha / G, dof), dof,
                             float(np.rad2deg(np.linalg.norm(v[:3]))), float(np.linalg.norm(v[3:]) * 1e3))
-            for sid, w, dof, v in rows]
+            for i, w, dof, v in rows]
+
+
+def check_arm_readings(cg: CalibrationGraph, sol: GraphSolution, alpha: float = 0.01,
+                       min_stations: int = 8) -> list[ArmReadingCheck]:
+    """The calibration stations' readings, each against its image; the variance factor from the median station."""
+    return check_readings(cg.flange_prior, K.T_BASE_FLANGE, sol, alpha, min_stations)
+
+
+def worst_failing(checks: list[ArmReadingCheck], noun: str = "station") -> tuple[ArmReadingCheck | None, str]:
+    """The failing test furthest over its limit, and a note naming the others that fail with it.
+
+    One bad reading pulls the shared unknowns, and with them the others' corrections: data
+    snooping names the worst, and the rest are tested again once it is fixed or left out.
+    """
+    failing = sorted((c for c in checks if c.flagged), key=lambda c: -c.statistic / c.limit)
+    if not failing:
+        return None, ""
+    others = [str(c.station_id) for c in failing[1:]]
+    if not others:
+        return failing[0], ""
+    who = f"{noun} {others[0]} fails" if len(others) == 1 else f"{noun}s {', '.join(others)} fail"
+    return failing[0], f"; {who} too, by less: one bad reading pulls the others, so test again without it"
 
 
 def station_warnings(checks: list[ArmReadingCheck], jk: JackknifeResult | None, hand_eye: str,
                      rows: dict[int, dict]) -> list[str]:
     """Warnings for the stations that stand out; each station's row gets its test and its leave-out shift."""
     out = []
-    shift = {}
+    shift = {}   # station id -> (deg, mm, Mahalanobis^2 under the model) of the hand-eye's move without it
     if jk is not None:
         info = np.linalg.inv(jk.cov_model[:6, :6])
         for sid, d in jk.shifts.items():
-            shift[sid] = (float(np.rad2deg(np.linalg.norm(d[:3]))), float(np.linalg.norm(d[3:6]) * 1e3), float(d[:6] @ info @ d[:6]))
+            shift[sid] = (float(np.rad2deg(np.linalg.norm(d[:3]))), float(np.linalg.norm(d[3:6]) * 1e3),
+                          float(d[:6] @ info @ d[:6]))
             if sid in rows:
-                rows[sid]["leave_out"] = {"rot_deg": shift[sid][0], "trans_mm": shift[sid][1], "mahalanobis2": shift[sid][2]}
+                rows[sid]["leave_out"] = dict(zip(("rot_deg", "trans_mm", "mahalanobis2"), shift[sid]))
 
     def moves(sid: int) -> str:
         return f"; without it {hand_eye} moves {shift[sid][1]:.3f} mm, {shift[sid][0]:.4f} deg" if sid in shift else ""
@@ -98,12 +133,14 @@ def station_warnings(checks: list[ArmReadingCheck], jk: JackknifeResult | None, 
     for c in checks:
         if c.station_id in rows:
             rows[c.station_id]["arm_test"] = {"statistic": c.statistic, "limit": c.limit, "dof": c.dof}
-        if c.flagged:
-            out.append(f"station {c.station_id}: its arm reading disagrees with its image by {c.correction_deg:.3f} deg, "
-                       f"{c.correction_mm:.3f} mm (test {c.statistic:.0f} > {c.limit:.0f}){moves(c.station_id)}. "
-                       "Check that the arm had settled before the image was taken, or leave the station out")
+    worst, others = worst_failing(checks)
+    if worst is not None:
+        out.append(f"station {worst.station_id}: its arm reading disagrees with its image by "
+                   f"{worst.correction_deg:.3f} deg, {worst.correction_mm:.3f} mm (test {worst.statistic:.0f} > "
+                   f"{worst.limit:.0f}){moves(worst.station_id)}{others}. Check that the arm had settled before the "
+                   "image was taken, or leave the station out")
     flagged = {c.station_id for c in checks if c.flagged}
-    limit = float(chi2.ppf(0.95, 6))
+    limit = chi2_quantile(0.95, 6)
     for sid, (_, _, m2) in shift.items():
         if m2 > limit and sid not in flagged:
             out.append(f"station {sid}: the result rests on it{moves(sid)}, beyond the solution's 95 % ellipsoid; "

@@ -42,6 +42,7 @@ from scipy.spatial import cKDTree
 from ..calib import keys as K
 from ..calib.arm_noise import FLANGE_SIGMA_M, FLANGE_SIGMA_RAD
 from ..calib.graph import CalibrationGraph
+from ..calib.station_check import ArmReadingCheck, check_readings
 from ..robot.errors import DegenerateError
 from ..robot.transforms import bounds, inv_T
 
@@ -114,6 +115,7 @@ class JointSolution:
     T_base_flange_views: list[np.ndarray] = field(default_factory=list)   # refined (or as reported)
     depth_in_graph: bool = False       # the depth correction was an unknown: its error is in the covariances
     depth_scale_offset: tuple[float, float] | None = None
+    view_checks: list[ArmReadingCheck] = field(default_factory=list)   # each view's arm reading against its surface
 
 
 def surface_residual(X: np.ndarray, Y: np.ndarray, F: np.ndarray, p_cam: np.ndarray, q_ct: np.ndarray,
@@ -294,6 +296,7 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
 
     X, Y = np.asarray(T_base_ct0, float), np.asarray(T_flange_cam0, float)
     G = [np.asarray(v.T_base_flange, float) for v in views]   # the views' flange poses (refined or not)
+    view_priors: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if cfg.refine_flange:
         iso = np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
         for vi, v in enumerate(views):
@@ -304,6 +307,7 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
                 cov_f = (v.flange_cov6 if v.flange_cov6 is not None else iso) * flange_sigma_scale ** 2
                 cg.insert_pose(k, G[vi])
                 cg.add_pose_prior(k, G[vi], cov_f)
+                view_priors[vi] = (G[vi], cov_f)
     sigma = cfg.sigma_m
     # Residuals of neighbouring points are correlated (CT surface, smoothed depth): the factors
     # count one independent patch per `patch_m` square, by widening their sigma. Inside the graph,
@@ -373,9 +377,11 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
         per_view.append(float(np.sqrt(np.mean(r ** 2))) if len(r) else float("nan"))
     r = np.concatenate(res)
     cov = sol.joint_covariance([K.T_BASE_CT, K.T_FLANGE_CAM])
+    # the views' priors carry the arm noise the calibration measured: no variance factor of their own
+    checks = check_readings(view_priors, K.T_BASE_FLANGE_VIEW, sol, variance_factor=1.0)
     return JointSolution(X, cov[:6, :6], Y, cov[6:, 6:], float(np.sqrt(np.mean(r ** 2))), len(r), sigma,
                          rnd + 1, bool(sol.converged), float(e0), float(sol.error_final), per_view, G, use_depth,
-                         tuple(float(x) for x in cg.values.atVector(K.DEPTH)) if use_depth else None)
+                         tuple(float(x) for x in cg.values.atVector(K.DEPTH)) if use_depth else None, checks)
 
 
 def numerical_check(X, Y, F, p, q, n, eps: float = 1e-7) -> tuple[float, float, float]:

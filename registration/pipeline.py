@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import BrokenExecutor, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..calib.result import Calibration
+from ..calib.station_check import worst_failing
 from ..datasets.session import Session
 from ..robot.errors import DegenerateError, NotConvergedError
 from ..robot.transforms import inv_T, pose_error
@@ -350,6 +351,12 @@ def register_session(session: Session, calibration: Calibration, config: Registr
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
                             cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align),
                             depth_prior=DepthPrior.from_calibration(calibration))
+        worst, others = worst_failing([replace(c, station_id=session.views[c.station_id].id)
+                                       for c in joint.view_checks], "view")
+        if worst is not None:
+            warnings.append(f"view {worst.station_id}: its arm reading disagrees with the surface it saw by "
+                            f"{worst.correction_deg:.3f} deg, {worst.correction_mm:.3f} mm (test {worst.statistic:.0f} > "
+                            f"{worst.limit:.0f}){others}. Check that the arm had settled before the burst")
         dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)
         if dt * 1e3 > cfg.max_joint_vs_icp_mm:
             warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")

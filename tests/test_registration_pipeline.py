@@ -210,3 +210,23 @@ def test_paper_pipeline_runs_on_the_same_session(world):
     r = register_session(two, world_calibration(), cfg)
     assert r.joint is None and np.isfinite(r.fitness)
     assert pose_error(r.T_base_ct, T_bct)[1] < 0.02
+
+
+def test_a_view_whose_arm_reading_disagrees_with_its_surface_is_named(world, result, tmp_path):
+    s, _ = world
+    assert result.joint.view_checks and not any(c.flagged for c in result.joint.view_checks)
+    assert not [w for w in result.warnings if "arm reading" in w]
+    root = tmp_path / "session"
+    shutil.copytree(s.root, root)
+    lines = (root / "scan" / "views.jsonl").read_text().splitlines()
+    v = json.loads(lines[2])
+    v["T_base_flange"] = (np.array(v["T_base_flange"]) @ make_T(rot_x(np.deg2rad(0.3)), [0, 0, 0])).tolist()
+    v.pop("joints_rad", None)
+    lines[2] = json.dumps(v)
+    (root / "scan" / "views.jsonl").write_text("\n".join(lines) + "\n")
+    bad = register_session(read_session(root), world_calibration())
+    # with 4 views the one bad reading pulls the others past their limits too: it is named first
+    named = [w for w in bad.warnings if "arm reading" in w]
+    assert len(named) == 1 and named[0].startswith(f"view {v['id']}:"), bad.warnings
+    worst = max(bad.joint.view_checks, key=lambda c: c.statistic / c.limit)
+    assert worst.station_id == 2 and worst.flagged
