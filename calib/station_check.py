@@ -16,6 +16,12 @@ a set that fits the model raises a false alarm once in a hundred calibrations. b
 joint 6 of one station read 0.1 deg off is named in 20 of 20 d435i runs (20 x that arm's noise)
 and 10 of 20 hard ones (5 x), and none of the 40 clean runs raised an alarm.
 
+The scan views of a treatment session are tested the same way in the joint graph
+(registration/joint.py), each reading against the surface its view saw. Their priors carry the
+arm noise the calibration measured, so they get no variance factor of their own (eight views
+are too few for a median); with few views one bad reading pulls the others past their limits
+too, and the worst is named first (data snooping: fix or drop it, then test again).
+
 Apart from that test, a station whose leaving out alone would move the hand-eye outside the
 graph's 95 % ellipsoid is named: the result rests on it (the station jackknife's shifts,
 calib/jackknife.py, measured against the model's covariance, which such a station does not widen
@@ -45,8 +51,8 @@ def chi2_quantile(p: float, dof: int) -> float:
 
 @dataclass
 class ArmReadingCheck:
-    station_id: int
-    statistic: float      # w over the median station's variance factor
+    id: int               # the station's id, or the scan view's index in the joint graph
+    statistic: float      # w over the variance factor
     limit: float          # chi2 quantile for its degrees of freedom
     dof: int
     correction_deg: float
@@ -107,7 +113,7 @@ def worst_failing(checks: list[ArmReadingCheck], noun: str = "station") -> tuple
     failing = sorted((c for c in checks if c.flagged), key=lambda c: -c.statistic / c.limit)
     if not failing:
         return None, ""
-    others = [str(c.station_id) for c in failing[1:]]
+    others = [str(c.id) for c in failing[1:]]
     if not others:
         return failing[0], ""
     who = f"{noun} {others[0]} fails" if len(others) == 1 else f"{noun}s {', '.join(others)} fail"
@@ -131,15 +137,15 @@ def station_warnings(checks: list[ArmReadingCheck], jk: JackknifeResult | None, 
         return f"; without it {hand_eye} moves {shift[sid][1]:.3f} mm, {shift[sid][0]:.4f} deg" if sid in shift else ""
 
     for c in checks:
-        if c.station_id in rows:
-            rows[c.station_id]["arm_test"] = {"statistic": c.statistic, "limit": c.limit, "dof": c.dof}
+        if c.id in rows:
+            rows[c.id]["arm_test"] = {"statistic": c.statistic, "limit": c.limit, "dof": c.dof}
     worst, others = worst_failing(checks)
     if worst is not None:
-        out.append(f"station {worst.station_id}: its arm reading disagrees with its image by "
+        out.append(f"station {worst.id}: its arm reading disagrees with its image by "
                    f"{worst.correction_deg:.3f} deg, {worst.correction_mm:.3f} mm (test {worst.statistic:.0f} > "
-                   f"{worst.limit:.0f}){moves(worst.station_id)}{others}. Check that the arm had settled before the "
+                   f"{worst.limit:.0f}){moves(worst.id)}{others}. Check that the arm had settled before the "
                    "image was taken, or leave the station out")
-    flagged = {c.station_id for c in checks if c.flagged}
+    flagged = {c.id for c in checks if c.flagged}
     limit = chi2_quantile(0.95, 6)
     for sid, (_, _, m2) in shift.items():
         if m2 > limit and sid not in flagged:

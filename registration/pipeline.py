@@ -351,10 +351,10 @@ def register_session(session: Session, calibration: Calibration, config: Registr
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
                             cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align),
                             depth_prior=DepthPrior.from_calibration(calibration))
-        worst, others = worst_failing([replace(c, station_id=session.views[c.station_id].id)
+        worst, others = worst_failing([replace(c, id=session.views[c.id].id)
                                        for c in joint.view_checks], "view")
         if worst is not None:
-            warnings.append(f"view {worst.station_id}: its arm reading disagrees with the surface it saw by "
+            warnings.append(f"view {worst.id}: its arm reading disagrees with the surface it saw by "
                             f"{worst.correction_deg:.3f} deg, {worst.correction_mm:.3f} mm (test {worst.statistic:.0f} > "
                             f"{worst.limit:.0f}){others}. Check that the arm had settled before the burst")
         dr, dt = pose_error(joint.T_base_ct, al.T_base_ct)

@@ -534,7 +534,7 @@ def test_arm_reading_test_finds_the_one_bad_station():
     for seed in (1, 2, 3):
         cg, sol = _solve_with_bad_reading(seed, 0.1)
         assert cg.flange_sigma_scale > 1.5   # the graph's variance factor took up the bad reading
-        flagged = [c.station_id for c in check_arm_readings(cg, sol) if c.flagged]
+        flagged = [c.id for c in check_arm_readings(cg, sol) if c.flagged]
         assert flagged == [5], (seed, flagged)
         cg, sol = _solve_with_bad_reading(seed, 0.0)
         checks = check_arm_readings(cg, sol)

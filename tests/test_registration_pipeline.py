@@ -229,4 +229,4 @@ def test_a_view_whose_arm_reading_disagrees_with_its_surface_is_named(world, res
     named = [w for w in bad.warnings if "arm reading" in w]
     assert len(named) == 1 and named[0].startswith(f"view {v['id']}:"), bad.warnings
     worst = max(bad.joint.view_checks, key=lambda c: c.statistic / c.limit)
-    assert worst.station_id == 2 and worst.flagged
+    assert worst.id == 2 and worst.flagged
