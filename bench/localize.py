@@ -318,7 +318,7 @@ def tables(summary: dict) -> str:
         if vt:
             lines += ["", f"Scan views' arm-reading test, ugrt: false alarms in {vt['false_alarm_sessions']} of "
                           f"{vt['sessions']} clean localisations; view {BAD_VIEW}'s joint 6 read {BAD_VIEW_DEG} deg off: "
-                          f"named (alone) in {vt['bad_named']} of {vt['bad_runs']}."]
+                          f"named first in {vt['bad_named']} of {vt['bad_runs']}."]
         ok = summary["targets"].get(profile, {})
         if ok:
             lines += ["", f"ugrt targets on {profile}: " + ", ".join(f"{k}: {'PASS' if v else 'FAIL'}" for k, v in ok.items())]
