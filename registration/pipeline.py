@@ -115,7 +115,10 @@ class RegistrationResult:
         if self.joint is not None:
             extra["joint"] = {"rounds": self.joint.rounds, "n_points": self.joint.n_points,
                               "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m,
-                              "depth_scale_offset": self.joint.depth_scale_offset}
+                              "depth_scale_offset": self.joint.depth_scale_offset,
+                              # each view's arm reading against its surface (calib/station_check.py), by view index
+                              "view_arm_test": [{"index": c.id, "statistic": c.statistic, "limit": c.limit, "dof": c.dof}
+                                                for c in self.joint.view_checks]}
         return RegistrationRecord(self.T_base_ct, self.cov_T_base_ct, self.T_flange_cam, self.fitness, self.rmse_m,
                                   self.overlap, self.converged, self.timing_s, self.cov_T_flange_cam,
                                   list(self.warnings), self.failure, extra)

@@ -230,3 +230,6 @@ def test_a_view_whose_arm_reading_disagrees_with_its_surface_is_named(world, res
     assert len(named) == 1 and named[0].startswith(f"view {v['id']}:"), bad.warnings
     worst = max(bad.joint.view_checks, key=lambda c: c.statistic / c.limit)
     assert worst.id == 2 and worst.flagged
+    doc = json.loads(write_registration(tmp_path / "registration.json", bad.to_record()).read_text())
+    rows = doc["joint"]["view_arm_test"]
+    assert [r["index"] for r in rows] == [0, 1, 2, 3] and rows[2]["statistic"] > rows[2]["limit"]
