@@ -124,7 +124,7 @@ def run_case(case: Case) -> dict:
         cert = solve_observations(run.observations, run.calibration.intrinsics, "eye-in-hand", "graph", cfg).calibration
         dr, dt = pose_error(cert.T_flange_cam, case.T_flange_cam)
         row["methods"]["graph_certified"] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": cert.rms_px}
-    row["arm_alarms"] = _arm_alarms(run.warnings)
+    row["arm_alarms"] = _arm_alarms(run.calibration)
     row["bad_reading"] = _bad_reading(run, case)
     cal = run.calibration
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
@@ -151,8 +151,9 @@ def run_case(case: Case) -> dict:
     return row
 
 
-def _arm_alarms(warnings: list[str]) -> list[int]:
-    return [int(w.split(":")[0].split()[1]) for w in warnings if w.startswith("station ") and "arm reading" in w]
+def _arm_alarms(cal) -> list[int]:
+    """Every station over its arm test's limit (the warning names the worst, and lists the others)."""
+    return [r["id"] for r in cal.per_station if "arm_test" in r and r["arm_test"]["statistic"] > r["arm_test"]["limit"]]
 
 
 def _bad_reading(run, case: Case) -> dict | None:
@@ -167,7 +168,7 @@ def _bad_reading(run, case: Case) -> dict | None:
     o.T_base_flange = o.T_base_flange @ make_T(rot_z(np.deg2rad(BAD_READING_DEG)), [0.0, 0.0, 0.0])
     bad = solve_observations(obs, run.calibration.intrinsics, "eye-in-hand", "graph", CalibConfig())
     dr, dt = pose_error(bad.calibration.T_flange_cam, case.T_flange_cam)
-    return {"flagged": _arm_alarms(bad.warnings), "trans_mm": float(dt * 1e3), "rot_deg": float(np.rad2deg(dr))}
+    return {"flagged": _arm_alarms(bad.calibration), "trans_mm": float(dt * 1e3), "rot_deg": float(np.rad2deg(dr))}
 
 
 def _med(rows, profile, method, key):
@@ -233,8 +234,8 @@ def print_tables(summary: dict) -> None:
               f"rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
         print(f"arm-reading test: false alarms in {s['arm_false_alarm_runs']} of {s['runs']} clean runs; station {BAD_STATION}'s "
-              f"joint 6 read {BAD_READING_DEG} deg off: named in {s['bad_reading_found']} of {s['bad_reading_runs']} runs "
-              f"({s['bad_reading_others_flagged']} other stations named), graph translation error then "
+              f"joint 6 read {BAD_READING_DEG} deg off: over its limit in {s['bad_reading_found']} of {s['bad_reading_runs']} runs "
+              f"(other stations over theirs: {s['bad_reading_others_flagged']}), graph translation error then "
               f"{s['bad_reading_trans_mm_median']:.4f} mm median")
         print(f"graph solve (classical init + noise pre-solves + solve + marginals), {s['runs']} runs: CPU median "
               f"{s['solve_cpu_s_median']:.3f} s, max {s['solve_cpu_s_max']:.3f} s; wall median {s['solve_s_median']:.3f} s, "
