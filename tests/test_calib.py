@@ -562,7 +562,7 @@ def test_session_warns_of_a_bad_arm_reading(eih_session, tmp_path):
     assert flagged == [st["id"]]
     from ugrt.calib.report import write_residual_png
     img = cv2.imread(str(write_residual_png(tmp_path / "res.png", run.calibration)))
-    assert img.shape[0] == 700   # corners, depth and arm-test panels, 2 in each at 100 dpi
+    assert img.shape[0] == 700   # corners, depth and arm-test panels: 1 + 2 x 3 inches at 100 dpi
 
 
 def test_a_station_the_result_rests_on_is_named():
