@@ -144,7 +144,7 @@ def station_warnings(checks: list[ArmReadingCheck], jk: JackknifeResult | None, 
         out.append(f"station {worst.id}: its arm reading disagrees with its image by "
                    f"{worst.correction_deg:.3f} deg, {worst.correction_mm:.3f} mm (test {worst.statistic:.0f} > "
                    f"{worst.limit:.0f}){moves(worst.id)}{others}. Check that the arm had settled before the "
-                   "image was taken, or leave the station out")
+                   f"image was taken, or leave the station out (--exclude {worst.id})")
     flagged = {c.id for c in checks if c.flagged}
     limit = chi2_quantile(0.95, 6)
     for sid, (_, _, m2) in shift.items():

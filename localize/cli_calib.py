@@ -15,6 +15,13 @@ from .cli_app import calib_app, console, err_console
 # imports this module to register its commands, and `ugrt localize` should not pay for calib's.
 
 
+def _station_ids(text: str) -> set[int]:
+    try:
+        return {int(t) for t in text.split(",") if t.strip()}
+    except ValueError:
+        raise FormatError("--exclude", None, f"expected station ids separated by commas, got {text!r}") from None
+
+
 @calib_app.command("solve")
 def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pair file (.json/.yaml/.csv)"),
           method: str = typer.Option("graph", "--method", help="graph|tsai|park|horaud|andreff|daniilidis|shah|li|all"),
@@ -23,7 +30,9 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
           intrinsics: str = typer.Option("camera", "--intrinsics", help="camera (intrinsics.json) | calibrate (from the board images)"),
           refine_flange: bool = typer.Option(True, "--refine-flange/--fixed-flange", help="per-station flange poses under the joint-noise prior"),
           refine_intrinsics: str = typer.Option("auto", "--refine-intrinsics", help="auto (when the corners say so) | yes | no"),
-          no_depth: bool = typer.Option(False, "--no-depth", help="ignore depth images (no depth scale/offset)")) -> None:
+          no_depth: bool = typer.Option(False, "--no-depth", help="ignore depth images (no depth scale/offset)"),
+          exclude: str = typer.Option("", "--exclude", help="station ids to leave out, e.g. 7 or 3,7 "
+                                      "(a station whose arm reading a warning named)")) -> None:
     """Hand-eye calibration from ChArUco stations (or precomputed target poses), with covariance."""
     from ..calib.pipeline import CalibConfig, calibrate_pose_pairs, calibrate_session
     from ..calib.poses_io import read_pose_pairs
@@ -42,12 +51,21 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
     cfg.intrinsics_refinement = "auto" if refine_intrinsics == "auto" else "config"
     cfg.graph.refine_intrinsics = refine_intrinsics == "yes"
     cfg.use_depth = not no_depth
+    left_out = _station_ids(exclude)
     if session.is_file():
+        if left_out:
+            raise FormatError("--exclude", None, "leaves out stations of a session folder; edit the pose-pair file instead")
         pairs, file_mount = read_pose_pairs(session)
         run = calibrate_pose_pairs(pairs, method, mount or file_mount or "eye-in-hand", cfg)
     else:
+        s = read_session(session)
+        unknown = sorted(left_out - {st.id for st in s.stations})
+        if unknown:
+            raise FormatError(s.root / "calib" / "stations.jsonl", "id",
+                              f"--exclude names station {', '.join(map(str, unknown))}, which the session does not have")
+        s.stations = [st for st in s.stations if st.id not in left_out]
         with console.status("detecting boards and solving"):
-            run = calibrate_session(read_session(session), method, mount, cfg)
+            run = calibrate_session(s, method, mount, cfg)
     for w in run.warnings:
         err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
     cal = run.calibration

@@ -312,6 +312,15 @@ def test_cli_solve_all_writes_outputs(eih_session, tmp_path):
     p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--method", "magic", "-o", str(out)],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "unknown method" in p.stderr and "Traceback" not in p.stderr
+    # a station left out, as a warning may advise; an id the session lacks is refused
+    p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--exclude", "2,5", "-o", str(tmp_path / "ex.json")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert read_calibration(tmp_path / "ex.json").stations_used == [i for i in range(12) if i not in (2, 5)]
+    p = subprocess.run([str(ugrt), "calib", "solve", str(root), "--exclude", "2,40", "-o", str(tmp_path / "ex2.json")],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "station 40" in p.stderr and "stations.jsonl" in p.stderr
+    assert not (tmp_path / "ex2.json").exists()
 
 
 def test_refine_flange_and_intrinsics_options(eih_session):
@@ -583,4 +592,4 @@ def test_a_station_the_result_rests_on_is_named():
     # a station whose arm reading failed its test is named for that, once
     checks[3] = ArmReadingCheck(3, 90.0, 20.0, 4, 0.1, 0.4)
     out = station_warnings(checks, jk, "T_flange_cam", rows)
-    assert len(out) == 1 and "arm reading disagrees" in out[0] and "moves 0.050 mm" in out[0]
+    assert len(out) == 1 and "arm reading disagrees" in out[0] and "moves 0.050 mm" in out[0] and "--exclude 3" in out[0]
