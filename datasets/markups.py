@@ -2,10 +2,13 @@
 
 Slicer stores control points in millimetres; `coordinateSystem` is LPS (current Slicer) or RAS
 (older files and .fcsv without a header saying otherwise). Points come back in metres, LPS.
+Only point lists give targets; points whose positionStatus is not "defined" (skipped, preview,
+undefined) are left out.
 """
 
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +16,7 @@ import numpy as np
 
 from .io import FormatError, as_vector, atomic_write_json, get, read_json
 
+POINT_LIST_TYPES = ("Fiducial",)   # Slicer's point list (the schema's only point type, Slicer 5 too)
 MARKUPS_SCHEMA = "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#"
 
 
@@ -51,8 +55,15 @@ def read_markups(path: Path | str) -> list[Markup]:
         units = str(m.get("coordinateUnits", "mm"))
         if units != "mm":
             raise FormatError(path, f"markups[{m_i}].coordinateUnits", f"expected 'mm', got {units!r}")
+        mtype = str(m.get("type", "Fiducial"))
+        if mtype not in POINT_LIST_TYPES:
+            # a line's, curve's or ROI's control points are its shape, not skin targets
+            raise FormatError(path, f"markups[{m_i}].type",
+                              f"expected a point list ({', '.join(POINT_LIST_TYPES)}), got {mtype!r}")
         flip = np.array([-1.0, -1.0, 1.0]) if system == "RAS" else np.ones(3)
         for c_i, cp in enumerate(m.get("controlPoints", [])):
+            if str(cp.get("positionStatus", "defined")) != "defined":
+                continue   # skipped or never placed: Slicer writes "position": "" (or a stale one)
             field = f"markups[{m_i}].controlPoints[{c_i}].position"
             pos = as_vector(get(cp, "position", path, f"markups[{m_i}].controlPoints[{c_i}]."), path, field, 3)
             out.append(Markup(str(cp.get("label", f"P{c_i + 1}")), pos * flip / 1000.0, str(cp.get("description", ""))))
@@ -76,7 +87,7 @@ def _read_fcsv(path: Path) -> list[Markup]:
             continue
         if not line.strip():
             continue
-        cells = line.split(",")
+        cells = next(csv.reader([line]))   # Slicer quotes labels and descriptions holding commas
         cols = columns or ["id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID"]
         row = dict(zip(cols, cells))
         try:

@@ -11,8 +11,9 @@ Regions are found on that mesh the way the analytic body defines them: the skin 
 outward normal is nearest to the region directions of `phantom_body.REGION_PLACEMENT` (phi = 0
 for 1, anterior, upper half; 2 anterior left; 3 anterior; 4 antero-lateral left), each in its own
 band of z and near the band's middle; markers ring each centre at
-18 mm. The tumour is the centroid of the smallest non-body label when labels are given, else a
-point 6 cm under the region-1 centre. The couch of the room is a box under the body's back.
+18 mm. With labels, the tumour is the centroid of the label named as one (label_names: the
+file's segment names, a labels.json beside it), else of the smallest label but the body (value 1);
+without, a point 6 cm under the region-1 centre. The couch of the room is a box under the body's back.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import FormatError, atomic_write_json
+from .labels import BODY_NAMES, TUMOUR_NAMES, find_label, read_label_names, slicer_segments
 from .phantom_body import REGION_PLACEMENT, Ellipsoid, Marker, Region, box_mesh
 from .phantom_ct import CTGrid, read_volume, write_nifti
 
@@ -93,7 +95,7 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
         lab, grid = read_volume(labels_path)
         mask = _largest_component(lab > 0)
         field_zyx, level = ndimage.gaussian_filter(mask.astype(np.float32), 0.5), 0.5
-        small = [v for v in np.unique(lab) if v > 1]
+        _, t_val = label_roles(lab, label_names(Path(labels_path)))
     else:
         hu, grid = read_volume(ct_path)
         lab = None
@@ -102,7 +104,7 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
         mask = _largest_component(ndimage.binary_opening(raw, np.ones((1, 5, 5), bool)))
         mask = ndimage.binary_dilation(mask, np.ones((3, 3, 3), bool)) & raw
         field_zyx = np.where(ndimage.binary_dilation(mask, iterations=2), hu.astype(np.float32), -1000.0)
-        level, small = -400.0, []
+        level, t_val = -400.0, None
     if mask.sum() < 1000:
         raise FormatError(labels_path or ct_path, None, "no body found (expected labels > 0 or HU > -400)")
     verts, faces, _, _ = marching_cubes(field_zyx, level, spacing=tuple(grid.spacing_m[::-1]))
@@ -141,10 +143,8 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
                 want = V[i] + 0.018 * (np.cos(ang) * t1 + np.sin(ang) * t2)
                 j = int(np.argmin(np.linalg.norm(V - want, axis=1)))
             markers.append(Marker(f"R{rid}-{k + 1}", rid, V[j].copy(), N[j].copy()))
-    if lab is not None and small:
-        vols = {v: int((lab == v).sum()) for v in small}
-        v_t = min(vols, key=vols.get)
-        idx = np.argwhere(lab == v_t)[:, ::-1].mean(0)
+    if t_val is not None:
+        idx = np.argwhere(lab == t_val)[:, ::-1].mean(0)
         t_c = grid.origin_ct_m + idx * grid.spacing_m - c_ct
     else:
         t_c = points[1][0] - 0.06 * points[1][1]
@@ -153,14 +153,60 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
                     back_y_m=float(V[:, 1].max()) + 0.001, half_length_m=half_len)
 
 
+def label_names(labels_path: Path) -> dict[int, str]:
+    """The names the input gives its label values: a Slicer .seg.nrrd's segment names, overridden
+    by a `labels.json` beside the label map (the session's own format)."""
+    import SimpleITK as sitk
+
+    names: dict[int, str] = {}
+    if labels_path.is_file():
+        reader = sitk.ImageFileReader()
+        reader.SetFileName(str(labels_path))
+        try:
+            reader.ReadImageInformation()
+        except RuntimeError:
+            reader = None   # read_volume reports the unreadable file
+        # a layered (multi-component) file has no one value per segment
+        if reader is not None and reader.GetNumberOfComponents() == 1:
+            for seg in slicer_segments(reader):
+                if "Name" in seg:
+                    names[int(seg.get("LabelValue", 1))] = seg["Name"]
+    lj = labels_path.parent / "labels.json"
+    if lj.is_file():
+        names.update(read_label_names(lj))
+    return names
+
+
+def label_roles(lab: np.ndarray, names: dict[int, str]) -> tuple[int | None, int | None]:
+    """(body, tumour) label values: by name when the input names them (as the CT extraction finds
+    them), else body = 1 and tumour = the smallest other label (by voxel count), None if none."""
+    present = {int(v) for v in np.unique(lab)} - {0}
+    named = {v: n for v, n in names.items() if v in present}
+    body = find_label(named, *BODY_NAMES)
+    if body is None and 1 in present and 1 not in named:
+        body = 1
+    tumour = find_label(named, *TUMOUR_NAMES)
+    if tumour is None:
+        others = [v for v in present if v != body and v not in named]
+        tumour = min(others, key=lambda v: int(np.count_nonzero(lab == v))) if others else None
+    return body, tumour
+
+
 def copy_ct(ct_path: Path, labels_path: Path | None, ct_dir: Path) -> None:
-    """The given CT (and labels) into the session as NIfTI, whatever format they came in."""
+    """The given CT (and labels) into the session as NIfTI, whatever format they came in.
+
+    labels.json keeps the input's names; a value nothing names is called by the role body_from_ct
+    gave it (body, tumour), so the session's tumour is the truth's, else label_N.
+    """
     hu, grid = read_volume(ct_path)
     write_nifti(ct_dir / "ct.nii.gz", hu, grid)
     if labels_path is not None:
         lab, lgrid = read_volume(labels_path)
         write_nifti(ct_dir / "labels.nii.gz", lab, lgrid)
-        atomic_write_json(ct_dir / "labels.json", {str(int(v)): ("background" if v == 0 else "body" if v == 1 else f"label_{int(v)}")
+        names = label_names(Path(labels_path))
+        body, tumour = label_roles(lab, names)
+        role = {0: "background", body: "body", tumour: "tumour"}
+        atomic_write_json(ct_dir / "labels.json", {str(int(v)): names.get(int(v)) or role.get(int(v), f"label_{int(v)}")
                                                    for v in np.unique(lab)})
 
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from .io import (FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_json,
                  atomic_write_jsonl, get, read_json, read_jsonl)
+from .labels import read_label_names
 from .png16 import decode_gray16
 
 SESSION_SCHEMA = "ugrt.session/1"
@@ -358,31 +359,42 @@ def read_session(root: Path | str) -> Session:
     return s
 
 
-CT_VOLUME_NAMES = ("ct.nii.gz", "ct.nii", "ct.nrrd", "ct.mha", "ct.mhd", "dicom")
+CT_VOLUME_NAMES = ("ct.nii.gz", "ct.nii", "ct.nrrd", "ct.nhdr", "ct.mha", "ct.mhd", "dicom")
+_NOT_DICOM = (".json", ".nii", ".gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".raw", ".fcsv")
+
+
+def _holds_dicom(folder: Path, n_check: int = 4) -> bool:
+    """DICOM files in `folder`: a .dcm name, or "DICM" at byte 128 of one of the first few other
+    files (scanner exports name slices without a suffix)."""
+    if any(folder.glob("*.dcm")):
+        return True
+    checked = 0
+    for f in sorted(folder.iterdir()):
+        if checked >= n_check:
+            break
+        if not f.is_file() or f.name.lower().endswith(_NOT_DICOM):
+            continue
+        checked += 1
+        with open(f, "rb") as fh:
+            head = fh.read(132)
+        if head[128:132] == b"DICM":
+            return True
+    return False
 
 
 def find_ct(ct_dir: Path) -> CTFiles | None:
     if not ct_dir.is_dir():
         return None
     volume = next((ct_dir / n for n in CT_VOLUME_NAMES if (ct_dir / n).exists()), None)
+    if volume is None and _holds_dicom(ct_dir):
+        volume = ct_dir
     if volume is None:
-        dcm = sorted(ct_dir.glob("*.dcm"))
-        if dcm:
-            volume = ct_dir
-    if volume is None:
-        raise FormatError(ct_dir, None, f"no CT volume: expected one of {CT_VOLUME_NAMES} or a DICOM series")
+        raise FormatError(ct_dir, None, f"no CT volume: expected one of {CT_VOLUME_NAMES}, "
+                                        "or the DICOM files of one series in this folder")
     labels = next((ct_dir / n for n in ("labels.nii.gz", "labels.nii", "labels.nrrd", "labels.seg.nrrd", "labels.mha")
                    if (ct_dir / n).exists()), None)
-    names = None
     lj = ct_dir / "labels.json"
-    if lj.exists():
-        raw = read_json(lj)
-        if not isinstance(raw, dict):
-            raise FormatError(lj, None, "expected an object mapping label values to names")
-        try:
-            names = {int(k): str(v) for k, v in raw.items()}
-        except ValueError:
-            raise FormatError(lj, None, "keys must be integer label values") from None
+    names = read_label_names(lj) if lj.exists() else None
     targets = next((ct_dir / n for n in ("targets.mrk.json", "targets.fcsv") if (ct_dir / n).exists()), None)
     return CTFiles(volume, labels, names, targets)
 

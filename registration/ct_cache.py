@@ -1,8 +1,9 @@
 """Per-CT cache of the extracted CTModel: the planning CT is the same at every treatment fraction.
 
-Key: SHA-256 over the bytes of the CT volume (every file of a DICOM folder, sorted), the label map,
-the label names, the targets markups, the CTSurfaceConfig fields, the cache format version and the
-source of the extraction code (an edited extractor must not be answered by an old surface).
+Key: SHA-256 over the bytes of the CT volume (every file of a DICOM folder, sorted; with a detached
+.nhdr / .mhd header, the data files it names), the label map, the label names, the targets markups,
+the CTSurfaceConfig fields, the cache format version and the source of the extraction code and of
+the markups reader (an edited extractor must not be answered by an old surface).
 An entry is one uncompressed .npz written atomically; its embedded metadata repeats the key, so a
 truncated, foreign or stale file is never trusted: it is reported with a warning and rebuilt.
 The folder keeps the MAX_ENTRIES most recently used entries.
@@ -24,7 +25,9 @@ from .ct_surface import CTModel, CTSurfaceConfig, CTTarget, extract_ct_model
 CACHE_FORMAT = 1
 ENV_DIR = "UGRT_CACHE_DIR"
 MAX_ENTRIES = 16
-_CODE_FILES = ("ct_surface.py", "ct_io.py", "ct_cache.py")
+# modules whose source shapes an entry (the markups reader: targets are cached too; the label names)
+_CODE_MODULES = ("ugrt.registration.ct_surface", "ugrt.registration.ct_io", "ugrt.registration.ct_cache",
+                 "ugrt.datasets.markups", "ugrt.datasets.labels")
 _ARRAYS = ("points_ct", "normals_ct", "vertices_ct", "triangles")
 _OPTIONAL = ("tumour_centroid_ct", "tumour_extent_m", "tumour_axes_ct", "tumour_std_m", "skin_above_tumour_ct",
              "tumour_centroid_cov_ct")
@@ -57,8 +60,41 @@ def _hash_file(h, path: Path) -> None:
             h.update(chunk)
 
 
+def _detached_data(p: Path) -> list[Path]:
+    """The voxel data files a detached NRRD / MetaImage header names (none when the voxels are in `p`).
+
+    NRRD says `data file:` (or `datafile:`), MetaImage `ElementDataFile =`; paths are relative to
+    the header. The LIST and printf-pattern forms name many files: every file beside the header.
+    """
+    name = p.name.lower()
+    if name.endswith((".nhdr", ".nrrd")):
+        sep, keys = ":", ("data file", "datafile")
+    elif name.endswith((".mhd", ".mha")):
+        sep, keys = "=", ("elementdatafile",)
+    else:
+        return []
+    with open(p, "rb") as f:
+        head = f.read(1 << 16).decode("latin-1")   # headers are text and short; voxels may follow
+    value = None
+    for line in head.splitlines():
+        if not line.strip():
+            break                                   # an NRRD header ends at its first blank line
+        key, _, rest = line.partition(sep)
+        if key.strip().lower() in keys:
+            value = rest.strip()
+            break                                   # MetaImage: the last field, voxels follow
+    if not value or value.upper() == "LOCAL":
+        return []
+    tokens = value.split()
+    if tokens[0].upper() == "LIST" or ("%" in tokens[0] and len(tokens) >= 4):
+        return sorted(f for f in p.parent.iterdir() if f.is_file() and f != p)
+    data = Path(value)
+    return [data if data.is_absolute() else p.parent / data]
+
+
 def _digest(path: Path | str | None) -> str:
-    """SHA-256 of a file, or of every file under a folder (relative name + bytes, sorted); "-" for none."""
+    """SHA-256 of a file (with the data files its header names), or of every file under a folder
+    (relative name + bytes, sorted); "-" for none."""
     if path is None:
         return "-"
     p = Path(path)
@@ -71,6 +107,10 @@ def _digest(path: Path | str | None) -> str:
             h.update(b"\0")
     elif p.is_file():
         _hash_file(h, p)
+        for f in _detached_data(p):
+            h.update(b"\0" + f.name.encode() + b"\0")
+            if f.is_file():   # a missing data file: extraction raises; the name keeps the key distinct
+                _hash_file(h, f)
     else:
         # extraction will raise the proper FormatError; the key only needs to be distinct
         return "missing"
@@ -78,10 +118,11 @@ def _digest(path: Path | str | None) -> str:
 
 
 def _code_digest() -> str:
+    from importlib.util import find_spec
+
     h = hashlib.sha256()
-    here = Path(__file__).parent
-    for name in _CODE_FILES:
-        h.update((here / name).read_bytes())
+    for mod in _CODE_MODULES:
+        h.update(Path(find_spec(mod).origin).read_bytes())
     return h.hexdigest()
 
 

@@ -3,7 +3,8 @@
 ITK reads NIfTI (RAS on disk) into LPS itself, and NRRD / MHA / DICOM are LPS already, so one
 index-to-physical map serves every format: p_lps_mm = origin + D @ (spacing * ijk).
 3D Slicer `.seg.nrrd` files carry segment names and label values in `SegmentN_*` header keys and
-may stack overlapping segments as layers (a vector image); both are flattened into one label map.
+may stack overlapping segments as layers (a vector image); both are flattened into one label map,
+the smaller segment winning where two overlap.
 SimpleITK is imported by the readers and writers, not by this module: a localisation that the CT
 cache serves reads no volume and need not load it.
 """
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.io import FormatError
+from ..datasets.labels import TUMOUR_NAMES, find_label, slicer_segments  # noqa: F401  (find_label: re-exported)
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".mhd", ".seg.nrrd")
 
@@ -100,17 +102,6 @@ def read_volume(path: Path | str) -> Volume:
     return vol
 
 
-def _segment_meta(img: sitk.Image) -> list[dict[str, str]]:
-    keys = set(img.GetMetaDataKeys())
-    segs = []
-    i = 0
-    while f"Segment{i}_ID" in keys or f"Segment{i}_Name" in keys:
-        segs.append({k: img.GetMetaData(f"Segment{i}_{k}") for k in ("ID", "Name", "LabelValue", "Layer")
-                     if f"Segment{i}_{k}" in keys})
-        i += 1
-    return segs
-
-
 def read_labels(path: Path | str, names: dict[int, str] | None = None, reference: Volume | None = None) -> Volume:
     """A label map (NIfTI / NRRD / MHA / Slicer .seg.nrrd) as an int32 Volume with value -> name.
 
@@ -120,7 +111,7 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
 
     path = Path(path)
     img = _read_image(path)
-    segs = _segment_meta(img)
+    segs = slicer_segments(img)
     ncomp = img.GetNumberOfComponentsPerPixel()
     seg_names: dict[int, str] = {}
     if ncomp > 1:
@@ -129,11 +120,18 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
         out = sitk.Image(layers[0].GetSize(), sitk.sitkInt32)
         out.CopyInformation(layers[0])
         arr = np.zeros(sitk.GetArrayViewFromImage(layers[0]).shape, np.int32)
+        views = [sitk.GetArrayViewFromImage(la) for la in layers]
+        where = {}
         for n, s in enumerate(segs, start=1):
-            layer = int(s.get("Layer", 0))
-            value = int(s.get("LabelValue", 1))
-            arr[sitk.GetArrayViewFromImage(layers[layer]) == value] = n
+            where[n] = (int(s.get("Layer", 0)), int(s.get("LabelValue", 1)))
             seg_names[n] = s.get("Name", s.get("ID", f"segment{n}"))
+        # Layers exist because segments overlap (a tumour inside the body): where they do, the
+        # smaller, more specific segment wins, so paint the largest first. (Masks are recomputed
+        # rather than kept: a few dozen organs at full CT size would not fit in memory.)
+        size = {n: int(np.count_nonzero(views[la] == v)) for n, (la, v) in where.items()}
+        for n in sorted(where, key=lambda n: -size[n]):
+            la, v = where[n]
+            arr[views[la] == v] = n
         img2 = sitk.GetImageFromArray(arr)
         img2.CopyInformation(layers[0])
         img = img2
@@ -141,20 +139,63 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
         img = sitk.Cast(img, sitk.sitkInt32)
         for s in segs:
             seg_names[int(s.get("LabelValue", 1))] = s.get("Name", s.get("ID", ""))
-    if reference is not None:
+    all_names = {**seg_names, **(names or {})}
+    vol = _to_volume(img, path)
+    vol.names = all_names
+    check_tumour_not_cut(vol)   # on its own grid: a label map cropped through the tumour
+    if reference is not None and not vol.same_grid(reference):
+        _check_tumour_inside(vol, reference)
         ref = sitk.Image([int(x) for x in reference.array.shape[::-1]], sitk.sitkInt32)
         ref.SetSpacing((reference.spacing_m * 1000.0).tolist())
         ref.SetOrigin((reference.origin_m * 1000.0).tolist())
         ref.SetDirection(reference.direction.ravel().tolist())
-        vol0 = _to_volume(img, path)
-        if not vol0.same_grid(reference):
-            img = sitk.Resample(img, ref, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkInt32)
-    vol = _to_volume(img, path)
+        img = sitk.Resample(img, ref, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkInt32)
+        vol = _to_volume(img, path)
+        vol.names = all_names
     vol.array = vol.array.astype(np.int32)
-    vol.names = {**seg_names, **(names or {})}
     if not (vol.array > 0).any():
         raise FormatError(path, None, "label map is empty (no voxel > 0)")
     return vol
+
+
+def _tumour_voxels(labels: Volume) -> tuple[int | None, np.ndarray]:
+    """The tumour's label value (by name) and its voxels' (k, j, i) indices."""
+    val = find_label(labels.names, *TUMOUR_NAMES)
+    if val is None:
+        return None, np.zeros((0, 3), int)
+    return val, np.argwhere(labels.array == val)
+
+
+def _cut_message(labels: Volume, val: int, detail: str) -> FormatError:
+    where = labels.path if labels.path is not None else "label map"   # an in-memory volume has no file
+    return FormatError(where, "labels", f"tumour label {val} ({labels.names[val]!r}) extends beyond the CT's "
+                                        f"scan range: {detail}")
+
+
+def check_tumour_not_cut(labels: Volume) -> None:
+    """Refuse a tumour label that touches the volume's boundary: the tumour goes on beyond it, so
+    its centroid and extent would be wrong. The body (or an organ) cut by the scan range is normal
+    and not checked."""
+    val, kji = _tumour_voxels(labels)
+    if len(kji) == 0:
+        return
+    edge = np.count_nonzero(np.any((kji == 0) | (kji == np.array(labels.array.shape) - 1), axis=1))
+    if edge:
+        raise _cut_message(labels, val, f"{edge} of its {len(kji)} voxels lie on the edge of the volume, "
+                                        "the rest of it is cut off")
+
+
+def _check_tumour_inside(labels: Volume, reference: Volume) -> None:
+    """Refuse a tumour label that reaches outside the CT's grid: resampling would drop those voxels
+    and move the centroid."""
+    val, kji = _tumour_voxels(labels)
+    if len(kji) == 0:
+        return
+    ijk = reference.ct_to_ijk(labels.ijk_to_ct(kji[:, ::-1].astype(float)))
+    n = np.array(reference.array.shape[::-1], float)
+    lost = int(np.count_nonzero(np.any((ijk < -0.5) | (ijk > n - 0.5), axis=1)))
+    if lost:
+        raise _cut_message(labels, val, f"{lost} of its {len(kji)} voxels lie outside the CT grid")
 
 
 def write_volume(path: Path | str, vol: Volume) -> Path:
@@ -168,17 +209,3 @@ def write_volume(path: Path | str, vol: Volume) -> Path:
     img.SetOrigin((vol.origin_m * 1000.0).tolist())
     img.SetDirection(vol.direction.ravel().tolist())
     return atomic_write_with(path, lambda p: sitk.WriteImage(img, str(p), True))
-
-
-def find_label(names: dict[int, str], *candidates: str) -> int | None:
-    """The label value whose name matches one of `candidates` (case-insensitive, prefix ok)."""
-    low = {v: n.lower() for v, n in names.items()}
-    for c in candidates:
-        for v, n in low.items():
-            if n == c:
-                return v
-    for c in candidates:
-        for v, n in low.items():
-            if n.startswith(c):
-                return v
-    return None

@@ -1,10 +1,10 @@
 """Planning CT -> body surface (points + outward normals), tumour centroid and extent, skin targets.
 
-Body mask: the "body" label when there is one, else HU above a threshold; largest connected
-component after a small opening (that cuts the couch off where it touches the back); holes filled
-slice by slice (air in bowel or lungs is inside the body). The surface is the marching-cubes
-iso-surface of the HU volume at the air/tissue midpoint inside the dilated mask, which keeps
-partial-volume sub-voxel accuracy; with a label map only, of the lightly smoothed mask.
+Body mask: the "body" label when there is one, else HU above a threshold, less the couch (the first
+AP row out from the body's centre that is wider than the body: _drop_couch_rows); largest connected
+component; holes filled slice by slice (air in bowel or lungs is inside the body). The surface is
+the marching-cubes iso-surface of the HU volume at the air/tissue midpoint inside the dilated mask,
+which keeps partial-volume sub-voxel accuracy; with a label map only, of the lightly smoothed mask.
 """
 
 from __future__ import annotations
@@ -16,11 +16,10 @@ import numpy as np
 from scipy import ndimage
 
 from ..datasets.io import FormatError
+from ..datasets.labels import BODY_NAMES, TUMOUR_NAMES, find_label
 from ..robot.errors import DegenerateError
-from .ct_io import Volume, find_label, read_labels, read_volume
+from .ct_io import Volume, check_tumour_not_cut, read_labels, read_volume
 
-BODY_NAMES = ("body", "skin", "external", "outer contour", "outline")
-TUMOUR_NAMES = ("tumor", "tumour", "gtv", "ctv", "ptv", "lesion")
 ANTERIOR_CT = np.array([0.0, -1.0, 0.0])  # LPS: anterior is -y
 
 
@@ -62,32 +61,55 @@ class CTSurfaceConfig:
     opening_mm: float = 0.0        # > 0: an opening cuts thin contacts before the largest component (slow)
     sample_m: float = 0.002        # voxel size for the surface point sample
     smooth_label_vox: float = 0.7  # Gaussian sigma on a label-only mask before marching cubes
-    couch_coverage: float = 0.8    # a posterior slab this full across the field of view is the couch
+    couch_margin_mm: float = 10.0  # an AP row this much wider than the body before it (or the first to
+                                   # reach both lateral edges of the field of view) is the couch top
 
 
-def _drop_couch_rows(raw: np.ndarray, ref: Volume, coverage_min: float) -> np.ndarray:
-    """Remove the couch: slabs posterior of the body that cover (almost) the whole field of view.
+def _drop_couch_rows(raw: np.ndarray, ref: Volume, margin_mm: float) -> np.ndarray:
+    """Remove the couch: the first row (along the AP axis, out from the body's centre) wider than the body.
 
     A couch top touching a flat back merges with the body in the threshold mask and survives an
-    opening; but across its slab it spans the full width and length of the scan, a body never does.
+    opening. What tells it from the body is its width: it spans the table, the body lying on it
+    does not. Per AP row, the lateral extent counts the columns filled in most slices (the couch
+    runs the length of the scan; noise and short structures do not). Walking out from the centre,
+    a row is the couch top when it is solid across and its extent exceeds the widest row so far by
+    `margin_mm`, or it reaches both lateral edges of the field of view and no row so far did; it
+    and everything beyond it are dropped. (Solid: arms lying beside the torso make a wider row too,
+    but with air between arm and body.) A body that fills the field of view and is cut by the scan range is
+    never wider than itself, so it stays whole. Both sides are walked: a prone patient has the
+    couch anterior.
     """
     ax_ijk = int(np.argmax(np.abs(ref.direction[1, :])))   # the index axis closest to LPS y
-    ax = 2 - ax_ijk                                        # numpy axis order is k, j, i
+    lat_ijk = int(np.argmax(np.abs(ref.direction[0, :])))  # ... closest to LPS x
+    ax, lat = 2 - ax_ijk, 2 - lat_ijk                      # numpy axis order is k, j, i
+    if lat == ax:
+        return raw
+    sl_ax = 3 - ax - lat
+    # columns (row, lateral) filled in at least half the slices
+    cols = np.moveaxis(raw, (ax, lat, sl_ax), (0, 1, 2)).mean(axis=2) >= 0.5
+    n_rows, n_lat = cols.shape
+    any_col = cols.any(axis=1)
+    first = np.argmax(cols, axis=1)
+    last = n_lat - 1 - np.argmax(cols[:, ::-1], axis=1)
+    span = np.where(any_col, last - first + 1, 0)
+    width_mm = span * ref.spacing_m[lat_ijk] * 1000.0
+    # a couch top is solid from side to side; arms beside the torso leave air between them
+    solid = cols.sum(axis=1) >= 0.95 * np.maximum(span, 1)
+    both_edges = cols[:, 0] & cols[:, -1]
     others = tuple(a for a in range(3) if a != ax)
-    cov = raw.mean(axis=others)
-    rows = np.flatnonzero(cov >= coverage_min)
-    if rows.size == 0:
-        return raw
-    posterior_up = ref.direction[1, ax_ijk] > 0           # index grows posteriorly
-    centre = np.average(np.arange(raw.shape[ax]), weights=np.maximum(raw.sum(axis=others), 1e-9))
-    rows = rows[(rows > centre) if posterior_up else (rows < centre)]
-    if rows.size == 0:
-        return raw
-    cut = rows.min() if posterior_up else rows.max()
-    out = raw.copy()
-    sl = [slice(None)] * 3
-    sl[ax] = slice(cut, None) if posterior_up else slice(0, cut + 1)
-    out[tuple(sl)] = False
+    centre = int(round(np.average(np.arange(n_rows), weights=np.maximum(raw.sum(axis=others), 1e-9))))
+    out = raw
+    for step in (1, -1):
+        widest, edge_seen = width_mm[centre], bool(both_edges[centre])
+        for r in range(centre + step, n_rows if step > 0 else -1, step):
+            if solid[r] and (width_mm[r] > widest + margin_mm or (both_edges[r] and not edge_seen)):
+                if out is raw:
+                    out = raw.copy()
+                sl = [slice(None)] * 3
+                sl[ax] = slice(r, None) if step > 0 else slice(0, r + 1)
+                out[tuple(sl)] = False
+                break
+            widest, edge_seen = max(widest, width_mm[r]), edge_seen or bool(both_edges[r])
     return out
 
 
@@ -104,7 +126,7 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     ref = ct if ct is not None else labels
     if not raw.any():
         raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
-    raw = _drop_couch_rows(raw, ref, cfg.couch_coverage)
+    raw = _drop_couch_rows(raw, ref, cfg.couch_margin_mm)
     if cfg.opening_mm > 0:
         r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
         st = np.ones(tuple(2 * r_vox + 1), bool)
@@ -291,13 +313,18 @@ def _sample(verts: np.ndarray, normals: np.ndarray, voxel_m: float) -> tuple[np.
 
 
 def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Centroid, extent, principal axes and stds of the tumour label, and the centroid's covariance."""
+    """Centroid, extent, principal axes and stds of the tumour label, and the centroid's covariance.
+
+    A tumour label touching the volume's boundary is refused: it is truncated by the scan range.
+    """
     val = find_label(labels.names, *TUMOUR_NAMES)
     if val is None:
         return None
     kji = np.argwhere(labels.array == val)
     if len(kji) == 0:
-        raise FormatError(labels.path, "labels", f"tumour label {val} ({labels.names[val]!r}) has no voxel")
+        where = labels.path if labels.path is not None else "label map"   # an in-memory volume has no file
+        raise FormatError(where, "labels", f"tumour label {val} ({labels.names[val]!r}) has no voxel")
+    check_tumour_not_cut(labels)
     p = labels.ijk_to_ct(kji[:, ::-1].astype(float))
     c = p.mean(axis=0)
     extent = p.max(axis=0) - p.min(axis=0) + np.abs(labels.direction @ labels.spacing_m)

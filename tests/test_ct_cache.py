@@ -81,6 +81,46 @@ def test_dicom_folder_hashes_every_file(tmp_path):
     assert ct_cache_key(d) not in (k0, k1)
 
 
+
+@pytest.mark.parametrize("header", ["ct.nhdr", "ct.mhd"])
+def test_detached_header_hashes_its_data_file(tmp_path, header):
+    # the header stays byte-identical when only the voxels change: the data file must be in the key
+    import SimpleITK as sitk
+
+    arr = np.zeros((3, 4, 5), np.int16)
+    sitk.WriteImage(sitk.GetImageFromArray(arr), str(tmp_path / header))
+    data = [f for f in tmp_path.iterdir() if f.name != header]
+    assert len(data) == 1                              # SimpleITK wrote the header and one data file
+    hdr = (tmp_path / header).read_bytes()
+    k0 = ct_cache_key(tmp_path / header)
+    arr[1, 2, 3] = 7
+    sitk.WriteImage(sitk.GetImageFromArray(arr), str(tmp_path / header))
+    assert (tmp_path / header).read_bytes() == hdr
+    assert ct_cache_key(tmp_path / header) != k0
+
+
+def test_nrrd_list_data_files_hash_the_folder(tmp_path):
+    (tmp_path / "ct.nhdr").write_text("NRRD0004\ntype: short\ndimension: 3\nsizes: 2 2 2\nencoding: raw\n"
+                                      "data file: LIST 2\ns0.raw\ns1.raw\n")
+    for n in ("s0.raw", "s1.raw"):
+        (tmp_path / n).write_bytes(b"\0" * 8)
+    k0 = ct_cache_key(tmp_path / "ct.nhdr")
+    (tmp_path / "s1.raw").write_bytes(b"\1" * 8)
+    assert ct_cache_key(tmp_path / "ct.nhdr") != k0
+
+
+def test_code_digest_covers_the_markups_reader(monkeypatch):
+    from pathlib import Path
+
+    import ugrt.datasets.markups as markups
+    from ugrt.registration import ct_cache
+
+    read = []
+    real = Path.read_bytes
+    monkeypatch.setattr(Path, "read_bytes", lambda self: read.append(self.resolve()) or real(self))
+    ct_cache._code_digest()
+    assert Path(markups.__file__).resolve() in read
+
 @pytest.mark.parametrize("damage", ["truncate", "foreign"])
 def test_damaged_entry_is_rebuilt_with_a_warning(ct_dir, tmp_path, damage):
     cache = tmp_path / "cache"

@@ -119,6 +119,27 @@ def test_seg_nrrd_names_and_layers(tmp_path):
     assert lab1.names[2] == "GTV" and find_label(lab1.names, "gtv") == 2
 
 
+def test_seg_nrrd_overlap_keeps_the_smaller_segment(tmp_path):
+    """Layers in any segment order: where the tumour lies inside the body, the tumour wins."""
+    shape = (4, 6, 8)
+    body = np.zeros(shape, np.uint8)
+    body[:, 1:5, 1:7] = 1
+    tum = np.zeros(shape, np.uint8)
+    tum[2, 2:4, 3:5] = 1
+    img = sitk.Compose([sitk.GetImageFromArray(body), sitk.GetImageFromArray(tum)])
+    # the tumour is segment 0, the body segment 1: painted in order, the body would cover it
+    for i, (name, layer) in enumerate([("tumor", 1), ("body", 0)]):
+        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
+        img.SetMetaData(f"Segment{i}_Name", name)
+        img.SetMetaData(f"Segment{i}_LabelValue", "1")
+        img.SetMetaData(f"Segment{i}_Layer", str(layer))
+    sitk.WriteImage(img, str(tmp_path / "labels.seg.nrrd"), True)
+    lab = read_labels(tmp_path / "labels.seg.nrrd")
+    t, b = find_label(lab.names, "tumor"), find_label(lab.names, "body")
+    assert (lab.array == t).sum() == tum.sum()
+    assert (lab.array == b).sum() == body.sum() - tum.sum()
+
+
 def test_labels_resampled_onto_ct_grid(tmp_path):
     ct = _volume((6, 8, 10))
     ct.direction = np.eye(3)
@@ -143,3 +164,21 @@ def test_bad_inputs_are_refused_with_the_file_named(tmp_path):
     write_volume(tmp_path / "zero.nrrd", z)
     with pytest.raises(FormatError, match="empty"):
         read_labels(tmp_path / "zero.nrrd")
+
+
+def test_tumour_outside_the_ct_grid_is_refused_body_is_not(tmp_path):
+    # labels on a grid longer than the CT (the CT's scan range stops 2 slices in)
+    ct = Volume(np.zeros((6, 8, 10), np.float32), np.array([0.001, 0.001, 0.002]), np.zeros(3), np.eye(3))
+    lab = Volume(np.zeros((10, 8, 10), np.int16), ct.spacing_m, np.array([0.0, 0.0, -0.008]), np.eye(3))
+    lab.array[:, 1:7, 1:9] = 1                  # body: cut by the scan range, as in every CT
+    write_volume(tmp_path / "body.nrrd", lab)
+    out = read_labels(tmp_path / "body.nrrd", {1: "body"}, reference=ct)
+    assert (out.array == 1).sum() == 6 * 6 * 8
+    lab.array[2:7, 3:5, 4:6] = 2                # tumour slices 2..6: 2 of them (k = 2, 3) before the CT
+    write_volume(tmp_path / "lab.nrrd", lab)
+    with pytest.raises(FormatError, match=r"lab\.nrrd.*beyond the CT's scan range: 8 of its 20 voxels"):
+        read_labels(tmp_path / "lab.nrrd", {1: "body", 2: "tumor"}, reference=ct)
+    # a label map cropped through the tumour: inside the CT, but cut at its own edge
+    write_volume(tmp_path / "crop.nrrd", Volume(lab.array[4:], ct.spacing_m, np.zeros(3), np.eye(3)))
+    with pytest.raises(FormatError, match=r"crop\.nrrd.*beyond the CT's scan range: 4 of its 12 voxels"):
+        read_labels(tmp_path / "crop.nrrd", {1: "body", 2: "tumor"}, reference=ct)

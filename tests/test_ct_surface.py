@@ -134,3 +134,79 @@ def test_tumour_centroid_covariance_matches_the_voxel_grid(spacing_mm):
         z2.append((st[0] - c) ** 2 / np.diag(st[4]))
     z2 = np.mean(z2, axis=0)
     assert np.all((z2 > 0.5) & (z2 < 2.0)), z2
+
+
+def _slab_ct(a_mm=75.0, b_mm=50.0, fov_mm=180.0, couch=None, sp_mm=2.0, n_slices=8) -> Volume:
+    """An elliptic cylinder of water in air, cut by the scan range at both ends (every slice full);
+    couch: None, "posterior" (supine) or "anterior" (prone), a 16 mm slab across the whole field."""
+    n_i, n_j = int(fov_mm / sp_mm), int((2 * b_mm + 40) / sp_mm)
+    x = (np.arange(n_i) - (n_i - 1) / 2) * sp_mm
+    y = (np.arange(n_j) - (n_j - 1) / 2) * sp_mm
+    inside = (x[None, :] / a_mm) ** 2 + (y[:, None] / b_mm) ** 2 <= 1.0
+    hu = np.where(inside, 0.0, -1000.0)
+    if couch == "posterior":
+        inside &= y[:, None] < 0.8 * b_mm          # flat back resting on the couch top
+        hu = np.where(inside, 0.0, -1000.0)
+        hu[(y > 0.8 * b_mm) & (y < 0.8 * b_mm + 16), :] = 300.0
+    elif couch == "anterior":
+        inside &= y[:, None] > -0.8 * b_mm
+        hu = np.where(inside, 0.0, -1000.0)
+        hu[(y < -0.8 * b_mm) & (y > -0.8 * b_mm - 16), :] = 300.0
+    arr = np.repeat(hu[None], n_slices, axis=0).astype(np.float32)
+    sp = np.array([sp_mm, sp_mm, 2.5]) * 1e-3
+    return Volume(arr, sp, np.array([x[0], y[0], 0.0]) * 1e-3, np.eye(3))
+
+
+def _y_range_mm(vol: Volume, mask: np.ndarray) -> tuple[float, float]:
+    rows = np.flatnonzero(mask.any(axis=(0, 2)))
+    y = (vol.origin_m[1] + rows * vol.spacing_m[1]) * 1000.0
+    return float(y.min()), float(y.max())
+
+
+def test_couchless_body_filling_the_field_of_view_keeps_its_back():
+    # 150 mm wide in a 180 mm field, cut by the scan range: wide and long, but no row of it is
+    # wider than the body itself, so nothing is couch (the coverage rule cut it at y = 0).
+    from ugrt.registration.ct_surface import CTSurfaceConfig, body_mask
+
+    ct = _slab_ct()
+    lo, hi = _y_range_mm(ct, body_mask(ct, None, CTSurfaceConfig()))
+    assert lo < -48 and hi > 48, (lo, hi)
+
+
+def test_arms_beside_the_torso_are_not_a_couch():
+    # rows through the arms are wider than the torso, but with air between arm and body
+    from ugrt.registration.ct_surface import CTSurfaceConfig, body_mask
+
+    ct = _slab_ct(fov_mm=300.0)
+    x = ct.origin_m[0] * 1e3 + np.arange(ct.array.shape[2]) * ct.spacing_m[0] * 1e3
+    y = ct.origin_m[1] * 1e3 + np.arange(ct.array.shape[1]) * ct.spacing_m[1] * 1e3
+    arms = ((np.abs(x[None, :]) - 105.0) ** 2 + (y[:, None] - 25.0) ** 2) <= 18.0 ** 2
+    ct.array[:, arms] = 0.0
+    lo, hi = _y_range_mm(ct, body_mask(ct, None, CTSurfaceConfig()))
+    assert lo < -48 and hi > 48, (lo, hi)
+
+
+@pytest.mark.parametrize("side", ["posterior", "anterior"])
+def test_couch_is_dropped_on_either_side(side):
+    from ugrt.registration.ct_surface import CTSurfaceConfig, body_mask
+
+    ct = _slab_ct(couch=side)
+    lo, hi = _y_range_mm(ct, body_mask(ct, None, CTSurfaceConfig()))
+    if side == "posterior":
+        assert lo < -48 and hi < 0.8 * 50 + 1, (lo, hi)
+    else:
+        assert hi > 48 and lo > -0.8 * 50 - 1, (lo, hi)
+
+
+def test_tumour_on_the_volume_edge_is_refused():
+    # a label map on the CT's own grid: a tumour reaching the last slice goes on beyond the scan
+    from ugrt.datasets.io import FormatError
+
+    lab = np.zeros((8, 10, 10), np.int16)
+    lab[:, 1:9, 1:9] = 1
+    lab[5:8, 4:6, 4:6] = 2
+    vol = Volume(lab, np.full(3, 0.001), np.zeros(3), np.eye(3), names={1: "body", 2: "tumor"})
+    with pytest.raises(FormatError, match="beyond the CT's scan range: 4 of its 12 voxels"):
+        tumour_stats(vol)
+    vol.array[7] = np.where(vol.array[7] == 2, 1, vol.array[7])   # inside: accepted
+    assert tumour_stats(vol) is not None

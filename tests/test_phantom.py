@@ -258,3 +258,60 @@ def test_station_reach_is_exact_in_limits_clear_and_nearest_the_previous_station
     q0 = RM65_6F.random_configurations(1, rng, 0.3)[0]
     blocked = Obstacles(inside=lambda p: np.ones(len(p), bool))
     assert reach(RM65_6F, fk(RM65_6F, q0), blocked, prev=q0) is None   # no branch keeps clear
+
+
+def _labelled_ct(d):
+    """A small elliptic body (1) holding a large organ (2), a small organ (3) and a tumour (4) of
+    middle size: the smallest non-body label is not the tumour."""
+    import SimpleITK as sitk
+
+    z, y, x = np.mgrid[0:40, 0:30, 0:40].astype(float)
+    lab = np.zeros(z.shape, np.int16)
+    lab[((x - 20) / 17) ** 2 + ((y - 15) / 12) ** 2 <= 1] = 1
+    lab[(np.abs(x - 12) < 4) & (np.abs(y - 15) < 4) & (np.abs(z - 20) < 6)] = 2
+    lab[(np.abs(x - 28) < 1.5) & (np.abs(y - 15) < 1.5) & (np.abs(z - 10) < 2)] = 3
+    lab[(np.abs(x - 27) < 2.5) & (np.abs(y - 12) < 2.5) & (np.abs(z - 26) < 3)] = 4
+    hu = np.where(lab > 0, 0.0, -1000.0).astype(np.float32)
+    for arr, name in ((hu, "ct.nrrd"), (lab, "labels.nrrd")):
+        img = sitk.GetImageFromArray(arr)
+        img.SetSpacing((5.0, 5.0, 5.0))
+        sitk.WriteImage(img, str(d / name))
+    return lab
+
+
+def test_from_ct_carries_the_label_names(tmp_path):
+    from ugrt.datasets.phantom_fromct import body_from_ct, copy_ct
+
+    src = tmp_path / "in"
+    src.mkdir()
+    lab = _labelled_ct(src)
+    (src / "labels.json").write_text(json.dumps({"1": "body", "2": "liver", "3": "cord", "4": "GTV"}))
+    out = tmp_path / "ct"
+    copy_ct(src / "ct.nrrd", src / "labels.nrrd", out)
+    names = json.loads((out / "labels.json").read_text())
+    assert names == {"0": "background", "1": "body", "2": "liver", "3": "cord", "4": "GTV"}
+    # the truth's tumour is the named one, as the session's CT extraction will find it
+    body = body_from_ct(src / "ct.nrrd", src / "labels.nrrd", np.random.default_rng(0), 1)
+    want = np.argwhere(lab == 4)[:, ::-1].mean(0) * 0.005
+    np.testing.assert_allclose(np.asarray(body.tumour.centre_m) + body.c_ct, want, atol=1e-9)
+
+
+def test_from_ct_names_from_segment_metadata_and_fallback(tmp_path):
+    import SimpleITK as sitk
+
+    from ugrt.datasets.phantom_fromct import copy_ct
+
+    _labelled_ct(tmp_path)
+    img = sitk.ReadImage(str(tmp_path / "labels.nrrd"))
+    for i, (name, val) in enumerate([("Body", 1), ("tumor", 4)]):   # a single-layer Slicer segmentation
+        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
+        img.SetMetaData(f"Segment{i}_Name", name)
+        img.SetMetaData(f"Segment{i}_LabelValue", str(val))
+    sitk.WriteImage(img, str(tmp_path / "labels.seg.nrrd"))
+    copy_ct(tmp_path / "ct.nrrd", tmp_path / "labels.seg.nrrd", tmp_path / "a")
+    assert json.loads((tmp_path / "a" / "labels.json").read_text()) == \
+        {"0": "background", "1": "Body", "2": "label_2", "3": "label_3", "4": "tumor"}
+    # nothing names them: body = 1, tumour = the smallest other label, as body_from_ct takes it
+    copy_ct(tmp_path / "ct.nrrd", tmp_path / "labels.nrrd", tmp_path / "b")
+    assert json.loads((tmp_path / "b" / "labels.json").read_text()) == \
+        {"0": "background", "1": "body", "2": "label_2", "3": "tumour", "4": "label_4"}

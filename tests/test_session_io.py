@@ -233,3 +233,51 @@ def test_markups_round_trip_lps_mm(tmp_path):
     back = read_markups(tmp_path / "t.mrk.json")
     assert [m.name for m in back] == ["R1-1", "R4-2"]
     assert np.allclose(back[1].lps_m, pts[1].lps_m)
+
+
+def test_markups_skip_unplaced_points_and_refuse_other_types(tmp_path):
+    def mrk(mtype, cps):
+        return {"markups": [{"type": mtype, "coordinateSystem": "LPS", "coordinateUnits": "mm", "controlPoints": cps}]}
+
+    placed = {"label": "T1", "position": [10.0, 20.0, 30.0], "positionStatus": "defined"}
+    skipped = {"label": "T2", "position": "", "positionStatus": "undefined"}      # Slicer's skipped point
+    preview = {"label": "T3", "position": [0.0, 0.0, 0.0], "positionStatus": "preview"}
+    (tmp_path / "a.mrk.json").write_text(json.dumps(mrk("Fiducial", [placed, skipped, preview])))
+    (m,) = read_markups(tmp_path / "a.mrk.json")
+    assert m.name == "T1" and np.allclose(m.lps_m, [0.01, 0.02, 0.03])
+    (tmp_path / "b.mrk.json").write_text(json.dumps(mrk("Fiducial", [skipped])))
+    with pytest.raises(FormatError, match="no control points"):
+        read_markups(tmp_path / "b.mrk.json")
+    (tmp_path / "c.mrk.json").write_text(json.dumps(mrk("Line", [placed, placed])))
+    with pytest.raises(FormatError, match=r"markups\[0\]\.type.*Fiducial.*'Line'"):
+        read_markups(tmp_path / "c.mrk.json")
+
+
+def test_fcsv_quoted_label_with_comma(tmp_path):
+    (tmp_path / "t.fcsv").write_text("# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n"
+                                     "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
+                                     'vtkMRMLMarkupsFiducialNode_0,1.5,-2,3,0,0,0,1,1,1,0,"T1, left","skin, L",\n')
+    (m,) = read_markups(tmp_path / "t.fcsv")
+    assert m.name == "T1, left" and m.description == "skin, L"
+    assert np.allclose(m.lps_m, [0.0015, -0.002, 0.003])
+
+
+def test_find_ct_detached_nrrd_and_dicom_without_suffix(tmp_path):
+    from ugrt.datasets.session import find_ct
+
+    a = tmp_path / "a"
+    a.mkdir()
+    (a / "ct.nhdr").write_text("NRRD0004\ndata file: ct.raw\n")
+    (a / "ct.raw").write_bytes(b"\0" * 8)
+    assert find_ct(a).volume == a / "ct.nhdr"
+    b = tmp_path / "b"
+    b.mkdir()
+    (b / "labels.json").write_text("{}")
+    for i in range(3):   # scanner exports: no suffix, the DICOM preamble and magic
+        (b / f"IM{i:05d}").write_bytes(b"\0" * 128 + b"DICM" + b"\0" * 16)
+    assert find_ct(b).volume == b
+    c = tmp_path / "c"
+    c.mkdir()
+    (c / "IM00000").write_bytes(b"\0" * 200)       # not DICOM
+    with pytest.raises(FormatError, match="no CT volume.*DICOM files"):
+        find_ct(c)
