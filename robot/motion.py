@@ -3,13 +3,19 @@
 For each planned target: joint moves through its transit waypoints (the last one, into the
 approach pose 30 mm above the skin, at the approach speed cap), a straight linear descent to
 contact and back at the near-patient cap, then on to the next target; finally back to the start
-configuration. Before anything moves: the safety gates (`check_plan`), the arm's model, and the
-arm standing where the plan starts. Any driver error, any other exception and Ctrl-C stop the
-arm (`Arm.stop`, i.e. `rm_set_arm_stop`) and raise `ArmError` saying which motion was cut short.
+configuration. Before anything moves: the safety gates (`check_plan`), the arm's model, the
+arm standing where the plan starts and reporting no error. Any driver error, any other exception,
+Ctrl-C, SIGTERM and SIGHUP stop the arm (`Arm.stop`, i.e. `rm_set_arm_stop`) and raise `ArmError`
+saying which motion was cut short.
+
+The straight moves go to forward kinematics of the plan's checked joints through its probe tool
+(`check_plan` has verified the file's Cartesian copies agree with them), never to the copies.
 """
 
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -18,8 +24,19 @@ import numpy as np
 
 from .arm import Arm, ArmError
 from .errors import SafetyError, UgrtError
+from .kinematics import arm_model, fk
 from .plan import Plan
 from .safety import SafetyGates, check_plan
+
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class StopSignal(KeyboardInterrupt):
+    """SIGTERM / SIGHUP during a move: handled like Ctrl-C (drivers stop the arm on KeyboardInterrupt)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 START_TOLERANCE_RAD = np.radians(1.0)
 
@@ -48,6 +65,7 @@ class MotionStep:
 def motion_steps(plan: Plan, gates: SafetyGates | None = None, dwell_s: float = 0.0) -> list[MotionStep]:
     g = gates or SafetyGates()
     v_app = g.approach_speed_frac
+    model = arm_model(plan.robot)
     steps: list[MotionStep] = []
     for t in plan.targets:
         if not t.planned:
@@ -56,12 +74,13 @@ def motion_steps(plan: Plan, gates: SafetyGates | None = None, dwell_s: float = 
             last = k == len(t.transit_joints_rad) - 1
             steps.append(MotionStep("movej", t.name, "approach" if last else f"transit {k + 1}",
                                     v_app if last else g.max_speed_frac, q_rad=np.asarray(q)))
+        # the poses of the checked joints, not the file's Cartesian copies (check_plan compared them)
         steps.append(MotionStep("movel", t.name, "descent to contact", g.near_patient_speed_frac,
-                                T_base_probe=t.T_base_probe))
+                                T_base_probe=fk(model, t.joints_rad, plan.T_flange_probe)))
         if dwell_s > 0:
             steps.append(MotionStep("dwell", t.name, "contact", 0.0, dwell_s=dwell_s))
         steps.append(MotionStep("movel", t.name, "retreat", g.near_patient_speed_frac,
-                                T_base_probe=t.approach_T_base_probe))
+                                T_base_probe=fk(model, t.approach_joints_rad, plan.T_flange_probe)))
     if steps and plan.start_joints_rad is not None:
         steps.append(MotionStep("movej", "-", "back to start", v_app, q_rad=plan.start_joints_rad))
     return steps
@@ -86,13 +105,18 @@ def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None =
         raise SafetyError(f"the plan is for a {plan.robot}, the connected arm is a {arm.model_name}")
     if plan.start_joints_rad is None:
         raise SafetyError("the plan has no start_joints_rad: run `ugrt plan` on it first")
-    q_now = arm.state().joints_rad
+    st = arm.state()
+    bad = [c for c in (st.error_codes or []) if c != 0]
+    if bad:
+        raise SafetyError(f"the controller reports error code(s) {_codes(bad)}: clear them before moving")
+    q_now = st.joints_rad
     off = float(np.max(np.abs(q_now - plan.start_joints_rad)))
     if off > START_TOLERANCE_RAD:
         raise SafetyError(f"the arm is {np.degrees(off):.1f} deg away from the plan's start configuration "
                           f"{np.degrees(plan.start_joints_rad).round(1).tolist()} deg; its first move was "
                           "checked from there only. Move it there or re-plan from where it is.")
     current = "setting the probe tool frame"
+    previous = _install_stop_signals()
     try:
         arm.set_tool("probe", plan.T_flange_probe, payload_kg)
         for i, s in enumerate(steps, 1):
@@ -104,6 +128,9 @@ def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None =
                 arm.move_linear(s.T_base_probe, s.speed_frac, block=True)
             else:
                 time.sleep(s.dwell_s)
+    except StopSignal as e:
+        _stop(arm)
+        raise ArmError(f"interrupted ({e.args[0]}) during {current}; the arm was stopped") from None
     except KeyboardInterrupt:
         _stop(arm)
         raise ArmError(f"interrupted (Ctrl-C) during {current}; the arm was stopped") from None
@@ -113,8 +140,44 @@ def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None =
     except Exception as e:       # anything unexpected: still stop first
         _stop(arm)
         raise ArmError(f"{current} failed unexpectedly ({type(e).__name__}: {e}); the arm was stopped") from None
+    finally:
+        _restore_signals(previous)
     out(f"done: {n} motions")
     return steps
+
+
+def _codes(codes: list[int]) -> str:
+    return ", ".join(f"{c} (0x{c & 0xFFFFFFFF:X})" for c in codes)
+
+
+def _install_stop_signals() -> dict:
+    """SIGTERM / SIGHUP -> StopSignal (the Ctrl-C path) while the arm moves; main thread only.
+
+    Only the first signal raises: a second one must not cut the stop that the first started."""
+    previous: dict = {}
+    if threading.current_thread() is not threading.main_thread():
+        return previous
+    raised = []
+
+    def on_signal(signum, frame):
+        if not raised:
+            raised.append(signum)
+            raise StopSignal(signum)
+
+    for sig in STOP_SIGNALS:
+        try:
+            previous[sig] = signal.signal(sig, on_signal)
+        except (ValueError, OSError):
+            pass
+    return previous
+
+
+def _restore_signals(previous: dict) -> None:
+    for sig, h in previous.items():
+        try:
+            signal.signal(sig, h if h is not None else signal.SIG_DFL)
+        except (ValueError, OSError):
+            pass
 
 
 def _stop(arm: Arm) -> None:

@@ -3,7 +3,9 @@
 Targets are visited in plan order. For each: the probe IK from the previous configuration
 (least joint motion), the approach pose `standoff_m` out along the normal with a checked
 straight descent, and a checked joint-space transit from the previous configuration (directly,
-or through the start configuration when the direct line would sweep through the body).
+or through the start configuration when the direct line would sweep through the body). The
+final joint move from the last approach back to the start is checked the same way (its clearance
+is `plan.extra["return_min_clearance_m"]`, which the safety gates check).
 
 Refusals: a target that is out of reach, reachable only outside the joint margins, only through
 the body or couch, or without a clear descent or transit, is marked `status = "refused"` with
@@ -94,13 +96,23 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
         t.status, t.message = "planned", (
             f"clearance {res.min_clearance_m * 1e3:.1f} mm, axis {np.degrees(res.axis_error_rad):.2f} deg")
         q_prev = app.q_approach
+    # the final joint move back to the start configuration is a transit like the others
+    plan.extra.pop("return_min_clearance_m", None)
+    if any(t.planned for t in plan.targets):
+        c = joint_path_clearance(ik, q_prev, q_start)
+        plan.extra["return_min_clearance_m"] = float(c)
+        if c < ik.margin_m:
+            refused.append(("back to start", f"the joint move from the last approach back to the start configuration "
+                                             f"comes within {c * 1e3:.1f} mm of the body or couch"))
     plan.timing_s["plan"] = time.perf_counter() - t0
     if ik_times:
         plan.timing_s["ik_median"] = float(np.median(ik_times))
-    plan.warnings = [w for w in plan.warnings if not w.startswith("target ")] + \
-        [f"target {name} refused: {why}" for name, why in refused]
+    plan.warnings = [w for w in plan.warnings if not w.startswith(("target ", "back to start "))] + \
+        [f"target {name} refused: {why}" if name != "back to start" else f"back to start refused: {why}"
+         for name, why in refused]
     if refused and config.on_failure == "raise":
-        raise SafetyError("refused " + "; ".join(f"target {name}: {why}" for name, why in refused))
+        raise SafetyError("refused " + "; ".join(f"target {name}: {why}" if name != "back to start"
+                                                 else f"back to start: {why}" for name, why in refused))
     return plan
 
 

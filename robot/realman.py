@@ -3,7 +3,8 @@
 Moves are sent non-blocking and followed here by polling the controller: a blocking SDK call
 sits in C where Ctrl-C cannot reach it, while a Python loop can stop the arm on any error,
 timeout or interrupt. A motion counts as done only when the controller is idle AND the arm is
-at the commanded target; anything else stops the arm and raises `ArmError`.
+at the commanded target; anything else stops the arm and raises `ArmError`. A non-zero
+controller error code (`arm_state.err`) before a move or during one is a driver error too.
 
 The driver connects only to the address in the URI (`realman://HOST:PORT`) and checks that the
 controller's DH table matches the kinematic model the plan was computed with.
@@ -185,6 +186,15 @@ class RealmanArm:
                 errs.append(-1)
         return ArmState(joints_rad=q, T_base_flange=T_base_tool @ inv_T(self._T_flange_tool), error_codes=errs)
 
+    def _checked_state(self, what: str) -> ArmState:
+        """`state()`, stopping the arm and raising when the controller reports a non-zero error code."""
+        st = self.state()
+        bad = [c for c in st.error_codes if c != 0]
+        if bad:
+            raise self._fail(what, detail="the controller reported error code(s) "
+                             + ", ".join(f"{c} (0x{c & 0xFFFFFFFF:X})" for c in bad))
+        return st
+
     @staticmethod
     def _v_percent(speed_frac: float) -> int:
         if not np.isfinite(speed_frac) or speed_frac <= 0:
@@ -198,7 +208,7 @@ class RealmanArm:
         if not self.model.within_limits(q):
             raise ArmError(f"move_joints: target {np.degrees(q).round(2).tolist()} deg is outside the joint limits")
         v = self._v_percent(speed_frac)
-        q_now = self.state().joints_rad
+        q_now = self._checked_state("movej").joints_rad
         ret = self._arm.rm_movej(np.degrees(q).tolist(), v, 0, 0, 0)
         if ret != 0:
             raise self._fail("movej", ret)
@@ -211,7 +221,7 @@ class RealmanArm:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ArmError("move_linear: expected a finite 4x4 pose")
         v = self._v_percent(speed_frac)
-        T_now = self.state().T_base_flange @ self._T_flange_tool
+        T_now = self._checked_state("movel").T_base_flange @ self._T_flange_tool
         ret = self._arm.rm_movel(T_to_pose6(T).tolist(), v, 0, 0, 0)
         if ret != 0:
             raise self._fail("movel", ret)
@@ -233,7 +243,7 @@ class RealmanArm:
             while True:
                 # The state query first: its timeout is the short global one, so a lost link shows
                 # within one timeout (the trajectory query waits about a second on its own).
-                self.state()
+                self._checked_state(what)
                 traj = self._arm.rm_get_arm_current_trajectory()
                 ret = traj.get("return_code", -3)
                 if ret != 0:
@@ -241,7 +251,7 @@ class RealmanArm:
                 if traj.get("trajectory_type", 0) != 0:
                     seen_moving = True
                 else:
-                    st = self.state()   # read after the controller said idle
+                    st = self._checked_state(what)   # read after the controller said idle
                     if arrived(st):
                         return
                     # A controller may report idle for a moment before the trajectory starts.

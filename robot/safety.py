@@ -6,6 +6,20 @@ probe and flange position the motion reaches, joint-limit margins of every waypo
 speeds: joint moves at most `max_speed_frac`, the moves next to the skin at
 most `near_patient_speed_frac` (the descent, contact and retreat) and the joint move into the
 approach pose at most `approach_speed_frac`. `check_plan` raises `SafetyError` listing every failed gate.
+
+Every pose the arm is commanded to is re-derived from the checked joints: the contact and the
+approach poses in the file must equal forward kinematics of `joints_rad` / `approach_joints_rad`
+through the plan's probe tool (`pose_tol_m`, `pose_tol_rad`), the approach must be the contact
+moved back along the probe axis by a stand-off in [`min_standoff_m`, `max_standoff_m`], the
+probe axis must lie along the inward normal, and the last transit waypoint must be the approach
+joints, so the only way onto the skin is the capped straight descent. `motion.motion_steps`
+then commands the FK poses, never the file's copies.
+
+Uncertainty figures are re-checked, not trusted: a plan whose registration did not converge is
+refused; each target's 95 % radius is gated on the larger of its own covariance and
+`cov_T_base_ct` propagated to its CT point (what `ugrt localize` adds the CT picking error to),
+and a target covariance smaller than that propagated part (by more than
+`max_cov_inconsistency` in variance, in some direction) is refused as inconsistent.
 """
 
 from __future__ import annotations
@@ -17,6 +31,7 @@ import numpy as np
 from .errors import SafetyError
 from .kinematics import arm_model, fk
 from .plan import Plan
+from .transforms import inv_T, rotation_angle, skew
 
 CHI2_3DOF_95 = 7.814727903251178     # chi-square quantile, 3 degrees of freedom, 0.95
 
@@ -34,11 +49,100 @@ class SafetyGates:
     approach_speed_frac: float = 0.10     # the joint move into the approach pose (30 mm above the skin)
     near_patient_speed_frac: float = 0.05  # approach descent, contact, retreat
     allow_refused_targets: bool = False   # move through the planned ones, skipping refused ones
+    pose_tol_m: float = 0.5e-3            # file poses vs FK of the file's joints
+    pose_tol_rad: float = float(np.radians(0.1))
+    transit_tol_rad: float = 1e-6         # the last transit waypoint vs the approach joints
+    min_standoff_m: float = 0.010         # approach pose back along the probe axis from the contact
+    max_standoff_m: float = 0.060
+    max_axis_error_rad: float = float(np.radians(1.0))   # probe axis vs the inward normal at contact
+    max_cov_inconsistency: float = 1.5    # propagated cov_T_base_ct / a target's cov_m2, in variance
+    cov_floor_m2: float = 1e-5 ** 2       # 10 um: below it covariances are not compared
 
 
 def radius95_m(cov_m2: np.ndarray) -> float:
     """Largest semi-axis of the 95 % confidence ellipsoid of a 3-D Gaussian."""
     return float(np.sqrt(CHI2_3DOF_95 * max(np.linalg.eigvalsh(np.asarray(cov_m2, dtype=float)).max(), 0.0)))
+
+
+def propagated_cov_m2(T_base_ct: np.ndarray, cov_T_base_ct: np.ndarray, p_ct: np.ndarray) -> np.ndarray:
+    """cov_T_base_ct (6x6 tangent [rot, trans], GTSAM convention) propagated to the point p_ct:
+    `J Sigma J^T` with `J = R [-skew(p_ct), I]`, as `localize.uncertainty.propagate_point` does."""
+    R = np.asarray(T_base_ct, dtype=float)[:3, :3]
+    J = R @ np.hstack([-skew(np.asarray(p_ct, dtype=float)), np.eye(3)])
+    C = J @ np.asarray(cov_T_base_ct, dtype=float) @ J.T
+    return 0.5 * (C + C.T)
+
+
+def cov_excess(C_part: np.ndarray, C_total: np.ndarray, floor_m2: float = 0.0) -> tuple[float, np.ndarray]:
+    """Largest ratio u' C_part u / u' (C_total + floor I) u over unit directions u, and that u."""
+    w, V = np.linalg.eigh(np.asarray(C_total, dtype=float) + floor_m2 * np.eye(3))
+    if w.min() <= 0:
+        return (np.inf if np.abs(C_part).max() > 0 else 0.0), V[:, 0]
+    S = V / np.sqrt(w)                              # whitening: S' C_total S = I
+    r, U = np.linalg.eigh(S.T @ np.asarray(C_part, dtype=float) @ S)
+    u = S @ U[:, -1]
+    return float(r[-1]), u / max(np.linalg.norm(u), 1e-300)
+
+
+def _pose_gap(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(rotation_angle(T_a[:3, :3].T @ T_b[:3, :3]))
+
+
+def _target_ct_point(plan: Plan, t) -> np.ndarray:
+    """The target's CT point: its `ct_m` when the file has a valid one, else base_m mapped back."""
+    c = t.extra.get("ct_m")
+    try:
+        p = np.asarray(c, dtype=float).reshape(3)
+        if np.all(np.isfinite(p)):
+            return p
+    except (TypeError, ValueError):
+        pass
+    return (inv_T(plan.T_base_ct) @ np.append(t.base_m, 1.0))[:3]
+
+
+def _geometry_fails(plan: Plan, model, t, g: SafetyGates) -> list[str]:
+    """The commanded poses of a target against the checked joints (see the module docstring)."""
+    fails: list[str] = []
+    pre = f"target {t.name}"
+    if t.T_base_probe is None or t.approach_T_base_probe is None:
+        missing = [k for k, v in (("T_base_probe", t.T_base_probe), ("approach_T_base_probe",
+                                                                    t.approach_T_base_probe)) if v is None]
+        fails.append(f"{pre}: {', '.join(missing)} missing")
+        return fails
+    if t.joints_rad is None or t.approach_joints_rad is None:
+        return fails                                      # named by the waypoint loop
+    T_c = fk(model, t.joints_rad, plan.T_flange_probe)
+    T_a = fk(model, t.approach_joints_rad, plan.T_flange_probe)
+    for field, T_file, T_fk, src in (("T_base_probe", t.T_base_probe, T_c, "joints_rad"),
+                                     ("approach_T_base_probe", t.approach_T_base_probe, T_a, "approach_joints_rad")):
+        dp, dr = _pose_gap(T_file, T_fk)
+        if not (dp <= g.pose_tol_m and dr <= g.pose_tol_rad):
+            fails.append(f"{pre}: {field} is {dp * 1e3:.2f} mm / {np.degrees(dr):.2f} deg from FK({src}) through "
+                         f"the probe tool (tolerance {g.pose_tol_m * 1e3:.1f} mm / {np.degrees(g.pose_tol_rad):.1f} deg)")
+    # the approach: the contact moved back along the probe axis (+z into the body) by the stand-off
+    z = T_c[:3, 2]
+    d = T_c[:3, 3] - T_a[:3, 3]
+    standoff = float(d @ z)
+    lateral = float(np.linalg.norm(d - standoff * z))
+    dr = float(rotation_angle(T_c[:3, :3].T @ T_a[:3, :3]))
+    if not (g.min_standoff_m <= standoff <= g.max_standoff_m):
+        fails.append(f"{pre}: approach_joints_rad put the probe {standoff * 1e3:.1f} mm back along its axis from "
+                     f"the contact; the stand-off must be {g.min_standoff_m * 1e3:.0f}-{g.max_standoff_m * 1e3:.0f} mm")
+    if not (lateral <= g.pose_tol_m and dr <= g.pose_tol_rad):
+        fails.append(f"{pre}: approach_joints_rad is not on the probe axis above the contact "
+                     f"({lateral * 1e3:.2f} mm sideways, {np.degrees(dr):.2f} deg turned)")
+    axis_err = float(np.arccos(np.clip(-(z @ t.normal_base), -1.0, 1.0)))
+    if not axis_err <= g.max_axis_error_rad:
+        fails.append(f"{pre}: joints_rad put the probe axis {np.degrees(axis_err):.2f} deg off the inward normal "
+                     f"(at most {np.degrees(g.max_axis_error_rad):.1f} deg)")
+    # the only way onto the skin is the capped straight descent from the approach pose
+    if not t.transit_joints_rad:
+        fails.append(f"{pre}: transit_joints_rad is empty (its last waypoint must be the approach joints)")
+    elif t.transit_joints_rad[-1] is None or not (
+            np.max(np.abs(np.asarray(t.transit_joints_rad[-1]) - t.approach_joints_rad)) <= g.transit_tol_rad):
+        fails.append(f"{pre}: transit_joints_rad[{len(t.transit_joints_rad) - 1}] (the last transit) is not "
+                     "approach_joints_rad: the joint move must end at the approach pose, never nearer the skin")
+    return fails
 
 
 def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
@@ -51,6 +155,9 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
         fails.append(f"registration fitness {reg.fitness:.2f} < {g.min_registration_fitness:.2f}")
     if not (reg.rmse_m <= g.max_registration_rmse_m):
         fails.append(f"registration RMSE {reg.rmse_m * 1e3:.2f} mm > {g.max_registration_rmse_m * 1e3:.2f} mm")
+    conv = plan.extra.get("registration_converged", True)
+    if conv is not True:
+        fails.append(f"registration did not converge (registration_converged = {conv!r})")
     try:
         model = arm_model(plan.robot)
     except ValueError as e:
@@ -66,10 +173,18 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
     if not planned and plan.targets:
         fails.append("no target is planned: run `ugrt plan` first")
     for t in planned:
-        r95 = radius95_m(t.cov_m2)
-        if r95 > g.max_target_radius95_m:
-            fails.append(f"target {t.name}: 95 % uncertainty radius {r95 * 1e3:.2f} mm > "
+        C_reg = propagated_cov_m2(plan.T_base_ct, plan.cov_T_base_ct, _target_ct_point(plan, t))
+        r95_file, r95_reg = radius95_m(t.cov_m2), radius95_m(C_reg)
+        r95 = max(r95_file, r95_reg)
+        if not r95 <= g.max_target_radius95_m:
+            src = "its cov_m2" if r95_file >= r95_reg else "cov_T_base_ct propagated to it"
+            fails.append(f"target {t.name}: 95 % uncertainty radius {r95 * 1e3:.2f} mm ({src}) > "
                          f"{g.max_target_radius95_m * 1e3:.2f} mm")
+        ratio, u = cov_excess(C_reg, t.cov_m2, g.cov_floor_m2)
+        if not ratio <= g.max_cov_inconsistency:
+            fails.append(f"target {t.name}: cov_m2 is inconsistent with cov_T_base_ct: the registration's "
+                         f"share alone is {ratio:.3g} x the file's variance along {np.round(u, 2).tolist()} "
+                         f"(at most {g.max_cov_inconsistency:g})")
         for label, c in (("clearance", t.min_clearance_m), ("descent clearance", t.descent_min_clearance_m)):
             if c is None or not (c >= g.min_clearance_m - 1e-6):
                 fails.append(f"target {t.name}: {label} "
@@ -88,12 +203,17 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
                 if np.any(p < g.workspace_lo_m) or np.any(p > g.workspace_hi_m):
                     fails.append(f"target {t.name}: {label} {what} at {np.round(p, 3).tolist()} m "
                                  "outside the workspace box")
+        fails.extend(_geometry_fails(plan, model, t, g))
         if t.joints_rad is not None and t.T_base_probe is not None:
             tip = fk(model, t.joints_rad, plan.T_flange_probe)[:3, 3]
             if np.linalg.norm(tip - t.base_m) > 1e-3:
                 fails.append(f"target {t.name}: contact joints put the tip "
                              f"{np.linalg.norm(tip - t.base_m) * 1e3:.1f} mm from the target")
         notes.append(f"target {t.name}: r95 {r95 * 1e3:.2f} mm, clearance {t.min_clearance_m * 1e3:.1f} mm")
+    rc = plan.extra.get("return_min_clearance_m")
+    if rc is not None and not (isinstance(rc, (int, float)) and rc >= g.min_clearance_m - 1e-6):
+        fails.append(f"the joint move back to the start configuration: clearance {rc!r} m < "
+                     f"{g.min_clearance_m * 1e3:.0f} mm")
     if not 0 < g.near_patient_speed_frac <= g.approach_speed_frac <= g.max_speed_frac <= 1:
         fails.append("speed caps: need 0 < near-patient <= approach <= max speed <= 1")
     if fails:

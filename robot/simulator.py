@@ -45,6 +45,9 @@ class SimFaults:
     - delay_s / delay_on: reply latency for the listed commands (all when delay_on is empty)
     - stop_after_s: the controller halts every move this long after it starts (an e-stop or a
       protective stop), leaving the arm short of its target; the completion push says false
+    - error_codes / error_after_s: the state's `arm_state.err` reports these codes (instead of
+      [0]); always, or from `error_after_s` after the first move starts on (the motion itself
+      goes on: the driver must stop it)
     """
 
     drop_on: set[str] = field(default_factory=set)
@@ -53,6 +56,8 @@ class SimFaults:
     delay_s: float = 0.0
     delay_on: set[str] = field(default_factory=set)
     stop_after_s: float | None = None
+    error_codes: list[int] = field(default_factory=list)
+    error_after_s: float | None = None
 
 
 @dataclass
@@ -124,6 +129,7 @@ class ArmSimulator:
         self.faults = faults or SimFaults()
         self._q = np.array(q0_rad if q0_rad is not None else DEFAULT_HOME_RAD, dtype=float)
         self._traj: _Trajectory | None = None
+        self._error_at: float | None = None   # when the `error_codes` fault starts to show
         self._lock = threading.RLock()
         self._tools: dict[str, np.ndarray] = {"Arm_Tip": np.eye(4)}
         self._payloads: dict[str, float] = {"Arm_Tip": 0.0}
@@ -291,6 +297,8 @@ class ArmSimulator:
         now = time.monotonic()
         self._q = self._current_q(now)
         halt = now + self.faults.stop_after_s * self.time_scale if self.faults.stop_after_s is not None else None
+        if self.faults.error_after_s is not None and self._error_at is None:
+            self._error_at = now + self.faults.error_after_s * self.time_scale
         self._traj = _Trajectory(kind, Q, s_knots, now, duration * self.time_scale, conn, halt)
 
     def _halt(self) -> _Trajectory | None:
@@ -440,8 +448,12 @@ class ArmSimulator:
             q = self.joints_rad
             with self._lock:
                 pose = self._tool_pose_wire(q)
+            f = self.faults
+            show = bool(f.error_codes) and (f.error_after_s is None or (
+                self._error_at is not None and time.monotonic() >= self._error_at))
             return {"state": "current_arm_state",
-                    "arm_state": {"joint": self._joints_wire(q), "pose": pose, "err": [0]}}
+                    "arm_state": {"joint": self._joints_wire(q), "pose": pose,
+                                  "err": [int(c) for c in f.error_codes] if show else [0]}}
         if name == "get_joint_degree":
             return {"state": "joint_degree", "joint": self._joints_wire(self.joints_rad)}
         if name in ("movej", "movel", "movej_p"):

@@ -196,3 +196,119 @@ print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+# ---- the safety gates re-derive what the arm is commanded to, and re-check the file's figures ----
+
+def _gate_plan():
+    from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor
+    targets = []
+    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
+        p, n = BODY.surface(phi, y)
+        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * 0.3e-3 ** 2, n, region=i + 1))
+    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
+                targets, RegistrationQuality(0.92, 0.0008), extra={"registration_converged": True})
+
+
+@pytest.fixture(scope="module")
+def gate_plan():
+    from ugrt.robot.planner import PlannerConfig, plan_targets
+    return plan_targets(_gate_plan(), BODY.scene(), PlannerConfig())
+
+
+def _deeper(T, m):
+    T = np.array(T)
+    T[:3, 3] += m * T[:3, 2]         # +z of the probe: into the body
+    return T
+
+
+def _no_standoff(t):
+    t.approach_joints_rad = t.joints_rad.copy()
+    t.approach_T_base_probe = t.T_base_probe.copy()
+    t.transit_joints_rad[-1] = t.joints_rad.copy()
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda t: setattr(t, "T_base_probe", _deeper(t.T_base_probe, 0.040)),
+     r"target R1-1: T_base_probe is 40.00 mm / 0.00 deg from FK\(joints_rad\)"),
+    (lambda t: setattr(t, "approach_T_base_probe", _deeper(t.T_base_probe, 0.060)),
+     r"target R1-1: approach_T_base_probe is 90.00 mm / 0.00 deg from FK\(approach_joints_rad\)"),
+    (lambda t: t.transit_joints_rad.__setitem__(-1, t.joints_rad.copy()),
+     r"target R1-1: transit_joints_rad\[0\] \(the last transit\) is not approach_joints_rad"),
+    (lambda t: setattr(t, "transit_joints_rad", []), r"target R1-1: transit_joints_rad is empty"),
+    (_no_standoff, r"target R1-1: approach_joints_rad put the probe 0.0 mm back .* stand-off must be 10-60 mm"),
+])
+def test_gates_refuse_commanded_poses_the_checked_joints_do_not_give(gate_plan, edit, match):
+    import copy
+    from ugrt.robot.errors import SafetyError
+    from ugrt.robot.safety import check_plan
+    assert len(check_plan(gate_plan)) == 2
+    bad = copy.deepcopy(gate_plan)
+    edit(bad.targets[0])
+    with pytest.raises(SafetyError, match=match):
+        check_plan(bad)
+
+
+def test_a_tampered_contact_pose_moves_nothing(gate_plan):
+    """QA's finding: T_base_probe 40 mm deeper drove the simulated probe 40 mm into the patient."""
+    import copy
+    pytest.importorskip("Robotic_Arm.rm_robot_interface")
+    from ugrt.robot.errors import SafetyError
+    from ugrt.robot.kinematics import fk
+    from ugrt.robot.motion import execute_plan, motion_steps
+    from ugrt.robot.realman import RealmanArm
+    from ugrt.robot.simulator import ArmSimulator
+    # the straight moves go to FK of the checked joints, not to the file's copies
+    for s, t in zip([s for s in motion_steps(gate_plan) if s.what == "descent to contact"], gate_plan.targets):
+        assert np.allclose(s.T_base_probe, fk(RM65_6F, t.joints_rad, gate_plan.T_flange_probe), atol=1e-12)
+    bad = copy.deepcopy(gate_plan)
+    bad.targets[0].T_base_probe = _deeper(bad.targets[0].T_base_probe, 0.040)
+    with ArmSimulator(time_scale=0.05) as sim:
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            with pytest.raises(SafetyError, match="T_base_probe is 40.00 mm"):
+                execute_plan(bad, arm, execute=True, out=lambda s: None)
+        assert not any(m["command"].startswith("move") for m in sim.log)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda p: p.extra.update(registration_converged=False), r"registration did not converge"),
+    (lambda p: setattr(p, "cov_T_base_ct", np.eye(6) * 0.1 ** 2),
+     r"target R1-1: 95 % uncertainty radius \d+\.\d+ mm \(cov_T_base_ct propagated to it\) > 2.00 mm"),
+    (lambda p: setattr(p.targets[1], "cov_m2", np.eye(3) * 1e-12),
+     r"target R2-1: cov_m2 is inconsistent with cov_T_base_ct"),
+])
+def test_gates_recheck_the_registration_figures(gate_plan, edit, match):
+    import copy
+    from ugrt.robot.errors import SafetyError
+    from ugrt.robot.safety import check_plan
+    bad = copy.deepcopy(gate_plan)
+    edit(bad)
+    with pytest.raises(SafetyError, match=match):
+        check_plan(bad)
+
+
+def test_propagated_covariance_matches_the_localisation():
+    from ugrt.localize.uncertainty import propagate_point
+    from ugrt.robot.safety import cov_excess, propagated_cov_m2
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6)) * 1e-4
+    cov = A @ A.T
+    from ugrt.robot.transforms import make_T, rot_z
+    T = make_T(rot_z(0.7), [0.3, -0.1, 0.05])
+    p = np.array([0.02, -0.1, 0.06])
+    assert np.allclose(propagated_cov_m2(T, cov, p), propagate_point(T, cov, p)[1], rtol=1e-12, atol=1e-20)
+    C = propagate_point(T, cov, p, np.eye(3) * 1e-8)[1]           # what `ugrt localize` writes
+    assert cov_excess(propagated_cov_m2(T, cov, p), C)[0] <= 1.0 + 1e-9
+    P = propagated_cov_m2(T, cov, p)
+    assert cov_excess(P, P / 3)[0] == pytest.approx(3.0)
+
+
+def test_the_move_back_to_start_is_planned_and_gated(gate_plan):
+    import copy
+    from ugrt.robot.errors import SafetyError
+    from ugrt.robot.safety import check_plan
+    assert gate_plan.extra["return_min_clearance_m"] >= 0.020       # measured by plan_targets
+    bad = copy.deepcopy(gate_plan)
+    bad.extra["return_min_clearance_m"] = 0.005
+    with pytest.raises(SafetyError, match="the joint move back to the start configuration: clearance 0.005 m"):
+        check_plan(bad)

@@ -137,6 +137,62 @@ def test_execute_stops_the_arm_on_any_fault(planned, fault):
         assert not _tip_reached(sim, planned)
 
 
+def test_execute_stops_on_a_controller_error_code_while_moving(planned):
+    with ArmSimulator(time_scale=0.2) as sim:
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            def out(line):     # the controller reports an error once the descent has started
+                if line.startswith("[2/"):
+                    sim.faults.error_codes, sim.faults.error_after_s = [0x5001], 0.0
+            with pytest.raises(ArmError, match=r"motion 2/.*descent to contact.*error code\(s\) 20481 \(0x5001\)"):
+                execute_plan(planned, arm, execute=True, out=out)
+        assert sim.stops >= 1 and not sim.moving
+        assert [k for k, _ in sim.completed] == ["movej"]          # the descent was cut short
+        assert not _tip_reached(sim, planned)
+
+
+def test_execute_refuses_a_controller_reporting_an_error(planned):
+    with ArmSimulator(time_scale=0.05) as sim:
+        sim.faults.error_codes = [5]
+        with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+            assert arm.state().error_codes == [5]
+            with pytest.raises(SafetyError, match=r"controller reports error code\(s\) 5 \(0x5\)"):
+                execute_plan(planned, arm, execute=True, out=lambda s: None)
+            sim.faults.error_codes = []
+            assert arm.state().error_codes == [0]                    # idle and fine: [0]
+        assert not any(m["command"].startswith("move") for m in sim.log)
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_execute_stops_the_arm_on_sigterm_and_sighup(planned, signame):
+    import os
+    import signal
+    import threading
+    import time
+    sig = getattr(signal, signame)
+    seen = []
+
+    def sentinel(signum, frame):      # the test's own handler: must be back in place afterwards
+        seen.append(signum)
+    previous = signal.signal(sig, sentinel)
+    try:
+        with ArmSimulator(time_scale=0.5) as sim:
+            with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
+                def kill_when_moving():
+                    t_end = time.monotonic() + 10
+                    while not sim.moving and time.monotonic() < t_end:
+                        time.sleep(0.005)
+                    os.kill(os.getpid(), sig)
+                th = threading.Thread(target=kill_when_moving, daemon=True)
+                th.start()
+                with pytest.raises(ArmError, match=f"interrupted \\({signame}\\) during motion 1/"):
+                    execute_plan(planned, arm, execute=True, out=lambda s: None)
+                th.join()
+            assert sim.stops >= 1 and not sim.moving and not sim.completed
+        assert signal.getsignal(sig) is sentinel and not seen
+    finally:
+        signal.signal(sig, previous)
+
+
 def test_execute_refuses_an_arm_away_from_the_start(planned):
     with ArmSimulator(q0_rad=planned.start_joints_rad + np.radians([5, 0, 0, 0, 0, 0]), time_scale=0.05) as sim:
         with RealmanArm.connect(sim.uri, timeout_s=0.5) as arm:
