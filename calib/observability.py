@@ -48,7 +48,8 @@ def check_observability(T_base_flange: list[np.ndarray], config: ObservabilityCo
     cfg = config or ObservabilityConfig()
     n = len(T_base_flange)
     i, j = np.triu_indices(n, 1)
-    R = np.asarray(T_base_flange, float)[:, :3, :3]
+    # reshape, not [:, :3, :3]: an empty station list is reported as too few stations below
+    R = np.asarray(T_base_flange, float).reshape(n, 4, 4)[:, :3, :3]
     rel = np.einsum("nji,njk->nik", R[i], R[j])   # R_i^T R_j for every pair
     rv = Rotation.from_matrix(rel).as_rotvec() if len(i) else np.zeros((0, 3))
     angles = np.linalg.norm(rv, axis=1)

@@ -50,6 +50,10 @@ class CalibConfig:
     encoder_sigma_rad: float = ENCODER_SIGMA_RAD   # a-priori joint noise; the graph rescales it from the data
     intrinsics_refinement: str = "auto"   # "auto" (a residual test), or "config" (graph.refine_intrinsics decides)
     intrinsics_min_variance_gain: float = 0.05
+    # Final reprojection RMS: a D435i on the phantom gives 0.05-0.1 px, a real camera a few tenths;
+    # a wrong mount or wrong intrinsics gives tens of pixels. Above max_rms_px no result is written.
+    warn_rms_px: float = 1.0
+    max_rms_px: float = 3.0
 
 
 @dataclass
@@ -127,15 +131,26 @@ def flange_prior_cov(model, joints_rad: np.ndarray, T_base_flange: np.ndarray, c
 
 
 def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings: list[str]) -> tuple[list[Detection], dict[int, np.ndarray]]:
+    from ..datasets.phantom_check import check_image_size
+
     intr = session.intrinsics.color
+    ip = session.root / "camera" / "intrinsics.json"
     dets, images_ok = [], {}
     for st in session.stations:
         frames = []
         for rel in st.colors:
             try:
-                d = detect(target, session.load_color(rel), st.id, rel, intr.K, intr.coeffs, cfg.detection)
-            except FormatError as e:
-                d = Detection(st.id, rel, reason=str(e))
+                img = session.load_color(rel)
+            except FormatError as e:   # unreadable: skipped with a warning, like a frame without a board
+                img, d = None, Detection(st.id, rel, reason=str(e))
+            if img is not None:
+                # Another size than the intrinsics say: the images and intrinsics.json come from
+                # different streams or resolutions, and every pixel would be projected wrongly.
+                check_image_size(img, session.path(rel), (intr.width, intr.height), ip)
+                try:
+                    d = detect(target, img, st.id, rel, intr.K, intr.coeffs, cfg.detection)
+                except FormatError as e:
+                    d = Detection(st.id, rel, reason=str(e))
             if not d.accepted and len(st.colors) > 1:
                 warnings.append(f"station {st.id} ({rel}): frame skipped, {d.reason}")
             frames.append(d)
@@ -310,6 +325,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
         cal.rms_px = chain_rms_px(mount, X, W, obs, k)
     cal.per_station = per_station
     cal.stations_used = [o.station_id for o in obs]
+    _check_rms(cal.rms_px, cal.method, mount, rows, cfg, warnings)
     run = CalibrationRun(cal, cg, sol, rows, observations=obs, observability=obs_rep, warnings=warnings)
     cov = None
     if sol is not None:
@@ -387,6 +403,27 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     run.timing_s["solve"] = t_solve
     run.timing_s["solve_cpu"] = c_solve
     return run
+
+
+_RMS_CAUSES = ("a wrong --mount (eye-in-hand vs eye-to-hand), wrong camera intrinsics, or a calib/board.json "
+               "that does not match the printed board (squares, square_m, marker_m, dictionary)")
+
+
+def _check_rms(rms: float, method: str, mount: str, rows: list[MethodRow], cfg: CalibConfig, warnings: list[str]) -> None:
+    """Refuse a calibration whose corners the solution does not explain; warn when it does so poorly.
+
+    Only the result's own RMS decides: under `--method all` a classical baseline may fit badly
+    (it is a row of the comparison table, not the result).
+    """
+    if not np.isfinite(rms) or rms > cfg.max_rms_px:
+        others = "; ".join(f"{r.method} {r.rms_px:.2f} px" for r in rows if r.method != method and np.isfinite(r.rms_px))
+        raise DegenerateError(f"calibration refused: the {method} solution ({mount}) leaves a reprojection RMS of "
+                              f"{rms:.2f} px, above the {cfg.max_rms_px:g} px limit (a good calibration gives "
+                              f"0.05-0.5 px). Likely causes: {_RMS_CAUSES}"
+                              + (f". Other methods on the same stations: {others}" if others else ""))
+    if rms > cfg.warn_rms_px:
+        warnings.append(f"reprojection RMS {rms:.2f} px is high (a good calibration gives 0.05-0.5 px): check for "
+                        + _RMS_CAUSES)
 
 
 def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand",

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.io import FormatError, as_pose, read_json
+from ..datasets.session import MOUNTS
 from ..robot.transforms import quat_xyzw_to_T
 from .observations import StationObservation
 
@@ -35,15 +36,40 @@ class PosePair:
 
 
 def _pose(value, path: Path, field: str) -> np.ndarray:
-    a = np.asarray(value, dtype=float) if not isinstance(value, dict) else None
-    if a is None:
-        raise FormatError(path, field, "expected a 4x4 list or [x, y, z, qx, qy, qz, qw]")
+    expected = "expected a 4x4 list of numbers or [x, y, z, qx, qy, qz, qw]"
+    if isinstance(value, (dict, str)):
+        raise FormatError(path, field, f"{expected}, got {value!r}")
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):   # strings or ragged rows
+        raise FormatError(path, field, f"{expected}, got rows of different lengths or non-numbers") from None
     if a.shape == (7,):
+        if not np.all(np.isfinite(a)):   # named as such: a NaN would otherwise read as a norm of 1
+            raise FormatError(path, field, f"contains NaN or infinity: {a.tolist()}")
         q = a[3:]
-        if not np.all(np.isfinite(a)) or abs(np.linalg.norm(q) - 1.0) > 1e-3:
+        if abs(np.linalg.norm(q) - 1.0) > 1e-3:
             raise FormatError(path, field, f"quaternion [qx, qy, qz, qw] must have unit norm, got {np.linalg.norm(q):.4f}")
         return quat_xyzw_to_T(q / np.linalg.norm(q), a[:3])
-    return as_pose(value, path, field)
+    if a.ndim == 1:
+        raise FormatError(path, field, f"{expected}, got {a.size} numbers")
+    return as_pose(a.tolist(), path, field)
+
+
+def _station_id(value, path: Path, field: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+        raise FormatError(path, field, f"expected a whole number, got {value!r}")
+    return int(value)
+
+
+def _check_pairs(pairs: list[PosePair], path: Path) -> list[PosePair]:
+    if not pairs:
+        raise FormatError(path, "pairs", "expected at least one pair of T_base_flange and T_cam_board, got none")
+    seen: set[int] = set()
+    for p in pairs:
+        if p.id in seen:   # each id is a station of the graph: two with one id cannot both be solved
+            raise FormatError(path, "id", f"station id {p.id} appears more than once; ids must be unique")
+        seen.add(p.id)
+    return pairs
 
 
 def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
@@ -54,7 +80,7 @@ def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
     suffix = path.suffix.lower()
     mount = None
     if suffix == ".csv":
-        return _read_csv(path), None
+        return _check_pairs(_read_csv(path), path), None
     if suffix in (".yaml", ".yml"):
         import yaml
         try:
@@ -67,20 +93,22 @@ def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
         raise FormatError(path, None, "expected a .json, .yaml/.yml or .csv pose file")
     if isinstance(d, dict):
         mount = d.get("mount")
+        if mount is not None and mount not in MOUNTS:
+            raise FormatError(path, "mount", f"expected one of {MOUNTS}, got {mount!r}")
         rows = d.get("pairs")
         if rows is None:
             raise FormatError(path, "pairs", "missing: expected a list of {T_base_flange, T_cam_board}")
     else:
         rows = d
     if not isinstance(rows, list):
-        raise FormatError(path, "pairs", "expected a list")
+        raise FormatError(path, "pairs", f"expected a list of {{T_base_flange, T_cam_board}}, got {type(rows).__name__}")
     pairs = []
     for i, r in enumerate(rows):
         if not isinstance(r, dict) or "T_base_flange" not in r or "T_cam_board" not in r:
             raise FormatError(path, f"pairs[{i}]", "expected an object with T_base_flange and T_cam_board")
-        pairs.append(PosePair(int(r.get("id", i)), _pose(r["T_base_flange"], path, f"pairs[{i}].T_base_flange"),
+        pairs.append(PosePair(_station_id(r.get("id", i), path, f"pairs[{i}].id"), _pose(r["T_base_flange"], path, f"pairs[{i}].T_base_flange"),
                               _pose(r["T_cam_board"], path, f"pairs[{i}].T_cam_board")))
-    return pairs, mount
+    return _check_pairs(pairs, path), mount
 
 
 def _read_csv(path: Path) -> list[PosePair]:
@@ -105,7 +133,7 @@ def _read_csv(path: Path) -> list[PosePair]:
             raise FormatError(path, f"line {n}", "expected numbers only") from None
         if vals.size != len(header):
             raise FormatError(path, f"line {n}", f"expected {len(header)} values, got {vals.size}")
-        sid = int(vals[0]) if has_id else n - 2
+        sid = _station_id(vals[0], path, f"line {n} id") if has_id else n - 2
         v = vals[1:] if has_id else vals
         if len(cols) == 14:
             A, B = _pose(v[:7], path, f"line {n} bf"), _pose(v[7:], path, f"line {n} cb")

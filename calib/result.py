@@ -64,11 +64,22 @@ def write_calibration(path: Path | str, cal: Calibration) -> Path:
 def _cov(value: Any, path: Path, field_name: str) -> np.ndarray | None:
     if value is None:
         return None
-    C = np.asarray(value, dtype=float)
+    try:
+        C = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):   # a string, or rows of different lengths
+        got = repr(value) if isinstance(value, str) else "rows of different lengths or non-numbers"
+        raise FormatError(path, field_name, f"expected a 6x6 nested list of numbers, got {got}") from None
     if C.shape != (6, 6) or not np.all(np.isfinite(C)):
         raise FormatError(path, field_name, f"expected a finite 6x6 covariance, got shape {C.shape}")
-    if not np.allclose(C, C.T, atol=1e-12 + 1e-6 * np.abs(C).max()) or np.linalg.eigvalsh((C + C.T) / 2).min() < -1e-15:
-        raise FormatError(path, field_name, "covariance is not symmetric positive semi-definite")
+    if not np.allclose(C, C.T, atol=1e-12 + 1e-6 * np.abs(C).max()):
+        raise FormatError(path, field_name, "covariance is not symmetric")
+    # Positive definite, not only semi-definite: registration and localisation invert it (as a
+    # noise model), and a singular one fails deep in GTSAM naming neither file nor field. The
+    # tolerance is relative to the largest variance (radians^2 and metres^2 differ by orders).
+    w = np.linalg.eigvalsh((C + C.T) / 2)
+    if w.max() <= 0 or w.min() <= 1e-12 * w.max():
+        raise FormatError(path, field_name, f"expected a positive definite covariance, got eigenvalues from "
+                          f"{w.min():.3g} to {w.max():.3g} (singular or negative)")
     return C
 
 

@@ -32,21 +32,97 @@ class FormatError(UgrtError, ValueError):
         return type(self), (self.path, self.field, self.message)
 
 
+def _read_umask() -> int:
+    # os.umask can only be read by setting it: set and restore once, at import (single-threaded then)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# mkstemp creates 0600 files (mkdtemp 0700 folders); outputs get what a plain open() / mkdir
+# would give: 0666 / 0777 less the umask
+_UMASK = _read_umask()
+FILE_MODE = 0o666 & ~_UMASK
+DIR_MODE = 0o777 & ~_UMASK
+
+
+def _named(e: OSError, path: Path) -> OSError:
+    """The same OS error, naming the file the user asked for rather than our temporary."""
+    return type(e)(e.errno, e.strerror or str(e), str(path))
+
+
 def atomic_write_with(path: Path | str, writer: Callable[[Path], Any]) -> Path:
     """Let `writer` fill a temporary file (keeping the suffix, for libraries that sniff it), then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    suffix = "".join(path.suffixes) or ".tmp"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name.split('.')[0]}.tmp.", suffix=suffix)
-    os.close(fd)
+    tmp = prepare_temp(path)
     try:
-        writer(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        writer(tmp)
+        commit_temp(tmp, path)
+    except BaseException as e:
+        discard_temp(tmp)
+        if isinstance(e, OSError):
+            raise _named(e, Path(path)) from e
         raise
-    return path
+    return Path(path)
+
+
+def prepare_temp(path: Path | str) -> Path:
+    """An empty temporary sibling of `path` (same folder, same suffixes), mode as open() would give.
+
+    For outputs that must appear together: fill each temporary, then `commit_temp` them all.
+    """
+    path = Path(path)
+    for folder in (path.parent, *path.parent.parents):   # a file where a folder is due: say which
+        if folder.exists():
+            if not folder.is_dir():
+                raise NotADirectoryError(20, "is a file, not a folder", str(folder))
+            break
+    path.parent.mkdir(parents=True, exist_ok=True)   # its own errors name the folder it failed on
+    try:
+        if path.is_dir():   # refused before any work: os.replace would fail only at the end
+            raise IsADirectoryError(21, "is a directory", str(path))
+        suffix = "".join(path.suffixes) or ".tmp"
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name.split('.')[0]}.tmp.", suffix=suffix)
+    except OSError as e:
+        raise _named(e, path) from e
+    try:
+        os.fchmod(fd, FILE_MODE)
+    finally:
+        os.close(fd)
+    return Path(tmp)
+
+
+def commit_temp(tmp: Path | str, path: Path | str) -> None:
+    try:
+        os.replace(tmp, path)
+    except OSError as e:
+        raise _named(e, Path(path)) from e
+
+
+def discard_temp(tmp: Path | str) -> None:
+    try:
+        os.unlink(tmp)
+    except FileNotFoundError:
+        pass
+
+
+def atomic_write_all(writers: list[tuple[Path, Callable[[Path], Any]]]) -> list[Path]:
+    """Several outputs that belong together: every one is written to its temporary first, and
+    only when all succeeded are they renamed, so a failure leaves none of them behind."""
+    tmps: list[Path] = []
+    try:
+        for path, _ in writers:
+            tmps.append(prepare_temp(path))
+        for tmp, (path, writer) in zip(tmps, writers):
+            try:
+                writer(tmp)
+            except OSError as e:
+                raise _named(e, Path(path)) from e
+        for tmp, (path, _) in zip(tmps, writers):
+            commit_temp(tmp, path)
+    finally:
+        for tmp in tmps:   # after the renames none exist; after a failure, none may stay
+            discard_temp(tmp)
+    return [Path(p) for p, _ in writers]
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
@@ -106,8 +182,16 @@ def read_jsonl(path: Path | str) -> list[Any]:
 
 # ---- field validators: each names the file and field on failure -------------------------
 
+_JSON_TYPES = {list: "a list", str: "a string", int: "a number", float: "a number", bool: "true/false",
+               type(None): "null"}
+
+
 def get(obj: dict, key: str, path: Path, prefix: str = "") -> Any:
-    if not isinstance(obj, dict) or key not in obj:
+    if not isinstance(obj, dict):
+        # the whole file (or the enclosing field) is the wrong kind: "field 'x': missing" would mislead
+        got = _JSON_TYPES.get(type(obj), type(obj).__name__)
+        raise FormatError(path, prefix.rstrip(".") or None, f"expected a JSON object, got {got}")
+    if key not in obj:
         raise FormatError(path, prefix + key, "missing")
     return obj[key]
 

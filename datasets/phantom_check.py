@@ -22,9 +22,20 @@ from .session import read_session
 
 FK_TOLERANCE_M = 1e-3
 FK_TOLERANCE_RAD = np.radians(0.1)
+# read_session's own check (every command): far above the arm's 0.05 mm repeatability and any
+# encoder noise, so only a reading that is plainly wrong stops a calibration or a localisation
+READ_FK_TOLERANCE_M = 3e-3
+READ_FK_TOLERANCE_RAD = np.radians(0.5)
 
 
-def _check_image(path: Path, size: tuple[int, int], depth: bool) -> None:
+def check_image_size(img: np.ndarray, path: Path, size: tuple[int, int], intrinsics_path: Path | str = "intrinsics") -> None:
+    """Refuse an image whose size is not the intrinsics' width x height (they belong to another stream)."""
+    if (img.shape[1], img.shape[0]) != tuple(size):
+        raise FormatError(path, None, f"image is {img.shape[1]}x{img.shape[0]}, {intrinsics_path} says "
+                                      f"{size[0]}x{size[1]}")
+
+
+def _check_image(path: Path, size: tuple[int, int], depth: bool, intrinsics_path: Path | str = "intrinsics") -> None:
     if not path.is_file():
         raise FormatError(path, None, "image file not found")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -32,18 +43,21 @@ def _check_image(path: Path, size: tuple[int, int], depth: bool) -> None:
         raise FormatError(path, None, "not a readable image")
     if depth and (img.ndim != 2 or img.dtype != np.uint16):
         raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
-    if (img.shape[1], img.shape[0]) != size:
-        raise FormatError(path, None, f"image is {img.shape[1]}x{img.shape[0]}, intrinsics say {size[0]}x{size[1]}")
+    check_image_size(img, path, size, intrinsics_path)
 
 
-def _check_fk(robot: str, joints, T, source: Path, field: str) -> None:
+def check_fk(robot: str, joints, T, source: Path, field: str, tol_m: float = FK_TOLERANCE_M,
+             tol_rad: float = FK_TOLERANCE_RAD) -> None:
     model = MODELS.get(robot)
     if model is None or joints is None:
         return
     rot, pos = pose_error(fk(model, joints), T)
-    if pos > FK_TOLERANCE_M or rot > FK_TOLERANCE_RAD:
+    if pos > tol_m or rot > tol_rad:
         raise FormatError(source, field, f"T_base_flange differs from the forward kinematics of joints_rad by "
-                          f"{pos * 1000:.2f} mm / {np.degrees(rot):.3f} deg (units or joint order wrong?)")
+                          f"{pos * 1000:.2f} mm / {np.degrees(rot):.3f} deg, more than {tol_m * 1000:g} mm / "
+                          f"{np.degrees(tol_rad):g} deg (units or joint order wrong, or a tool frame "
+                          "set on the controller? the pose must be the flange's)")
+
 
 
 def check_session(root: Path | str) -> dict[str, object]:
@@ -57,21 +71,22 @@ def check_session(root: Path | str) -> dict[str, object]:
         dsize = size if s.intrinsics.aligned else (s.intrinsics.depth.width, s.intrinsics.depth.height)
         summary["color"] = f"{c.width}x{c.height} fx {c.fx:.1f}"
     sp = root / "calib" / "stations.jsonl"
+    ip = root / "camera" / "intrinsics.json"
     for st in s.stations:
         for c_rel in st.colors:
-            _check_image(s.path(c_rel), size, False)
+            _check_image(s.path(c_rel), size, False, ip)
         if st.depth:
-            _check_image(s.path(st.depth), dsize, True)
-        _check_fk(s.info.robot, st.joints_rad, st.T_base_flange, sp, f"stations[{st.id}].T_base_flange")
+            _check_image(s.path(st.depth), dsize, True, ip)
+        check_fk(s.info.robot, st.joints_rad, st.T_base_flange, sp, f"stations[{st.id}].T_base_flange")
     summary["stations"] = len(s.stations)
     vp = root / "scan" / "views.jsonl"
     n_frames = 0
     for v in s.views:
         for f in v.frames:
-            _check_image(s.path(f.color), size, False)
-            _check_image(s.path(f.depth), dsize, True)
+            _check_image(s.path(f.color), size, False, ip)
+            _check_image(s.path(f.depth), dsize, True, ip)
             n_frames += 1
-        _check_fk(s.info.robot, v.joints_rad, v.T_base_flange, vp, f"views[{v.id}].T_base_flange")
+        check_fk(s.info.robot, v.joints_rad, v.T_base_flange, vp, f"views[{v.id}].T_base_flange")
     summary["views"] = len(s.views)
     summary["frames"] = n_frames
     if s.ct is not None:

@@ -107,6 +107,10 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
         level, t_val = -400.0, None
     if mask.sum() < 1000:
         raise FormatError(labels_path or ct_path, None, "no body found (expected labels > 0 or HU > -400)")
+    if not field_zyx.min() < level < field_zyx.max():
+        # marching cubes needs both sides of the level: a uniform volume (all water, say) has no surface
+        raise FormatError(labels_path or ct_path, None, f"no body surface: every voxel is on one side of "
+                          f"{'label 0.5' if labels_path else f'{level:.0f} HU'} (expected a body with air around it)")
     verts, faces, _, _ = marching_cubes(field_zyx, level, spacing=tuple(grid.spacing_m[::-1]))
     p_ct = verts[:, ::-1] + grid.origin_ct_m
     # body frame: CT axes, origin at the body's centre (bounding box middle in x, z; centroid in y)

@@ -52,7 +52,33 @@ class StreamIntrinsics:
         coeffs = as_vector(d.get("coeffs", [0.0] * 5), path, prefix + "coeffs")
         if coeffs.shape[0] not in (4, 5, 8, 12, 14):
             raise FormatError(path, prefix + "coeffs", f"expected 4, 5, 8, 12 or 14 coefficients, got {coeffs.shape[0]}")
-        return cls(w, h, model=str(d.get("model", "brown_conrady")), coeffs=coeffs, **vals)
+        model = d.get("model", "brown_conrady")
+        if not isinstance(model, str):
+            raise FormatError(path, prefix + "model", f"expected a camera model name (a string), got {model!r}")
+        check_distortion_model(model, coeffs, path, prefix)
+        return cls(w, h, model=model, coeffs=coeffs, **vals)
+
+
+# Distortion models ugrt applies: OpenCV's (k1, k2, p1, p2, k3, ...), which is what RealSense calls
+# brown_conrady and ROS plumb_bob. RealSense's inverse_brown_conrady (coefficients of the
+# pixel -> ray direction) and modified_brown_conrady (tangential terms on the radially distorted
+# point) are other maps: with all-zero coefficients (the D435i's colour stream reports
+# inverse_brown_conrady with zeros) all of them are the plain pinhole, so only that case is taken.
+BROWN_CONRADY_MODELS = ("brown_conrady", "plumb_bob", "opencv")
+PINHOLE_ONLY_MODELS = ("none", "inverse_brown_conrady", "modified_brown_conrady")
+
+
+def check_distortion_model(model: str, coeffs: np.ndarray, path: Path, prefix: str) -> None:
+    if model in BROWN_CONRADY_MODELS:
+        return
+    if model in PINHOLE_ONLY_MODELS:
+        if np.any(coeffs != 0):
+            raise FormatError(path, prefix + "model", f"{model!r} with non-zero coefficients "
+                              f"{[float(c) for c in coeffs]} is a distortion model ugrt does not implement "
+                              f"(it applies {BROWN_CONRADY_MODELS}; {model!r} is accepted with zero coefficients only)")
+        return
+    raise FormatError(path, prefix + "model", f"unknown camera model {model!r}: expected one of "
+                      f"{BROWN_CONRADY_MODELS + PINHOLE_ONLY_MODELS}")
 
 
 @dataclass
@@ -71,7 +97,14 @@ class CameraIntrinsics:
         return cls(color=StreamIntrinsics.from_json(get(d, "color", path), path, "color."),
                    depth=StreamIntrinsics.from_json(get(d, "depth", path), path, "depth."),
                    T_color_depth=as_pose(d.get("T_color_depth", np.eye(4).tolist()), path, "T_color_depth", 1.0),
-                   aligned=bool(d.get("aligned", True)))
+                   aligned=_as_bool(d.get("aligned", True), path, "aligned"))
+
+
+def _as_bool(value: Any, path: Path, field_name: str) -> bool:
+    # bool("false") is True: a string here would silently mean the opposite of what it says
+    if not isinstance(value, bool):
+        raise FormatError(path, field_name, f"expected true or false (a JSON boolean), got {value!r}")
+    return value
 
 
 @dataclass
@@ -108,6 +141,13 @@ class BoardSpec:
         dictionary = str(d.get("dictionary", "DICT_5X5_100"))
         if kind == "charuco" and not hasattr(cv2.aruco, dictionary):
             raise FormatError(path, "dictionary", f"unknown ArUco dictionary {dictionary!r}")
+        if kind == "charuco":
+            # a ChArUco board puts a marker in every other square: the dictionary must hold that many
+            n_dict = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)).bytesList.shape[0]
+            n_markers = int(sq[0]) * int(sq[1]) // 2
+            if n_markers > n_dict:
+                raise FormatError(path, "squares", f"{int(sq[0])} x {int(sq[1])} squares need {n_markers} markers, "
+                                                   f"more than {dictionary}'s {n_dict}")
         sigma = d.get("print_scale_sigma")
         if sigma is not None:
             sigma = as_float(sigma, path, "print_scale_sigma", lo=1e-6, hi=0.1,
@@ -289,7 +329,8 @@ def write_depth_png(path: Path, depth_m: np.ndarray, depth_units_m: float) -> Pa
 
 # ---- reading ---------------------------------------------------------------------------
 
-def _read_pose_list(rows: list[Any], path: Path, kind: str) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
+def _read_pose_list(rows: list[Any], path: Path, kind: str,
+                    robot: str | None = None) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
     out, seen = [], set()
     for i, r in enumerate(rows):
         pre = f"{kind}[{i}]."
@@ -302,6 +343,13 @@ def _read_pose_list(rows: list[Any], path: Path, kind: str) -> list[tuple[int, n
         if joints is not None and np.any(np.abs(joints) > 2 * np.pi + 1e-6):
             raise FormatError(path, pre + "joints_rad", "values beyond 2 pi: they look like degrees where radians are due")
         T = as_pose(get(r, "T_base_flange", path, pre), path, pre + "T_base_flange")
+        if robot is not None:
+            # joints and pose that disagree far beyond the arm's 0.05 mm repeatability: one of
+            # them is wrong (units, joint order, a stale line), and nothing downstream could tell
+            from .phantom_check import READ_FK_TOLERANCE_M, READ_FK_TOLERANCE_RAD, check_fk
+
+            check_fk(robot, joints, T, path, f"{kind}[{sid}].T_base_flange",
+                     READ_FK_TOLERANCE_M, READ_FK_TOLERANCE_RAD)
         out.append((sid, joints, T, r))
     return out
 
@@ -323,7 +371,7 @@ def read_session(root: Path | str) -> Session:
         s.board = BoardSpec.from_json(read_json(bp), bp)
     sp = root / "calib" / "stations.jsonl"
     if sp.exists():
-        for sid, q, T, r in _read_pose_list(read_jsonl(sp), sp, "stations"):
+        for sid, q, T, r in _read_pose_list(read_jsonl(sp), sp, "stations", info.robot):
             colors = get(r, "color", sp, f"stations[{sid}].")
             if isinstance(colors, str):
                 colors = [colors]
@@ -340,7 +388,7 @@ def read_session(root: Path | str) -> Session:
 
     vp = root / "scan" / "views.jsonl"
     if vp.exists():
-        for vid, q, T, r in _read_pose_list(read_jsonl(vp), vp, "views"):
+        for vid, q, T, r in _read_pose_list(read_jsonl(vp), vp, "views", info.robot):
             frames_raw = get(r, "frames", vp, f"views[{vid}].")
             if not isinstance(frames_raw, list) or not frames_raw:
                 raise FormatError(vp, f"views[{vid}].frames", "expected a non-empty list of frames")
@@ -350,7 +398,8 @@ def read_session(root: Path | str) -> Session:
                 c, d = str(get(f, "color", vp, pre)), str(get(f, "depth", vp, pre))
                 resolve_inside(root, c, vp, pre + "color")
                 resolve_inside(root, d, vp, pre + "depth")
-                frames.append(ScanFrame(c, d, float(f.get("t", 0.0))))
+                frames.append(ScanFrame(c, d, as_float(f.get("t", 0.0), vp, pre + "t",
+                                                        hint=" (seconds)")))
             s.views.append(ScanView(vid, q, T, frames))
 
     s.ct = find_ct(root / "ct")

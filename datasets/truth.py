@@ -36,6 +36,7 @@ class Truth:
     depth_offset_m: float = 0.0
     noise: dict[str, Any] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)  # e.g. "T_base_cam" for eye-to-hand
+    path: Path | None = field(default=None, compare=False)  # the truth.json it was read from (for messages)
 
     def to_json(self) -> dict:
         d = {"schema": TRUTH_SCHEMA, "T_flange_cam": self.T_flange_cam, "T_base_board": self.T_base_board,
@@ -83,4 +84,5 @@ def read_truth(truth_dir: Path | str) -> Truth:
         depth_offset_m=as_float(d.get("depth_offset_m", 0.0), path, "depth_offset_m", lo=-0.1, hi=0.1),
         noise=dict(d.get("noise", {})),
         extra={k: v for k, v in d.items() if k not in known},
+        path=path,
     )

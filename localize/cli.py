@@ -1,7 +1,8 @@
 """`ugrt` entry point: every command module registers on the shared app, errors become messages.
 
 A `UgrtError` (bad input, degenerate data, a failed gate) prints one clear line and exits 2,
-with no traceback: the user must act on the message, not debug our stack.
+with no traceback: the user must act on the message, not debug our stack. So does an `OSError`
+(a missing input, an output folder that cannot be written): the path and the system's reason.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import sys
 # pay (image decoding, the CT surface). An explicit setting in the environment wins.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+from rich.markup import escape
+
 from ..robot.errors import UgrtError
 from .cli_app import app, err_console
 
@@ -29,11 +32,19 @@ for _name in COMMAND_MODULES:
             raise
 
 
+def _os_message(e: OSError) -> str:
+    where = ": ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+    reason = e.strerror or str(e)
+    return f"{where}: {reason}" if where else reason
+
+
 def main() -> None:
     try:
         app()
-    except UgrtError as e:
-        err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+    except (UgrtError, OSError) as e:
+        text = str(e) if isinstance(e, UgrtError) else _os_message(e)
+        # the message is plain text: "[qx, qy, qz, qw]" in it is not Rich markup
+        err_console.print(f"[bold red]error:[/] {escape(text)}", highlight=False, soft_wrap=True)
         sys.exit(2)
     except KeyboardInterrupt:
         err_console.print("[bold red]interrupted[/]")

@@ -18,3 +18,23 @@ app.add_typer(scan_app, name="scan")
 
 console = Console(stderr=False)
 err_console = Console(stderr=True)
+
+
+def number_option(name: str, value: float, *, positive: bool = False, nonnegative: bool = False) -> float:
+    """Refuse a NaN, infinite or out-of-range option by name: typer's min/max let NaN through
+    (every comparison with it is false), and a NaN gate or tolerance silently turns the check off."""
+    from ..datasets.io import FormatError
+
+    v = float(value)
+    kind = "positive " if positive else "non-negative " if nonnegative else ""
+    if v != v or v in (float("inf"), float("-inf")) or (positive and v <= 0) or (nonnegative and v < 0):
+        raise FormatError(name, None, f"expected a finite {kind}number, got {value}")
+    return v
+
+
+def count_option(name: str, value: int, minimum: int) -> int:
+    from ..datasets.io import FormatError
+
+    if value < minimum:
+        raise FormatError(name, None, f"expected a whole number >= {minimum}, got {value}")
+    return value

@@ -6,10 +6,12 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from ..datasets.io import FormatError
-from .cli_app import calib_app, console, err_console
+from ..datasets.io import FormatError, atomic_write_all
+from ..robot.errors import DegenerateError
+from .cli_app import calib_app, console, count_option, err_console, number_option
 
 # The calibration stack (OpenCV, GTSAM, SciPy) loads inside the commands: every `ugrt` command
 # imports this module to register its commands, and `ugrt localize` should not pay for calib's.
@@ -20,6 +22,15 @@ def _station_ids(text: str) -> set[int]:
         return {int(t) for t in text.split(",") if t.strip()}
     except ValueError:
         raise FormatError("--exclude", None, f"expected station ids separated by commas, got {text!r}") from None
+
+
+def side_files(out: Path) -> tuple[Path, Path]:
+    """The ROS YAML and the residual plot beside calibration.json: only the last suffix is
+    replaced, so `-o cal.tsai.json` gives cal.tsai.yaml and does not overwrite cal.json's cal.yaml."""
+    yaml_out, png_out = out.with_suffix(".yaml"), out.with_name(f"{out.with_suffix('').name}_residuals.png")
+    if out in (yaml_out, png_out):
+        raise FormatError("--out", None, f"expected a .json file name, got {str(out)!r} (its YAML and PNG go beside it)")
+    return yaml_out, png_out
 
 
 @calib_app.command("solve")
@@ -52,6 +63,7 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
     cfg.graph.refine_intrinsics = refine_intrinsics == "yes"
     cfg.use_depth = not no_depth
     left_out = _station_ids(exclude)
+    yaml_out, png_out = side_files(out)
     if session.is_file():
         if left_out:
             raise FormatError("--exclude", None, "leaves out stations of a session folder; edit the pose-pair file instead")
@@ -63,16 +75,22 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
         if unknown:
             raise FormatError(s.root / "calib" / "stations.jsonl", "id",
                               f"--exclude names station {', '.join(map(str, unknown))}, which the session does not have")
-        s.stations = [st for st in s.stations if st.id not in left_out]
+        kept = [st for st in s.stations if st.id not in left_out]
+        need = cfg.observability.min_stations
+        if left_out and len(kept) < need:
+            # say that the exclusions did it, not only that few stations have a usable board
+            raise DegenerateError(f"--exclude {exclude} leaves {len(kept)} of the session's {len(s.stations)} "
+                                  f"stations; a calibration needs at least {need}")
+        s.stations = kept
         with console.status("detecting boards and solving"):
             run = calibrate_session(s, method, mount, cfg)
     for w in run.warnings:
-        err_console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+        err_console.print(f"[yellow]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
     cal = run.calibration
-    write_calibration(out, cal)
-    stem = out.with_suffix("")
-    write_ros_yaml(stem.with_suffix(".yaml"), cal)
-    write_residual_png(Path(f"{stem}_residuals.png"), cal)
+    # the three files appear together or not at all: a calibration.json without its YAML would
+    # let a later run pair it with an older YAML
+    atomic_write_all([(out, lambda p: write_calibration(p, cal)), (yaml_out, lambda p: write_ros_yaml(p, cal)),
+                      (png_out, lambda p: write_residual_png(p, cal))])
     if method == "all" or len(run.methods) > 1:
         t = Table(title="hand-eye methods on the same stations")
         for c in ("method", "RMS px", "vs graph deg", "vs graph mm", "note"):
@@ -94,7 +112,7 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
         ds = cal.extra["depth_sigma"]
         console.print(f"depth scale {cal.depth_scale:.5f} +- {ds['scale']:.5f}, offset {cal.depth_offset_m * 1e3:.3f} "
                       f"+- {ds['offset_m'] * 1e3:.3f} mm")
-    console.print(f"wrote {out} ({he}), {stem.with_suffix('.yaml')}, {stem}_residuals.png")
+    console.print(f"wrote {out} ({he}), {yaml_out}, {png_out}")
 
 
 @calib_app.command("plan")
@@ -117,9 +135,15 @@ def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="
     from ..datasets.session import BoardSpec, read_session
     try:
         xyz = [float(v) for v in board_xyz.split(",")]
-        assert len(xyz) == 3
+        assert len(xyz) == 3 and all(np.isfinite(xyz))
     except (ValueError, AssertionError):
-        raise FormatError("--board", None, f"expected x,y,z in metres, got {board_xyz!r}") from None
+        raise FormatError("--board", None, f"expected x,y,z in metres (finite numbers), got {board_xyz!r}") from None
+    # bad ranges are refused here: the planner would return an empty plan (or a NaN pose) instead
+    count_option("--n", n, 1)
+    if candidates < n:
+        raise FormatError("--candidates", None, f"expected at least --n ({n}) candidate views, got {candidates}")
+    number_option("--distance", distance, positive=True)
+    number_option("--board-yaw", board_yaw_deg)
     spec, k, size = BoardSpec(), np.array([615.0, 615.0, 319.5, 239.5]), (640, 480)
     if session is not None:
         s = read_session(session)
@@ -133,8 +157,10 @@ def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="
     with console.status("searching reachable views"):
         p = plan_stations(target, k, size, X, W, config=PlanConfig(n_stations=n, n_candidates=candidates,
                                                                     distance_m=distance, seed=seed))
+    if not p.stations:   # a plan with no stations is a failure, not a file
+        raise DegenerateError("no calibration plan: " + ("; ".join(p.notes) or "no station found"))
     for note in p.notes:
-        err_console.print(f"[yellow]warning:[/] {note}")
+        err_console.print(f"[yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=True)
     atomic_write_json(out, p.to_json())
     console.print(f"{len(p.stations)} stations from {p.n_reachable} reachable candidates -> {out}")
     console.print(f"predicted T_flange_cam sigma: rot {np.round(p.sigma_rot_deg, 4)} deg, trans {np.round(p.sigma_trans_mm, 4)} mm "

@@ -8,6 +8,7 @@ from typing import Optional
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ..robot.errors import UgrtError
@@ -55,7 +56,7 @@ def _report(res: "CaptureResult", what: str) -> None:
     console.print(f"{what}: captured {len(res.captured)}, already there {len(res.resumed)} -> {res.session_dir}",
                   soft_wrap=True)
     for w in res.warnings:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
+        console.print(f"[yellow]warning:[/] {escape(w)}", highlight=False, soft_wrap=True)
 
 
 @calib_app.command("capture")
@@ -125,7 +126,7 @@ def scan_import(
     console.print(f"imported {len(s.views)} views, {n} frames, depth units {s.info.depth_units_m} m -> {session}",
                   soft_wrap=True)
     if res.frames_left:
-        console.print(f"[yellow]warning:[/] {recording} holds more frames than the poses ask for; "
+        console.print(f"[yellow]warning:[/] {escape(str(recording))} holds more frames than the poses ask for; "
                       "the rest were not imported (check --frames-per-view)", highlight=False, soft_wrap=True)
 
 

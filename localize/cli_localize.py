@@ -7,9 +7,10 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
-from .cli_app import app, console
+from .cli_app import app, console, number_option
 from .cli_registration import HEADS
 
 
@@ -75,6 +76,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
 
     if head is not None and head not in HEADS:
         raise typer.BadParameter(f"--head must be one of {sorted(HEADS)}")
+    number_option("--gate-mm", gate_mm, positive=True)   # a NaN gate would pass every target
     if rrd is not None:
         from .visualize import INSTALL_HINT, VisualizationUnavailable, rerun_available
         if not rerun_available():   # say so before minutes of work, not after
@@ -120,7 +122,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         console.print(f"rerun recording -> {rrd}")
     console.print(_summary(loc, None if no_ik else plan))
     for w in plan.warnings:
-        console.print(f"[yellow]warning:[/] {w}")
+        console.print(f"[yellow]warning:[/] {escape(w)}")
     console.print(f"registration fitness {loc.registration.fitness:.3f}, rmse {loc.registration.rmse_m * 1e3:.2f} mm; "
                   f"{plan.timing_s['total']:.2f} s -> {output}")
 

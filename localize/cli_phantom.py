@@ -9,7 +9,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from .cli_app import console, phantom_app
+from .cli_app import console, count_option, phantom_app
 
 
 @phantom_app.command("make")
@@ -28,6 +28,12 @@ def make(out: Path = typer.Argument(..., help="output folder: OUT/session and OU
     from ..datasets.phantom import NoiseProfile, PhantomConfig, make_phantom
 
     NoiseProfile.named(noise)  # refuse bad options before the progress bar starts
+    count_option("--stations", stations, 0)
+    count_option("--views", views, 0)
+    if views:   # a view without frames is a session that `phantom check` itself rejects
+        count_option("--frames", frames, 1)
+    if stations:
+        count_option("--station-frames", station_frames, 1)
     if mount not in ("eye-in-hand", "eye-to-hand"):
         raise FormatError("--mount", None, f"expected 'eye-in-hand' or 'eye-to-hand', got {mount!r}")
     if labels is not None and from_ct is None:

@@ -7,7 +7,35 @@ from typing import Optional
 
 import typer
 
-from .cli_app import app, console
+from .cli_app import app, console, number_option
+
+
+def _read_plan(path: Path):
+    """read_plan, with the arm model checked here so an unknown one names the file and field."""
+    from ..datasets.io import FormatError
+    from ..robot.kinematics import MODELS
+    from ..robot.plan import read_plan
+
+    plan = read_plan(path)
+    if plan.robot not in MODELS:
+        raise FormatError(path, "robot", f"expected one of {sorted(MODELS)}, got {plan.robot!r}")
+    return plan
+
+
+def _within_move_gates(standoff_m: float, axis_tol_deg: float) -> None:
+    """A plan `ugrt move` would refuse is refused here, before minutes of planning."""
+    import numpy as np
+
+    from ..datasets.io import FormatError
+    from ..robot.safety import SafetyGates
+
+    g = SafetyGates()
+    if not g.min_standoff_m <= standoff_m <= g.max_standoff_m:
+        raise FormatError("--standoff-m", None, f"the move's safety gate takes a stand-off of "
+                          f"{g.min_standoff_m:g}-{g.max_standoff_m:g} m, got {standoff_m:g}")
+    if axis_tol_deg > np.degrees(g.max_axis_error_rad) + 1e-9:
+        raise FormatError("--axis-tol-deg", None, f"the move's safety gate takes the probe axis at most "
+                          f"{np.degrees(g.max_axis_error_rad):g} deg off the normal, got {axis_tol_deg:g}")
 
 
 @app.command("plan")
@@ -24,11 +52,15 @@ def plan_cmd(
 ) -> None:
     """IK, approach and clearance for every target of a plan."""
     from ..robot.ik import IKConfig
-    from ..robot.plan import read_plan, write_plan
+    from ..robot.plan import write_plan
     from ..robot.planner import PlannerConfig, plan_targets
     from ..robot.scene import load_scene
 
-    plan = read_plan(plan_file)
+    number_option("--margin-m", margin_m, nonnegative=True)
+    number_option("--standoff-m", standoff_m, positive=True)
+    number_option("--axis-tol-deg", axis_tol_deg, positive=True)
+    _within_move_gates(standoff_m, axis_tol_deg)
+    plan = _read_plan(plan_file)
     cfg = PlannerConfig(ik=IKConfig(axis_tol_deg=axis_tol_deg, margin_m=margin_m), standoff_m=standoff_m,
                         collision_file=collision, on_failure="mark" if mark_refused else "raise")
     with console.status("planning probe poses"):
@@ -50,11 +82,11 @@ def move_cmd(
     """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm."""
     from ..robot.drivers import connect_arm
     from ..robot.motion import execute_plan
-    from ..robot.plan import read_plan
     from ..robot.realman import RealmanAddress
     from ..robot.safety import SafetyGates
 
-    plan = read_plan(plan_file)
+    number_option("--dwell-s", dwell_s, nonnegative=True)
+    plan = _read_plan(plan_file)
     if robot.startswith("realman://"):
         RealmanAddress.parse(robot)    # a bad URI fails before anything else
     gates = SafetyGates(allow_refused_targets=skip_refused)

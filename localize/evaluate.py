@@ -19,6 +19,7 @@ import numpy as np
 from ..calib.result import Calibration
 from ..datasets.session import Session
 from ..datasets.truth import Truth
+from ..datasets.io import FormatError
 from ..robot.errors import UgrtError
 from ..robot.transforms import apply_T
 from .metrics import PAPER, ErrorStats, angle_deg, error_stats
@@ -44,9 +45,10 @@ class Evaluation:
     rows: list[dict] = field(default_factory=list)
     random_rows: list[dict] = field(default_factory=list)
     view_subsets: list[list[int]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)   # targets left out of the tables, and why
 
     def to_json(self) -> dict:
-        return {"schema": "ugrt.evaluation/1",
+        return {"schema": "ugrt.evaluation/1", "warnings": list(self.warnings),
                 "repeat_positioning": {k: v.to_json() for k, v in self.repeat.items()},
                 "random_positioning": self.random.to_json(), "tumour": self.tumour.to_json(),
                 "paper": PAPER, "view_subsets": self.view_subsets,
@@ -85,10 +87,14 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
     cfg = config or EvalConfig()
     lc = loc_config or LocalizeConfig()
     rng = np.random.default_rng(cfg.seed)
+    truth_file = truth.path if truth.path is not None else "truth.json"
+    if not truth.targets:
+        raise FormatError(truth_file, "targets", "empty list: no true skin target to evaluate against")
     truth_by_name = {t.name: t for t in truth.targets}
     if full is None:
         full = localize_session(session, calibration, lc, graph=graph)
     ct_model = full.registration.ct_model
+    warnings = unmatched_targets(truth_by_name, full, truth_file)
 
     subsets = view_subsets([v.id for v in session.views], cfg.n_repeat, cfg.subset_size, rng)
     rows: list[dict] = []
@@ -148,7 +154,21 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
     tum = error_stats(np.array(tumour_pred).reshape(-1, 3), np.tile(truth.tumor_base_m, (len(tumour_pred), 1)),
                       np.array(tumour_cov).reshape(-1, 3, 3)) if tumour_pred else error_stats(
         np.zeros((1, 3)) * np.nan, np.zeros((1, 3)))
-    return Evaluation(repeat, random, tum, rows, random_rows, subsets)
+    return Evaluation(repeat, random, tum, rows, random_rows, subsets, warnings)
+
+
+def unmatched_targets(truth_by_name: dict, loc: Localization, truth_file) -> list[str]:
+    """Targets the tables leave out because their names do not match: a renamed or missing marker
+    must not shrink the evaluation silently. (The skin above the tumour has no true marker.)"""
+    names = [t.name for t in loc.targets if t.source != "above-tumour"]
+    out = []
+    no_loc = [n for n in truth_by_name if n not in names]
+    if no_loc:
+        out.append(f"{truth_file}: true targets {no_loc} match no localised target: left out of the evaluation")
+    no_truth = [n for n in names if n not in truth_by_name]
+    if no_truth:
+        out.append(f"localised targets {no_truth} have no true target in {truth_file}: left out of the evaluation")
+    return out
 
 
 def _stats(rows: list[dict]) -> ErrorStats:

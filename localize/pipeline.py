@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from ..calib.result import Calibration
 from ..datasets.markups import read_markups
 from ..datasets.session import Session
-from ..registration.ct_surface import CTModel, CTTarget, skin_above
+from ..registration.ct_surface import CTModel, CTTarget, check_on_skin, skin_above, skin_distance
 from ..registration.normals import estimate_normals
 from ..registration.pipeline import RegistrationConfig, RegistrationResult, register_session
 from ..robot.errors import DegenerateError
@@ -97,14 +97,17 @@ def copy_graph(cg):
     return out
 
 
-def ct_targets(ct: CTModel, markups_path: Path | str | None) -> list[CTTarget]:
+def ct_targets(ct: CTModel, markups_path: Path | str | None, warnings: list[str] | None = None) -> list[CTTarget]:
     """Skin targets: the given markups (else the CT's own), and always the skin above the tumour.
 
     The probe's clinical target is the skin above the tumour (anterior, as the patient lies
-    supine); planned markers come in addition.
+    supine); planned markers come in addition. A given marker off the CT's skin is warned about
+    (a few mm) or refused (far off): the probe would be planned to touch air.
     """
     if markups_path is not None:
         out = [CTTarget(m.name, m.lps_m, None, "markups") for m in read_markups(markups_path)]
+        for t in out:
+            check_on_skin(t.name, skin_distance(ct, t.ct_m), markups_path, [] if warnings is None else warnings)
     else:
         out = list(ct.targets)
     if ct.tumour_centroid_ct is not None and not any(t.source == "above-tumour" for t in out):
@@ -146,9 +149,11 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
         p, C = propagate_point(reg.T_base_ct, cov_T_base_ct, reg.ct_model.tumour_centroid_ct,
                               sum(covs) if covs else None)
         tumor = PointEstimate("tumour", reg.ct_model.tumour_centroid_ct, p, C, source="label")
+    else:
+        warnings.append("the CT has no tumour label: the plan has no tumour (tumor: null), only skin targets")
 
     targets = []
-    cts = ct_targets(reg.ct_model, targets_path)
+    cts = ct_targets(reg.ct_model, targets_path, warnings)
     if not cts:
         raise DegenerateError("no skin targets: give --targets MARKUPS, or a CT with a tumour label")
     R_bc = reg.T_base_ct[:3, :3]

@@ -20,8 +20,8 @@ def _region(name: str) -> int | None:
 
 def localization_to_plan(loc: Localization, T_flange_probe: np.ndarray, robot: str = "RM65-6F") -> Plan:
     reg = loc.registration
-    tumor = Tumor(loc.tumor.base_m, loc.tumor.cov_m2) if loc.tumor is not None else Tumor(
-        np.full(3, np.nan), np.full((3, 3), np.nan))
+    # no tumour label: null in plan.json (never NaNs a reader might take for coordinates)
+    tumor = Tumor(loc.tumor.base_m, loc.tumor.cov_m2) if loc.tumor is not None else None
     targets = [PlanTarget(t.name, t.base_m, t.cov_m2, t.normal_base, region=_region(t.name),
                           extra={"ct_m": t.ct_m, "radius95_m": t.radius95_m,
                                  "normal_scan_base": t.normal_scan_base,

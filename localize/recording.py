@@ -12,16 +12,19 @@ A recording holds frames but no arm poses, so a scan recording travels with a si
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..datasets.io import FormatError, as_float, as_pose, as_vector, atomic_write_jsonl, get, read_jsonl
+from ..datasets.io import (DIR_MODE, FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_jsonl,
+                           get, read_jsonl)
 from ..datasets.session import CameraIntrinsics, Session, read_session
 from .realsense import (CameraConfig, CameraError, EndOfRecording, RGBDFrame, RealSenseCamera, T_to_extrinsics,
                         _rs, check_recording_path, rs_intrinsics)
@@ -212,6 +215,43 @@ def session_to_recording(session_dir: Path | str, path: Path | str, part: str = 
     return Path(path), poses
 
 
+@contextlib.contextmanager
+def _all_or_nothing(session_dir: Path) -> Iterator[Path]:
+    """Where an import writes: it lands whole or not at all.
+
+    Unlike `scan capture` (an interrupted capture keeps every finished view, to resume), an
+    import can simply be run again, and half a session would pass as a whole one that a re-import
+    then refuses. A new folder is filled as a hidden sibling and renamed on success; in an existing
+    one (calibration only) every file the import added is removed again, the changed ones restored.
+    """
+    if not session_dir.exists():
+        session_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=session_dir.parent, prefix=f".{session_dir.name}.import."))
+        try:
+            yield tmp
+            os.chmod(tmp, DIR_MODE)   # mkdtemp's 0700, not what mkdir would give
+            os.rename(tmp, session_dir)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        return
+    files = {p for p in session_dir.rglob("*") if p.is_file()}
+    dirs = {p for p in session_dir.rglob("*") if p.is_dir()}
+    saved = {p: p.read_bytes() for p in files if p.suffix in (".json", ".jsonl")}
+    try:
+        yield session_dir
+    except BaseException:
+        for p in sorted(session_dir.rglob("*"), reverse=True):   # files before their folders
+            if p.is_file() and p not in files:
+                p.unlink()
+            elif p.is_dir() and p not in dirs and not any(p.iterdir()):
+                p.rmdir()
+        for p, data in saved.items():
+            if not p.exists() or p.read_bytes() != data:
+                atomic_write_bytes(p, data)
+        raise
+
+
 @dataclass
 class ImportResult:
     session: Session
@@ -236,8 +276,9 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
     counts = [frames_per_view or pl.frames for pl in lines]
     if any(n < 1 for n in counts):
         raise FormatError(poses_file, "frames", "every view needs a frame count >= 1 (or pass --frames-per-view)")
-    with RealSenseCamera(recording=path, config=CameraConfig(timeout_s=2.0)) as cam:
-        writer = SessionWriter.open(session_dir, cam, notes=f"imported from {path.name}")
+    session_dir = Path(session_dir)
+    with _all_or_nothing(session_dir) as root, RealSenseCamera(recording=path, config=CameraConfig(timeout_s=2.0)) as cam:
+        writer = SessionWriter.open(root, cam, notes=f"imported from {path.name}")
         done = writer.existing_scan_ids()
         if done:
             raise CameraError(f"{session_dir} already holds scan views {sorted(done)}: import into a new session folder")
@@ -245,7 +286,8 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
             try:
                 frames = cam.grab_burst(n)
             except EndOfRecording as e:
-                raise FormatError(path, None, f"{e}; {poses_file.name} asks for {sum(counts)}") from None
+                said = str(e).removeprefix(f"{path}: ")   # FormatError names the file itself
+                raise FormatError(path, None, f"{said}; {poses_file.name} asks for {sum(counts)}") from None
             with writer.scan_view(pl.id, pl.joints_rad, pl.T_base_flange, {"imported_from": path.name}) as view:
                 for f in frames:
                     view.add(f)

@@ -37,6 +37,7 @@ def markdown_tables(ev: Evaluation) -> str:
     t = ev.tumour
     lines += ["", f"Tumour centroid over the repeat runs: translation MAE {t.mae_t_mm:.3f} mm, max {t.max_t_mm:.3f} mm, "
               f"{100 * t.coverage95:.0f} % inside the 95 % ellipsoid.", ""]
+    lines += [f"warning: {w}" for w in getattr(ev, "warnings", [])]   # on the console and in report.md
     return "\n".join(lines)
 
 

@@ -97,6 +97,8 @@ def write_rrd(path: Path | str, loc, plan=None, session=None, truth=None, max_po
         if hasattr(rec, "disconnect"):
             rec.disconnect()
         del rec
+        from ..datasets.io import FILE_MODE
+        os.chmod(tmp, FILE_MODE)   # mkstemp's 0600, not what open() would give
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

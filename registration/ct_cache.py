@@ -150,7 +150,8 @@ def _pack(model: CTModel, key: str) -> dict[str, np.ndarray]:
                                           float).reshape(len(t), 3)
     meta = {"format": CACHE_FORMAT, "key": key, "body_volume_m3": model.body_volume_m3,
             "source": model.source, "optional": [n for n in _OPTIONAL if n in arrays],
-            "targets": [{"name": x.name, "source": x.source, "has_normal": x.normal_ct is not None} for x in t]}
+            "targets": [{"name": x.name, "source": x.source, "has_normal": x.normal_ct is not None} for x in t],
+            "warnings": list(model.warnings)}   # what the extraction assumed: a hit must say it again
     arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     return arrays
 
@@ -180,7 +181,8 @@ def _unpack(path: Path, key: str) -> CTModel:
                         m["source"]) for i, m in enumerate(meta["targets"])]
     return CTModel(P, N, V, F.astype(np.int64), opt["tumour_centroid_ct"], opt["tumour_extent_m"], opt["tumour_axes_ct"],
                    opt["tumour_std_m"], targets, float(meta["body_volume_m3"]), dict(meta["source"]),
-                   skin_above_tumour_ct=opt["skin_above_tumour_ct"], tumour_centroid_cov_ct=opt["tumour_centroid_cov_ct"])
+                   skin_above_tumour_ct=opt["skin_above_tumour_ct"], tumour_centroid_cov_ct=opt["tumour_centroid_cov_ct"],
+                   warnings=[str(w) for w in meta.get("warnings", [])])
 
 
 def store(path: Path, model: CTModel, key: str) -> Path:

@@ -84,8 +84,21 @@ def _to_volume(img: sitk.Image, path: Path) -> Volume:
     if img.GetDimension() != 3:
         raise FormatError(path, None, f"expected a 3-D volume, got {img.GetDimension()}-D")
     D = np.array(img.GetDirection(), dtype=float).reshape(3, 3)
+    _check_spacing(np.array(img.GetSpacing(), float), path)
     return Volume(sitk.GetArrayFromImage(img), np.array(img.GetSpacing(), float) / 1000.0,
                   np.array(img.GetOrigin(), float) / 1000.0, D, path)
+
+
+SPACING_RANGE_MM = (0.05, 20.0)   # plausible voxel sizes: micro-CT to the thickest clinical slices
+
+
+def _check_spacing(spacing_mm: np.ndarray, path: Path) -> None:
+    """Refuse voxel sizes no CT has: a header written in metres (1 mm -> 0.001) or in micrometres."""
+    lo, hi = SPACING_RANGE_MM
+    if not np.all(np.isfinite(spacing_mm)) or np.any(spacing_mm < lo) or np.any(spacing_mm > hi):
+        raise FormatError(path, "spacing", f"voxel spacing {[float(f'{v:.6g}') for v in spacing_mm]} is outside "
+                                           f"{lo:g}-{hi:g} mm per axis: the header's spacing is in mm (is it written "
+                                           "in metres or another unit?)")
 
 
 def read_volume(path: Path | str) -> Volume:
@@ -94,6 +107,8 @@ def read_volume(path: Path | str) -> Volume:
 
     path = Path(path)
     img = _read_image(path)
+    if img.GetDimension() != 3:   # before the cast, which fails on 4-D series with an ITK message
+        raise FormatError(path, None, f"expected a 3-D volume, got {img.GetDimension()}-D")
     if img.GetNumberOfComponentsPerPixel() != 1:
         raise FormatError(path, None, f"expected a scalar CT, got {img.GetNumberOfComponentsPerPixel()} components per voxel")
     vol = _to_volume(sitk.Cast(img, sitk.sitkFloat32), path)
@@ -145,6 +160,7 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
     check_tumour_not_cut(vol)   # on its own grid: a label map cropped through the tumour
     if reference is not None and not vol.same_grid(reference):
         _check_tumour_inside(vol, reference)
+        _check_labels_cover(vol, reference)
         ref = sitk.Image([int(x) for x in reference.array.shape[::-1]], sitk.sitkInt32)
         ref.SetSpacing((reference.spacing_m * 1000.0).tolist())
         ref.SetOrigin((reference.origin_m * 1000.0).tolist())
@@ -196,6 +212,32 @@ def _check_tumour_inside(labels: Volume, reference: Volume) -> None:
     lost = int(np.count_nonzero(np.any((ijk < -0.5) | (ijk > n - 0.5), axis=1)))
     if lost:
         raise _cut_message(labels, val, f"{lost} of its {len(kji)} voxels lie outside the CT grid")
+
+
+LABELS_OUTSIDE_MAX = 0.05   # share of labelled voxels that may fall outside the CT grid (a margin, rounding)
+
+
+def _check_labels_cover(labels: Volume, reference: Volume, n_sample: int = 200_000) -> None:
+    """Refuse a label map that lies largely outside the CT grid in the slice plane: resampling
+    would clip the body (and shift whatever is computed from it) without a word. Beyond the CT's
+    scan range (along the slice axis) the body goes on in every CT and is not counted; a tumour
+    there is refused by _check_tumour_inside. A sample of the labelled voxels tells the share."""
+    kji = np.argwhere(labels.array > 0)
+    if len(kji) == 0:
+        return
+    if len(kji) > n_sample:
+        kji = kji[np.linspace(0, len(kji) - 1, n_sample).astype(np.int64)]
+    ijk = reference.ct_to_ijk(labels.ijk_to_ct(kji[:, ::-1].astype(float)))
+    n = np.array(reference.array.shape[::-1], float)
+    in_plane = np.arange(3) != int(np.argmax(np.abs(reference.direction[2, :])))   # index axes other than the slices'
+    out = (ijk < -0.5) | (ijk > n - 0.5)
+    share = float(np.mean(np.any(out[:, in_plane], axis=1)))
+    if share > LABELS_OUTSIDE_MAX:
+        where = reference.path if reference.path is not None else "the CT"
+        raise FormatError(labels.path if labels.path is not None else "label map", None,
+                          f"the label map does not cover the same region as the CT ({where}): {100 * share:.0f} % of "
+                          f"its labelled voxels lie beside the CT grid (check the label map's origin, spacing and "
+                          f"direction against the CT's)")
 
 
 def write_volume(path: Path | str, vol: Volume) -> Path:

@@ -46,6 +46,7 @@ class CTModel:
     source: dict[str, str] = field(default_factory=dict)
     skin_above_tumour_ct: np.ndarray | None = None   # skin_above(tumour centroid): the probe's own target
     tumour_centroid_cov_ct: np.ndarray | None = None  # 3x3 (m^2): the voxel grid's share (grid_phase_cov)
+    warnings: list[str] = field(default_factory=list)  # what the extraction assumed (label names, targets off the skin)
     cache: dict = field(default_factory=dict, repr=False, compare=False)  # derived clouds/trees
 
     @property
@@ -120,12 +121,14 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
         if body_val is None and ct is not None:
             raw = ct.array > cfg.hu_threshold
     elif ct is not None:
-        raw = ct.array > cfg.hu_threshold
+        raw, body_val = ct.array > cfg.hu_threshold, None
     else:
         raise ValueError("need a CT or a label map")
     ref = ct if ct is not None else labels
     if not raw.any():
         raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
+    _check_not_whole_volume(raw, ct, labels, from_labels=labels is not None and (ct is None or body_val is not None),
+                            cfg=cfg)
     raw = _drop_couch_rows(raw, ref, cfg.couch_margin_mm)
     if cfg.opening_mm > 0:
         r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
@@ -144,6 +147,31 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     out = np.zeros(raw.shape, bool)
     out[box] = fill_holes_in_slices(main, ref)
     return out
+
+
+BODY_FILL_MAX = 0.90   # share of the grid a body may fill: an ellipse fills pi/4 of its bounding box
+
+
+def _check_not_whole_volume(raw: np.ndarray, ct: Volume | None, labels: Volume | None, from_labels: bool,
+                            cfg: CTSurfaceConfig) -> None:
+    """Refuse a "body" that fills the whole field of view: there is no air around it, so no skin.
+
+    A cut-short file that SimpleITK pads with zeros (0 HU), a volume of water, a uint16 CT stored
+    without the -1024 shift (air near 0) and a label map that is 1 everywhere all look like this;
+    a real body in air fills at most about pi/4 of the grid even when cropped tightly to it.
+    """
+    share = float(np.count_nonzero(raw)) / raw.size
+    if share <= BODY_FILL_MAX:
+        return
+    if from_labels:
+        raise DegenerateError(f"{labels.path}: the body mask fills the whole volume ({100 * share:.0f} % of the "
+                              "voxels are labelled body): is the label map truncated, or is its body label the "
+                              "whole field of view?")
+    lo = float(np.percentile(ct.array, 1))
+    hint = (f"is the file truncated (a cut file reads as zeros)? is this CT in HU (air at -1000)? its lowest "
+            f"values are near {lo:.0f}" if lo > cfg.hu_threshold else "is the file truncated or not in HU (air at -1000)?")
+    raise DegenerateError(f"{ct.path}: the body mask fills the whole volume ({100 * share:.0f} % of the voxels "
+                          f"are above {cfg.hu_threshold:g} HU): {hint}")
 
 
 def fill_holes_in_slices(mask: np.ndarray, ref: Volume) -> np.ndarray:
@@ -390,6 +418,49 @@ def skin_above(verts: np.ndarray, faces: np.ndarray, origin_ct: np.ndarray,
     return o + float(t[hit].max()) * d
 
 
+def label_name_warnings(lab: Volume) -> list[str]:
+    """Say what a label map without names is taken to mean (and name it by the usual convention).
+
+    Names come from labels.json beside the map (or a .seg.nrrd's segments). Without any, label 1
+    is taken as the body, as segmentation tools export it; no label can be guessed as the tumour.
+    """
+    out = []
+    where = lab.path if lab.path is not None else "label map"
+    if not lab.names and (lab.array == 1).any():
+        lab.names = {1: "body"}
+        out.append(f"{where}: no label names (no labels.json beside it): label 1 taken as the body by the usual "
+                   "convention")
+    if find_label(lab.names, *TUMOUR_NAMES) is None:
+        out.append(f"{where}: no label is named as the tumour ({', '.join(TUMOUR_NAMES)}) in labels.json: "
+                   "no tumour is localised")
+    return out
+
+
+SKIN_WARN_M = 0.005     # a marker on the skin sits within a voxel or two of the CT's surface
+SKIN_REFUSE_M = 0.020   # this far off, the point is not on this CT's skin (another CT, units, frame)
+
+
+def check_on_skin(name: str, distance_m: float, markups: Path | str, warnings: list[str]) -> None:
+    """Warn about a skin target a few millimetres off the CT's skin surface; refuse one far off it."""
+    if distance_m > SKIN_REFUSE_M:
+        raise FormatError(markups, "label", f"target {name!r} lies {distance_m * 1000:.1f} mm from the CT's skin "
+                                            f"surface (more than {SKIN_REFUSE_M * 1000:.0f} mm): not a point on this "
+                                            "CT's skin (another CT, or not LPS millimetres?)")
+    if distance_m > SKIN_WARN_M:
+        warnings.append(f"{markups}: target {name!r} lies {distance_m * 1000:.1f} mm from the CT's skin surface: "
+                        "its probe contact is planned there, off the skin")
+
+
+def skin_distance(model: CTModel, p_ct: np.ndarray) -> float:
+    """Distance (m) from a point to the nearest vertex of the CT's skin mesh."""
+    from scipy.spatial import cKDTree
+
+    tree = model.cache.get("vertex_tree")
+    if tree is None:
+        tree = model.cache["vertex_tree"] = cKDTree(model.vertices_ct)
+    return float(tree.query(np.asarray(p_ct, float))[0])
+
+
 def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None,
                      labels_names: dict[int, str] | None = None, targets: Path | str | None = None,
                      config: CTSurfaceConfig | None = None) -> CTModel:
@@ -401,6 +472,7 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
     lab = read_labels(labels, labels_names, reference=ct) if labels is not None else None
     if ct is None and lab is None:
         raise ValueError("extract_ct_model needs a CT volume or a label map")
+    notes = label_name_warnings(lab) if lab is not None else []
     mask = body_mask(ct, lab, cfg)
     verts, faces, vnormals = surface_mesh(ct, lab, mask, cfg)
     pts, nrm = _sample(verts, vnormals, cfg.sample_m)
@@ -408,7 +480,7 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
     model = CTModel(pts, nrm, verts, faces, None, None,
                     body_volume_m3=float(mask.sum() * np.prod(ref.spacing_m)),
                     source={"volume": str(volume) if volume is not None else "",
-                            "labels": str(labels) if labels is not None else ""})
+                            "labels": str(labels) if labels is not None else ""}, warnings=notes)
     if lab is not None:
         st = tumour_stats(lab)
         if st is not None:
@@ -417,9 +489,11 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
             model.skin_above_tumour_ct = skin_above(verts, faces, model.tumour_centroid_ct)
     from scipy.spatial import cKDTree
     tree = cKDTree(verts)
+    model.cache["vertex_tree"] = tree
     if targets is not None:
         for m in read_markups(targets):
-            _, i = tree.query(m.lps_m)
+            d, i = tree.query(m.lps_m)
+            check_on_skin(m.name, float(d), targets, model.warnings)
             model.targets.append(CTTarget(m.name, np.asarray(m.lps_m, float), vnormals[i], "markups"))
     elif model.skin_above_tumour_ct is not None:
         _, i = tree.query(model.skin_above_tumour_ct)
@@ -445,6 +519,7 @@ def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
                "axes_ct": model.tumour_axes_ct, "std_m": model.tumour_std_m,
                "centroid_cov_ct_m2": model.tumour_centroid_cov_ct},
            "targets": [{"name": t.name, "ct_m": t.ct_m, "normal_ct": t.normal_ct, "source": t.source}
-                       for t in model.targets]}
+                       for t in model.targets],
+           "warnings": list(model.warnings)}
     js = atomic_write_json(out / "ct_model.json", doc)
     return ply, js

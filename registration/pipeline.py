@@ -283,6 +283,8 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     finally:
         if pool is not None:
             pool.shutdown(wait=False, cancel_futures=True)
+    # what the CT extraction had to assume (label names) or found doubtful (targets off the skin)
+    warnings += [w for w in getattr(ct, "warnings", []) if w not in warnings]
     timer.stage("filter")
     T_fk = [v.T_base_flange @ Y0 for v in session.views]
     plane, sources = None, None

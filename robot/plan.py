@@ -60,7 +60,7 @@ class Plan:
     T_flange_probe: np.ndarray
     T_base_ct: np.ndarray
     cov_T_base_ct: np.ndarray                  # 6x6, tangent [rot, trans]
-    tumor: Tumor
+    tumor: Tumor | None                        # None: the CT has no tumour label (written as null)
     targets: list[PlanTarget]
     registration: RegistrationQuality
     timing_s: dict[str, float] = field(default_factory=dict)
@@ -101,7 +101,7 @@ def plan_to_json(plan: Plan) -> dict:
     d: dict[str, Any] = {
         "schema": PLAN_SCHEMA, "robot": plan.robot, "T_flange_probe": plan.T_flange_probe,
         "T_base_ct": plan.T_base_ct, "cov_T_base_ct": plan.cov_T_base_ct,
-        "tumor": {"base_m": plan.tumor.base_m, "cov_m2": plan.tumor.cov_m2},
+        "tumor": None if plan.tumor is None else {"base_m": plan.tumor.base_m, "cov_m2": plan.tumor.cov_m2},
         "targets": [target_to_json(t) for t in plan.targets],
         "registration": {"fitness": plan.registration.fitness, "rmse_m": plan.registration.rmse_m},
         "timing_s": dict(plan.timing_s), "warnings": list(plan.warnings),
@@ -210,8 +210,8 @@ def read_plan(path: Path | str) -> Plan:
         T_flange_probe=as_pose(get(d, "T_flange_probe", path), path, "T_flange_probe"),
         T_base_ct=as_pose(get(d, "T_base_ct", path), path, "T_base_ct"),
         cov_T_base_ct=_cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct", 6),
-        tumor=Tumor(as_vector(get(tumor, "base_m", path, "tumor."), path, "tumor.base_m", 3),
-                    _cov(get(tumor, "cov_m2", path, "tumor."), path, "tumor.cov_m2", 3)),
+        tumor=None if tumor is None else Tumor(as_vector(get(tumor, "base_m", path, "tumor."), path, "tumor.base_m", 3),
+                                               _cov(get(tumor, "cov_m2", path, "tumor."), path, "tumor.cov_m2", 3)),
         targets=[_target(t, path, i) for i, t in enumerate(targets)],
         registration=RegistrationQuality(
             as_float(get(reg, "fitness", path, "registration."), path, "registration.fitness", lo=0.0, hi=1.0),

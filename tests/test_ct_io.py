@@ -182,3 +182,11 @@ def test_tumour_outside_the_ct_grid_is_refused_body_is_not(tmp_path):
     write_volume(tmp_path / "crop.nrrd", Volume(lab.array[4:], ct.spacing_m, np.zeros(3), np.eye(3)))
     with pytest.raises(FormatError, match=r"crop\.nrrd.*beyond the CT's scan range: 4 of its 12 voxels"):
         read_labels(tmp_path / "crop.nrrd", {1: "body", 2: "tumor"}, reference=ct)
+
+
+def test_four_d_volume_is_refused_with_the_file_named(tmp_path):
+    im = sitk.GetImageFromArray(np.zeros((4, 5, 6), np.int16))
+    p = tmp_path / "ct4d.nii.gz"
+    sitk.WriteImage(sitk.JoinSeries([im, im]), str(p))
+    with pytest.raises(FormatError, match=r"ct4d.nii.gz.*expected a 3-D volume, got 4-D"):
+        read_volume(p)

@@ -127,6 +127,10 @@ def _wrong_ct_session(world: World, dst: Path, scale: float = 1.3) -> Path:
             img.SetSpacing(tuple(s * scale for s in img.GetSpacing()))
             img.SetOrigin(tuple(o * scale for o in img.GetOrigin()))
             sitk.WriteImage(img, str(f))
+    mk = dst / "ct" / "targets.mrk.json"
+    if mk.exists():   # that patient's own markers, on that CT's skin (markers off the skin are refused early)
+        from ugrt.datasets.markups import Markup, read_markups, write_mrk_json
+        write_mrk_json(mk, [Markup(m.name, m.lps_m * scale, m.description) for m in read_markups(mk)])
     return dst
 
 

@@ -281,3 +281,12 @@ def test_find_ct_detached_nrrd_and_dicom_without_suffix(tmp_path):
     (c / "IM00000").write_bytes(b"\0" * 200)       # not DICOM
     with pytest.raises(FormatError, match="no CT volume.*DICOM files"):
         find_ct(c)
+
+
+def test_board_needing_more_markers_than_its_dictionary_is_refused():
+    # 30 x 30 squares carry 450 markers; DICT_5X5_100 has 100: detection would find nothing, later
+    d = {"type": "charuco", "squares": [30, 30], "square_m": 0.03, "marker_m": 0.022, "dictionary": "DICT_5X5_100"}
+    with pytest.raises(FormatError, match=r"'squares'.*450 markers.*DICT_5X5_100's 100"):
+        BoardSpec.from_json(d, Path("board.json"))
+    d["dictionary"] = "DICT_5X5_1000"
+    assert BoardSpec.from_json(d, Path("board.json")).squares == (30, 30)
