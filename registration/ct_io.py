@@ -169,6 +169,10 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
         vol = _to_volume(img, path)
         vol.names = all_names
     vol.array = vol.array.astype(np.int32)
+    lo = int(vol.array.min())
+    if lo < 0:   # a label map holds 0 and label values; HU go down to -1000
+        raise FormatError(path, None, f"not a label map: it holds negative values (down to {lo}); label maps hold "
+                                      "0 for background and positive label values (is this the CT itself?)")
     if not (vol.array > 0).any():
         raise FormatError(path, None, "label map is empty (no voxel > 0)")
     return vol

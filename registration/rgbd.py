@@ -191,7 +191,14 @@ def depth_grid(intrinsics: CameraIntrinsics) -> StreamIntrinsics:
 
 def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int, fx_px: float) -> FusedDepth:
     """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too)."""
-    return fuse_burst([read_depth_png(p, depth_units_m, stride) for p in paths], method, fx_px=fx_px)
+    depths = [read_depth_png(p, depth_units_m, stride) for p in paths]
+    sizes = {d.shape for d in depths}
+    if len(sizes) > 1:   # name the files, at their full size (the stride divides it)
+        odd = [f"{p} ({d.shape[1] * stride}x{d.shape[0] * stride})" for p, d in zip(paths, depths)
+               if d.shape != depths[0].shape]
+        raise DegenerateError(f"burst frames differ in size: {paths[0]} is {depths[0].shape[1] * stride}x"
+                              f"{depths[0].shape[0] * stride}, but " + ", ".join(odd))
+    return fuse_burst(depths, method, fx_px=fx_px)
 
 
 def fused_view_key(view_id, method: str, stride: int) -> tuple:

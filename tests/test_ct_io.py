@@ -190,3 +190,12 @@ def test_four_d_volume_is_refused_with_the_file_named(tmp_path):
     sitk.WriteImage(sitk.JoinSeries([im, im]), str(p))
     with pytest.raises(FormatError, match=r"ct4d.nii.gz.*expected a 3-D volume, got 4-D"):
         read_volume(p)
+
+
+def test_a_ct_given_as_labels_is_refused(tmp_path):
+    hu = np.full((4, 6, 8), -1000, np.int16)
+    hu[1:3, 2:4, 2:6] = 40
+    p = tmp_path / "ct.nii.gz"
+    sitk.WriteImage(sitk.GetImageFromArray(hu), str(p))
+    with pytest.raises(FormatError, match=r"ct.nii.gz.*not a label map.*-1000"):
+        read_labels(p)

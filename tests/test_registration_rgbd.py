@@ -137,3 +137,14 @@ def test_normals_outward_and_adaptive_beats_paper_on_dense_noisy_skin():
     # a viewpoint orients towards the camera
     n_v = estimate_normals(p, q[:5], viewpoint=np.array([0.0, 0.0, 1.0]))
     assert np.all(n_v[:, 2] > 0)
+
+
+def test_burst_of_mixed_sizes_names_the_odd_file(tmp_path):
+    from ugrt.datasets.session import write_depth_png
+    from ugrt.registration.rgbd import fuse_depth_files
+    from ugrt.robot.errors import DegenerateError
+
+    a = write_depth_png(tmp_path / "a.png", np.full((48, 64), 0.4, np.float32), 1e-4)
+    b = write_depth_png(tmp_path / "b.png", np.full((24, 64), 0.4, np.float32), 1e-4)
+    with pytest.raises(DegenerateError, match=r"a.png is 64x48, but .*b.png \(64x24\)"):
+        fuse_depth_files([a, b], 1e-4, "weighted", 1, 424.0)
