@@ -4,9 +4,16 @@ The probe comes down its own axis: the approach pose is the contact pose moved `
 back along the probe axis (out along the skin normal), with the same orientation. Every
 intermediate pose of the straight descent is solved in closed form on the branch that continues
 the contact configuration, and must stay inside the joint margins, move the joints smoothly and
-keep the clearance; the arm's controller then executes it as one linear move. Joint-space moves
-between targets (transits) are checked the same way along the joint-space line the controller
-follows.
+keep the clearance; the arm's controller then executes it as one linear move. The probe head
+(the collision model's `transit_capsules`) is excepted there: the probe must touch the skin.
+
+Joint-space moves (transits, the move back to the start) are checked along the joint-space line
+the controller follows, with the probe head as well (`joint_path_check`): the head keeps the
+margin, except next to an end that is an approach pose, where it may come as close as that pose
+has it (the stand-off minus the head radius) less `head_tol_m`; the requirement grows back to
+the margin at `head_ramp` per metre the head moves away from that pose (a rigid move of the head
+by d changes its clearance by at most d, so a move straight out along the probe axis passes and
+a sideways swing at stand-off height does not).
 """
 
 from __future__ import annotations
@@ -119,16 +126,88 @@ def _descent_joints(ik: ProbeIK, q_contact: np.ndarray, Q_all: np.ndarray, valid
     return qs, None
 
 
-def joint_path_clearance(ik: ProbeIK, q_a: np.ndarray, q_b: np.ndarray, step_rad: float = np.radians(2.0)) -> float:
-    """Smallest clearance along the joint-space line q_a -> q_b (what `movej` follows).
+HEAD_TOL_M = 0.002      # the head may come this much closer than its approach pose has it
+HEAD_RAMP = 0.5         # ... growing back to the margin by this per metre the head moves away
 
-    Measured against the down-sampled scene and reduced by the IK's sampling allowance, so it
-    errs on the safe side; the exact distance is taken at the closest sample.
+
+def head_clearance_at(ik: ProbeIK, q: np.ndarray) -> float:
+    """Smallest clearance of the probe head (`transit_capsules`) at q; inf without a head."""
+    if len(ik.head_radii) == 0:
+        return float("inf")
+    return float(ik.scene.min_clearances(ik.head_segments_batch(np.atleast_2d(q)), ik.head_radii)[0])
+
+
+@dataclass
+class PathCheck:
+    ok: bool
+    clearance_m: float       # the links, camera and tool body along the move (as before the head was checked)
+    head_m: float            # the probe head's smallest clearance along the move (inf: no head)
+    head_need_m: float       # what the head needed where it came closest to its requirement
+    effective_m: float       # min(clearance_m, head clearance + margin - its requirement): >= margin iff ok
+    worst_q: np.ndarray      # the configuration of the worst head sample
+
+
+def joint_path_check(ik: ProbeIK, q_a: np.ndarray, q_b: np.ndarray, step_rad: float = np.radians(2.0),
+                     end_a_m: float | None = None, end_b_m: float | None = None,
+                     head_tol_m: float = HEAD_TOL_M, head_ramp: float = HEAD_RAMP) -> PathCheck:
+    """The joint-space line q_a -> q_b (what `movej` follows) with the probe head.
+
+    end_a_m / end_b_m: the head clearance of that end when it is an approach pose (the head is
+    then allowed down to it, less `head_tol_m`, near that end; see the module docstring); None:
+    the head keeps the margin there too.
     """
     q_a, q_b = np.asarray(q_a, dtype=float), np.asarray(q_b, dtype=float)
     n = max(2, int(np.ceil(np.max(np.abs(q_b - q_a)) / step_rad)) + 1)
     Q = q_a + np.linspace(0.0, 1.0, n)[:, None] * (q_b - q_a)
+    body = _body_path_clearance(ik, Q)
+    if len(ik.head_radii) == 0:
+        return PathCheck(body >= ik.margin_m, body, np.inf, ik.margin_m, body, Q[0])
+    H = ik.head_segments_batch(Q)                                       # (n,H,2,3)
+    head = ik.scene.min_clearances(H, ik.head_radii)                    # exact within the watch distance
+    need = np.full(n, ik.margin_m)
+    for k, c_end in ((0, end_a_m), (n - 1, end_b_m)):
+        if c_end is not None:
+            disp = np.max(np.linalg.norm(H - H[k], axis=-1), axis=(1, 2))   # farthest head end point from that pose
+            need = np.minimum(need, c_end - head_tol_m + head_ramp * disp)
+    slack = head - need
+    i = int(np.argmin(slack))
+    eff = min(body, float(slack[i]) + ik.margin_m)
+    return PathCheck(bool(eff >= ik.margin_m), body, float(head.min()), float(need[i]), eff, Q[i])
+
+
+def _body_path_clearance(ik: ProbeIK, Q: np.ndarray) -> float:
     segs = ik.segments_batch(Q)
     quick, worst = ik.scene.quick_min_clearance(segs, ik.radii)
     exact = float(ik.scene.min_clearances(segs[worst:worst + 1], ik.radii)[0])     # = clearance_at(Q[worst])
     return float(min(quick - ik.config.allowance_m, exact))
+
+
+def lifted_joints(ik: ProbeIK, q_approach: np.ndarray, lift_m: float) -> np.ndarray | None:
+    """The approach pose moved a further `lift_m` back along the probe axis, on the branch nearest
+    q_approach (a transit waypoint from which the approach is a short move down the axis), or None
+    when that pose is outside the joint margins."""
+    from .kinematics import fk
+    T = fk(ik.model, q_approach, ik.T_flange_probe)
+    T = T.copy()
+    T[:3, 3] -= lift_m * T[:3, 2]
+    Qs, valid = ik_all(ik.model, (T @ ik.T_probe_flange)[None])
+    Qs, valid = Qs[0][valid[0]], None
+    if len(Qs) == 0:
+        return None
+    Qs = Qs + 2 * np.pi * np.round((q_approach - Qs) / (2 * np.pi))
+    q = Qs[int(np.argmin(np.max(np.abs(Qs - q_approach), axis=1)))]
+    if np.any(q < ik.lbx) or np.any(q > ik.ubx):
+        return None
+    return q
+
+
+def joint_path_clearance(ik: ProbeIK, q_a: np.ndarray, q_b: np.ndarray, step_rad: float = np.radians(2.0),
+                         **kw) -> float:
+    """Smallest clearance along the joint-space line q_a -> q_b (what `movej` follows), the
+    probe head included (`joint_path_check(...).effective_m`: >= the margin iff the move passes).
+
+    The links, camera and tool body are measured against the down-sampled scene and reduced by
+    the IK's sampling allowance, so it errs on the safe side; the exact distance is taken at the
+    closest sample. The head is measured exactly at every sample.
+    """
+    return joint_path_check(ik, q_a, q_b, step_rad, **kw).effective_m

@@ -37,6 +37,7 @@ class CollisionModel:
     model_name: str
     margin_m: float
     capsules: tuple[Capsule, ...]
+    transit_capsules: tuple[Capsule, ...] = ()   # checked on joint moves only (the probe head)
 
     def names(self) -> list[str]:
         return [c.name for c in self.capsules]
@@ -62,14 +63,24 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
         raise FormatError(where, None, f"not valid YAML ({e})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("capsules"), list) or not doc["capsules"]:
         raise FormatError(where, "capsules", "expected a non-empty list of capsules")
+    caps = _capsules(where, doc["capsules"], "capsules")
+    extra = doc.get("transit_capsules") or []
+    if not isinstance(extra, list):
+        raise FormatError(where, "transit_capsules", "expected a list of capsules")
+    transit = _capsules(where, extra, "transit_capsules")
+    margin = float(doc.get("margin_m", 0.02))
+    return CollisionModel(str(doc.get("model", "")), margin, tuple(caps), tuple(transit))
+
+
+def _capsules(where: Path, items: list, key: str) -> list[Capsule]:
     caps = []
-    for i, c in enumerate(doc["capsules"]):
-        field = f"capsules[{i}]"
+    for i, c in enumerate(items):
+        field = f"{key}[{i}]"
         if not isinstance(c, dict):
             raise FormatError(where, field, "expected a mapping with name, kind, frame, a, b, radius")
-        for key in ("name", "kind", "frame", "a", "b", "radius"):
-            if key not in c:
-                raise FormatError(where, f"{field}.{key}", "missing")
+        for k in ("name", "kind", "frame", "a", "b", "radius"):
+            if k not in c:
+                raise FormatError(where, f"{field}.{k}", "missing")
         if c["kind"] not in KINDS:
             raise FormatError(where, f"{field}.kind", f"expected one of {KINDS}, got {c['kind']!r}")
         frame = c["frame"]
@@ -84,8 +95,7 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and 0 < r < 0.5):
             raise FormatError(where, field, f"radius must be in (0, 0.5) m, got {r}")
         caps.append(Capsule(str(c["name"]), c["kind"], frame, a, b, r))
-    margin = float(doc.get("margin_m", 0.02))
-    return CollisionModel(str(doc.get("model", "")), margin, tuple(caps))
+    return caps
 
 
 def capsule_segments(model: ArmModel, cm: CollisionModel, q: np.ndarray, T_flange_probe: np.ndarray) -> np.ndarray:

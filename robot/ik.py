@@ -7,8 +7,9 @@ For a skin target p with outward normal n, find joints q with
     lower + margin <= q <= upper - margin
     dist(capsule_c(q), s) >= r_c + clearance     for the scene points s nearest each capsule
 minimising the weighted joint motion |q - q_current|^2. The spin about the probe axis is free:
-the optimiser picks it. The probe head (the end of the tool that touches the skin) has no
-capsule, so the tip is excepted.
+the optimiser picks it. The probe head (the end of the tool that touches the skin) is not among
+the IK's capsules, so the tip is excepted here; it is a `transit_capsules` entry of the
+collision model, which only the joint moves check (`head_segments_batch`, `approach.py`).
 
 Starts: the closed-form RM65 IK (`analytic_ik`) gives up to 8 branches for each spin on a grid
 about the probe axis; branches inside the joint margins whose capsules clear the down-sampled
@@ -136,6 +137,11 @@ class ProbeIK:
         self._cap_frame = np.array([model.dof + 1 if cap.frame == "probe" else cap.frame for cap in collision.capsules])
         self._cap_a = np.array([cap.a for cap in collision.capsules])[:, :, None]       # (C,3,1)
         self._cap_b = np.array([cap.b for cap in collision.capsules])[:, :, None]
+        heads = collision.transit_capsules
+        self.head_radii = np.array([cap.radius_m for cap in heads])
+        self._head_frame = np.array([model.dof + 1 if cap.frame == "probe" else cap.frame for cap in heads], dtype=int)
+        self._head_a = np.array([cap.a for cap in heads]).reshape(-1, 3)[:, :, None]
+        self._head_b = np.array([cap.b for cap in heads]).reshape(-1, 3)[:, :, None]
         self._solver = None            # the Ipopt NLP, built when a target first needs it
         self._grids: dict = {}         # `prepare`d closed-form spin grids, by target
 
@@ -391,6 +397,19 @@ class ProbeIK:
         out = np.empty((len(Q), self._C, 2, 3))
         out[:, :, 0] = (R @ self._cap_a)[..., 0] + t
         out[:, :, 1] = (R @ self._cap_b)[..., 0] + t
+        return out
+
+    def head_segments_batch(self, Q: np.ndarray) -> np.ndarray:
+        """(B,H,2,3) axes of the collision model's `transit_capsules` (the probe head), which only
+        joint moves check: the contact pose and the straight descent except them."""
+        Q = np.atleast_2d(Q)
+        F = link_frames(self.model, Q)
+        T_probe = F[:, -1] @ self.T_flange_probe
+        Fc = np.concatenate([F, T_probe[:, None]], axis=1)[:, self._head_frame]      # (B,H,4,4)
+        R, t = Fc[..., :3, :3], Fc[..., :3, 3]
+        out = np.empty((len(Q), len(self._head_frame), 2, 3))
+        out[:, :, 0] = (R @ self._head_a)[..., 0] + t
+        out[:, :, 1] = (R @ self._head_b)[..., 0] + t
         return out
 
     # ---- solve -------------------------------------------------------------------------

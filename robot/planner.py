@@ -2,10 +2,22 @@
 
 Targets are visited in plan order. For each: the probe IK from the previous configuration
 (least joint motion), the approach pose `standoff_m` out along the normal with a checked
-straight descent, and a checked joint-space transit from the previous configuration (directly,
-or through the start configuration when the direct line would sweep through the body). The
-final joint move from the last approach back to the start is checked the same way (its clearance
-is `plan.extra["return_min_clearance_m"]`, which the safety gates check).
+straight descent, and a checked joint-space transit from the previous configuration. Transits
+are checked with the probe head (`approach.joint_path_check`): it keeps the margin except next
+to an approach pose, where it may come as close as that pose has it. The approach pose's own
+head clearance is gated: at least the stand-off minus the head radius, less
+`approach_head_tol_m` (closer means other skin next to the descent). A transit is searched over
+waypoints: directly, lifted `lift_m` further back along the probe axis out of the previous
+approach and/or into the next one, and through the start configuration; the first that keeps
+the clearance is taken. The final joint move from the last approach back to the start is checked
+the same way (its clearance is `plan.extra["return_min_clearance_m"]`, which the safety gates
+check; a lifted waypoint it needs is `plan.extra["return_transit_joints_rad"]`).
+
+Per target, `min_clearance_m` is the smaller of the contact pose's clearance (IK) and the
+transit's effective clearance (`joint_path_check(...).effective_m`: the head counted against
+its requirement, so it is >= the margin iff the transit passes); the extra fields
+`transit_min_clearance_m` (that effective value), `transit_head_min_clearance_m` (the head's
+raw smallest clearance along the transit) and `approach_head_clearance_m` record the parts.
 
 Refusals: a target that is out of reach, reachable only outside the joint margins, only through
 the body or couch, or without a clear descent or transit, is marked `status = "refused"` with
@@ -23,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .approach import joint_path_clearance, plan_approach
+from .approach import HEAD_RAMP, HEAD_TOL_M, PathCheck, head_clearance_at, joint_path_check, lifted_joints, plan_approach
 from .collision import CollisionModel, load_collision_model
 from .errors import SafetyError
 from .ik import IKConfig, ProbeIK
@@ -41,6 +53,11 @@ class PlannerConfig:
     collision_file: Path | str | None = None      # None: the packaged RM65-6F capsules
     on_failure: str = "raise"                      # "raise" or "mark"
     home_rad: np.ndarray = field(default_factory=lambda: DEFAULT_HOME_RAD.copy())
+    head_tol_m: float = HEAD_TOL_M            # a transit's head may come this much closer than its approach pose
+    head_ramp: float = HEAD_RAMP              # ... back to the margin by this per metre away from it
+    approach_head_tol_m: float = 0.003        # approach pose head clearance >= stand-off - head radius - this
+    lift_m: tuple[float, ...] = (0.06, 0.12, 0.20)   # transit waypoints lifted this much further back along
+                                                     # the probe axis (each tried in turn, nearest first)
 
 
 def _scene(scene_points_base) -> Scene:
@@ -67,7 +84,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     q_start = np.asarray(q_current if q_current is not None else
                          (plan.start_joints_rad if plan.start_joints_rad is not None else config.home_rad), dtype=float)
     plan.start_joints_rad = q_start.copy()
-    q_prev = q_start
+    q_prev, c_prev = q_start, None        # c_prev: the head clearance of q_prev when it is an approach pose
     refused = []
     ik_times = []
     ik.prepare([(t.base_m, t.normal_base) for t in plan.targets])
@@ -82,28 +99,43 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
         if not app.ok:
             _refuse(t, app.message, refused)
             continue
-        transit = _transit(ik, q_prev, app.q_approach, q_start)
+        c_app = head_clearance_at(ik, app.q_approach)
+        need_app = config.standoff_m - float(ik.head_radii.max(initial=0.0)) - config.approach_head_tol_m
+        if c_app < need_app:
+            _refuse(t, f"the approach pose puts the probe head within {c_app * 1e3:.1f} mm of the body or couch "
+                       f"(the {config.standoff_m * 1e3:.0f} mm stand-off allows no less than {need_app * 1e3:.1f} mm)",
+                    refused)
+            continue
+        transit, chk = _transit(ik, q_prev, c_prev, app.q_approach, c_app, q_start, config)
         if transit is None:
-            _refuse(t, "no collision-free joint move to its approach pose (directly or via the start pose)", refused)
+            _refuse(t, "no collision-free joint move to its approach pose (directly, lifted along the probe axis "
+                       f"or via the start pose): the direct one {_why(chk, ik)}", refused)
             continue
         t.T_base_probe = res.T_base_probe
         t.joints_rad = res.q
         t.approach_T_base_probe = app.T_base_probe_approach
         t.approach_joints_rad = app.q_approach
-        t.min_clearance_m = res.min_clearance_m
+        t.min_clearance_m = min(res.min_clearance_m, chk.effective_m)
         t.descent_min_clearance_m = app.min_clearance_m
         t.transit_joints_rad = transit
+        t.extra.update(transit_min_clearance_m=chk.effective_m, transit_head_min_clearance_m=chk.head_m,
+                       approach_head_clearance_m=c_app)
         t.status, t.message = "planned", (
-            f"clearance {res.min_clearance_m * 1e3:.1f} mm, axis {np.degrees(res.axis_error_rad):.2f} deg")
-        q_prev = app.q_approach
+            f"clearance {res.min_clearance_m * 1e3:.1f} mm, transit {chk.effective_m * 1e3:.1f} mm "
+            f"(head {chk.head_m * 1e3:.1f} mm, approach head {c_app * 1e3:.1f} mm), "
+            f"axis {np.degrees(res.axis_error_rad):.2f} deg")
+        q_prev, c_prev = app.q_approach, c_app
     # the final joint move back to the start configuration is a transit like the others
     plan.extra.pop("return_min_clearance_m", None)
+    plan.extra.pop("return_transit_joints_rad", None)
     if any(t.planned for t in plan.targets):
-        c = joint_path_clearance(ik, q_prev, q_start)
-        plan.extra["return_min_clearance_m"] = float(c)
-        if c < ik.margin_m:
-            refused.append(("back to start", f"the joint move from the last approach back to the start configuration "
-                                             f"comes within {c * 1e3:.1f} mm of the body or couch"))
+        ways, chk = _return(ik, q_prev, c_prev, q_start, config)
+        plan.extra["return_min_clearance_m"] = float(chk.effective_m)
+        if ways is None:
+            refused.append(("back to start", "the joint move from the last approach back to the start configuration "
+                                             f"(directly or lifted along the probe axis) {_why(chk, ik)}"))
+        elif ways:
+            plan.extra["return_transit_joints_rad"] = [q.copy() for q in ways]
     plan.timing_s["plan"] = time.perf_counter() - t0
     if ik_times:
         plan.timing_s["ik_median"] = float(np.median(ik_times))
@@ -119,6 +151,8 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
 def _reset(t) -> None:
     t.T_base_probe = t.approach_T_base_probe = t.joints_rad = t.approach_joints_rad = None
     t.min_clearance_m = t.descent_min_clearance_m = None
+    for k in ("transit_min_clearance_m", "transit_head_min_clearance_m", "approach_head_clearance_m"):
+        t.extra.pop(k, None)
     t.transit_joints_rad = []
     t.status, t.message = "pending", ""
 
@@ -128,11 +162,79 @@ def _refuse(t, why: str, refused: list) -> None:
     refused.append((t.name, why))
 
 
-def _transit(ik: ProbeIK, q_from: np.ndarray, q_to: np.ndarray, q_via: np.ndarray) -> list[np.ndarray] | None:
-    """Joint waypoints ending at q_to whose joint-space lines all keep the clearance."""
-    if joint_path_clearance(ik, q_from, q_to) >= ik.margin_m:
-        return [q_to.copy()]
-    if (joint_path_clearance(ik, q_from, q_via) >= ik.margin_m
-            and joint_path_clearance(ik, q_via, q_to) >= ik.margin_m):
-        return [q_via.copy(), q_to.copy()]
-    return None
+def _why(chk: PathCheck, ik: ProbeIK) -> str:
+    if chk.clearance_m < ik.margin_m:
+        return f"brings the arm within {chk.clearance_m * 1e3:.1f} mm of the body or couch"
+    return (f"brings the probe head within {chk.head_m * 1e3:.1f} mm of the body or couch "
+            f"(it needs {chk.head_need_m * 1e3:.1f} mm there)")
+
+
+def _search(ik: ProbeIK, points: dict, ends: dict, routes: list[list[str]], config: PlannerConfig):
+    """The first route (keys into `points`) whose joint-space lines all pass `joint_path_check`:
+    (route, its smallest effective clearance as a PathCheck) or (None, the direct route's worst)."""
+    kw = dict(head_tol_m=config.head_tol_m, head_ramp=config.head_ramp)
+    cache: dict = {}
+
+    def seg(a: str, b: str) -> PathCheck:
+        if (a, b) not in cache:
+            cache[a, b] = joint_path_check(ik, points[a], points[b], end_a_m=ends.get(a), end_b_m=ends.get(b), **kw)
+        return cache[a, b]
+
+    first = None
+    for route in routes:
+        if any(points.get(k) is None for k in route):
+            continue
+        worst = None
+        for a, b in zip(route[:-1], route[1:]):
+            c = seg(a, b)
+            if worst is None or c.effective_m < worst.effective_m:
+                worst = c
+            if not c.ok:
+                break
+        if first is None:
+            first = worst
+        if worst.ok:
+            return route, worst
+    return None, first
+
+
+def _lift(ik: ProbeIK, q: np.ndarray, height_m: float):
+    return lifted_joints(ik, q, height_m) if height_m > 0 else None
+
+
+def _transit(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_to: np.ndarray, c_to: float,
+             q_via: np.ndarray, config: PlannerConfig) -> tuple[list[np.ndarray] | None, PathCheck]:
+    """Joint waypoints ending at q_to whose joint-space lines all keep the clearance (the probe
+    head included), and the smallest effective clearance along them."""
+    points = {"from": q_from, "to": q_to, "via": q_via}
+    ends = {"from": c_from, "to": c_to}
+    routes = [["from", "to"], ["from", "lift_to", "to"], ["from", "lift_from", "to"],
+              ["from", "lift_from", "lift_to", "to"], ["from", "via", "to"], ["from", "via", "lift_to", "to"],
+              ["from", "lift_from", "via", "to"], ["from", "lift_from", "via", "lift_to", "to"]]
+    # the lifted poses are solved only when the direct line fails
+    chk = joint_path_check(ik, q_from, q_to, end_a_m=c_from, end_b_m=c_to,
+                           head_tol_m=config.head_tol_m, head_ramp=config.head_ramp)
+    if chk.ok:
+        return [q_to.copy()], chk
+    for h in config.lift_m:
+        points["lift_to"] = _lift(ik, q_to, h)
+        points["lift_from"] = _lift(ik, q_from, h) if c_from is not None else None
+        route, worst = _search(ik, points, ends, routes[1:], config)
+        if route is not None:
+            return [points[k].copy() for k in route[1:]], worst
+    return None, chk
+
+
+def _return(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_start: np.ndarray,
+            config: PlannerConfig) -> tuple[list[np.ndarray] | None, PathCheck]:
+    """Waypoints before the start configuration for the move back ([] directly), and its check."""
+    chk = joint_path_check(ik, q_from, q_start, end_a_m=c_from, head_tol_m=config.head_tol_m,
+                           head_ramp=config.head_ramp)
+    if chk.ok:
+        return [], chk
+    for h in config.lift_m:
+        points = {"from": q_from, "start": q_start, "lift_from": _lift(ik, q_from, h) if c_from is not None else None}
+        route, worst = _search(ik, points, {"from": c_from}, [["from", "lift_from", "start"]], config)
+        if route is not None:
+            return [points["lift_from"].copy()], worst
+    return None, chk

@@ -57,6 +57,8 @@ class SafetyGates:
     max_axis_error_rad: float = float(np.radians(1.0))   # probe axis vs the inward normal at contact
     max_cov_inconsistency: float = 1.5    # propagated cov_T_base_ct / a target's cov_m2, in variance
     cov_floor_m2: float = 1e-5 ** 2       # 10 um: below it covariances are not compared
+    probe_head_radius_m: float = 0.030    # the probe head capsule (collision file's transit_capsules)
+    approach_head_tol_m: float = 0.003    # approach_head_clearance_m >= stand-off - head radius - this
 
 
 def radius95_m(cov_m2: np.ndarray) -> float:
@@ -131,6 +133,13 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates) -> list[str]:
     if not (lateral <= g.pose_tol_m and dr <= g.pose_tol_rad):
         fails.append(f"{pre}: approach_joints_rad is not on the probe axis above the contact "
                      f"({lateral * 1e3:.2f} mm sideways, {np.degrees(dr):.2f} deg turned)")
+    # the probe head at the approach pose: no closer to the skin than the stand-off allows (closer
+    # means other skin beside the descent); the planner measured it (joint moves check the head)
+    c_head = t.extra.get("approach_head_clearance_m")
+    need = standoff - g.probe_head_radius_m - g.approach_head_tol_m
+    if not (isinstance(c_head, (int, float)) and c_head >= need - 1e-6):
+        fails.append(f"{pre}: approach_head_clearance_m {c_head!r} < {need * 1e3:.1f} mm (the probe head at the "
+                     f"approach pose; a plan without it predates the head check on joint moves: re-run `ugrt plan`)")
     axis_err = float(np.arccos(np.clip(-(z @ t.normal_base), -1.0, 1.0)))
     if not axis_err <= g.max_axis_error_rad:
         fails.append(f"{pre}: joints_rad put the probe axis {np.degrees(axis_err):.2f} deg off the inward normal "
@@ -210,6 +219,14 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
                 fails.append(f"target {t.name}: contact joints put the tip "
                              f"{np.linalg.norm(tip - t.base_m) * 1e3:.1f} mm from the target")
         notes.append(f"target {t.name}: r95 {r95 * 1e3:.2f} mm, clearance {t.min_clearance_m * 1e3:.1f} mm")
+    for k, q in enumerate(plan.extra.get("return_transit_joints_rad") or []):
+        q = np.asarray(q, dtype=float)
+        if q.shape != (model.dof,) or not np.all(np.isfinite(q)) or np.any(q < lo) or np.any(q > hi):
+            fails.append(f"return_transit_joints_rad[{k}] is not {model.dof} joints inside the joint-limit margins")
+            continue
+        for what, T in (("flange", fk(model, q)), ("probe tip", fk(model, q, plan.T_flange_probe))):
+            if np.any(T[:3, 3] < g.workspace_lo_m) or np.any(T[:3, 3] > g.workspace_hi_m):
+                fails.append(f"return_transit_joints_rad[{k}] {what} outside the workspace box")
     rc = plan.extra.get("return_min_clearance_m")
     if rc is not None and not (isinstance(rc, (int, float)) and rc >= g.min_clearance_m - 1e-6):
         fails.append(f"the joint move back to the start configuration: clearance {rc!r} m < "
