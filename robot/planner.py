@@ -9,7 +9,9 @@ head clearance is gated: at least the stand-off minus the head radius, less
 `approach_head_tol_m` (closer means other skin next to the descent). A transit is searched over
 waypoints: directly, lifted `lift_m` further back along the probe axis out of the previous
 approach and/or into the next one, and through the start configuration; the first that keeps
-the clearance is taken. The final joint move from the last approach back to the start is checked
+the clearance is taken. When none does, a sampled route (`joint_rrt`: RRT-Connect inside the IK's
+joint margins, then shortcuts) is searched with the same check on every line, seeded by
+`rrt_seed` and the target's index so a plan is reproducible. The final joint move from the last approach back to the start is checked
 the same way (its clearance is `plan.extra["return_min_clearance_m"]`, which the safety gates
 check; a lifted waypoint it needs is `plan.extra["return_transit_joints_rad"]`).
 
@@ -39,8 +41,10 @@ from .approach import HEAD_RAMP, HEAD_TOL_M, PathCheck, head_clearance_at, joint
 from .collision import CollisionModel, load_collision_model
 from .errors import SafetyError
 from .ik import IKConfig, ProbeIK
-from .kinematics import arm_model
+from .joint_rrt import rrt_connect
+from .kinematics import arm_model, fk
 from .plan import Plan
+from .safety import SafetyGates
 from .scene import Scene
 from .simulator import DEFAULT_HOME_RAD
 
@@ -58,6 +62,13 @@ class PlannerConfig:
     approach_head_tol_m: float = 0.003        # approach pose head clearance >= stand-off - head radius - this
     lift_m: tuple[float, ...] = (0.06, 0.12, 0.20)   # transit waypoints lifted this much further back along
                                                      # the probe axis (each tried in turn, nearest first)
+    # when those fixed routes fail: a sampled route (joint_rrt), the same checks on every line
+    rrt_seed: int = 0                          # with the target's index: the same plan, the same route
+    rrt_max_checks: int = 150                  # edge checks per transit (~3 ms each)
+    rrt_step_deg: float = 20.0                 # largest joint step of a tree edge
+    # sampled waypoints keep the flange and tip in the safety gates' workspace box
+    workspace_lo_m: np.ndarray = field(default_factory=lambda: SafetyGates().workspace_lo_m.copy())
+    workspace_hi_m: np.ndarray = field(default_factory=lambda: SafetyGates().workspace_hi_m.copy())
 
 
 def _scene(scene_points_base) -> Scene:
@@ -88,7 +99,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     refused = []
     ik_times = []
     ik.prepare([(t.base_m, t.normal_base) for t in plan.targets])
-    for t in plan.targets:
+    for i, t in enumerate(plan.targets):
         _reset(t)
         res = ik.solve(t.base_m, t.normal_base, q_prev)
         ik_times.append(res.time_s)
@@ -106,7 +117,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
                        f"(the {config.standoff_m * 1e3:.0f} mm stand-off allows no less than {need_app * 1e3:.1f} mm)",
                     refused)
             continue
-        transit, chk = _transit(ik, q_prev, c_prev, app.q_approach, c_app, q_start, config)
+        transit, chk = _transit(ik, q_prev, c_prev, app.q_approach, c_app, q_start, config, key=i)
         if transit is None:
             _refuse(t, "no collision-free joint move to its approach pose (directly, lifted along the probe axis "
                        f"or via the start pose): the direct one {_why(chk, ik)}", refused)
@@ -129,7 +140,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     plan.extra.pop("return_min_clearance_m", None)
     plan.extra.pop("return_transit_joints_rad", None)
     if any(t.planned for t in plan.targets):
-        ways, chk = _return(ik, q_prev, c_prev, q_start, config)
+        ways, chk = _return(ik, q_prev, c_prev, q_start, config, key=len(plan.targets))
         plan.extra["return_min_clearance_m"] = float(chk.effective_m)
         if ways is None:
             refused.append(("back to start", "the joint move from the last approach back to the start configuration "
@@ -203,7 +214,7 @@ def _lift(ik: ProbeIK, q: np.ndarray, height_m: float):
 
 
 def _transit(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_to: np.ndarray, c_to: float,
-             q_via: np.ndarray, config: PlannerConfig) -> tuple[list[np.ndarray] | None, PathCheck]:
+             q_via: np.ndarray, config: PlannerConfig, key: int = 0) -> tuple[list[np.ndarray] | None, PathCheck]:
     """Joint waypoints ending at q_to whose joint-space lines all keep the clearance (the probe
     head included), and the smallest effective clearance along them."""
     points = {"from": q_from, "to": q_to, "via": q_via}
@@ -222,11 +233,12 @@ def _transit(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_to: np.nda
         route, worst = _search(ik, points, ends, routes[1:], config)
         if route is not None:
             return [points[k].copy() for k in route[1:]], worst
-    return None, chk
+    ways, worst = _sampled(ik, q_from, c_from, q_to, c_to, config, key)
+    return (ways[1:], worst) if ways is not None else (None, chk)
 
 
 def _return(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_start: np.ndarray,
-            config: PlannerConfig) -> tuple[list[np.ndarray] | None, PathCheck]:
+            config: PlannerConfig, key: int = 0) -> tuple[list[np.ndarray] | None, PathCheck]:
     """Waypoints before the start configuration for the move back ([] directly), and its check."""
     chk = joint_path_check(ik, q_from, q_start, end_a_m=c_from, head_tol_m=config.head_tol_m,
                            head_ramp=config.head_ramp)
@@ -237,4 +249,35 @@ def _return(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_start: np.n
         route, worst = _search(ik, points, {"from": c_from}, [["from", "lift_from", "start"]], config)
         if route is not None:
             return [points["lift_from"].copy()], worst
-    return None, chk
+    ways, worst = _sampled(ik, q_from, c_from, q_start, None, config, key)
+    return (ways[1:-1], worst) if ways is not None else (None, chk)
+
+
+def _sampled(ik: ProbeIK, q_from: np.ndarray, c_from: float | None, q_to: np.ndarray, c_to: float | None,
+             config: PlannerConfig, key: int) -> tuple[list[np.ndarray] | None, PathCheck | None]:
+    """A sampled route q_from, ..., q_to (`joint_rrt`) whose lines all pass `joint_path_check`
+    (the approach allowances only on the lines that touch such an end), and its worst check."""
+    kw = dict(head_tol_m=config.head_tol_m, head_ramp=config.head_ramp)
+
+    def end(q):
+        return c_from if np.array_equal(q, q_from) else (c_to if np.array_equal(q, q_to) else None)
+
+    def check(p, q) -> PathCheck:
+        return joint_path_check(ik, p, q, end_a_m=end(p), end_b_m=end(q), **kw)
+
+    floor = float(ik.scene.points_base[:, 2].min())
+
+    def node_ok(q) -> bool:
+        # the gates' workspace box; and nothing of the probe or flange below the lowest scene
+        # point: the couch under the patient is there and the scene does not always show it
+        P = np.stack([fk(ik.model, q)[:3, 3], fk(ik.model, q, ik.T_flange_probe)[:3, 3]])
+        return bool(np.all(P >= config.workspace_lo_m) and np.all(P <= config.workspace_hi_m)
+                    and np.all(P[:, 2] >= floor))
+
+    rng = np.random.default_rng([config.rrt_seed, key])
+    path = rrt_connect(q_from, q_to, ik.lbx, ik.ubx, lambda p, q: check(p, q).ok, rng, node_ok,
+                       np.radians(config.rrt_step_deg), config.rrt_max_checks)
+    if path is None:
+        return None, None
+    checks = [check(p, q) for p, q in zip(path[:-1], path[1:])]
+    return [q.copy() for q in path], min(checks, key=lambda c: c.effective_m)

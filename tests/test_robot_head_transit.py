@@ -34,8 +34,14 @@ def test_transit_head_near_skin_is_caught():
     chk = joint_path_check(ik, q_a, q_b)
     assert not chk.ok and chk.head_m < 0.0                    # the head (30 mm radius) within 4 mm of the patch
     assert joint_path_clearance(ik, q_a, q_b) < ik.margin_m   # the defect: this reported > 40 mm
-    ways, c = _transit(ik, q_a, None, q_b, np.inf, q_a, PlannerConfig(lift_m=0.0))
+    # no lifted waypoints, no sampled route: refused
+    ways, c = _transit(ik, q_a, None, q_b, np.inf, q_a, PlannerConfig(lift_m=(), rrt_max_checks=0))
     assert ways is None and not c.ok
+    # the sampled route goes around the patch, every line of it checked with the head
+    ways, c = _transit(ik, q_a, None, q_b, np.inf, q_a, PlannerConfig(lift_m=()))
+    assert ways is not None and len(ways) >= 2 and np.array_equal(ways[-1], q_b) and c.ok
+    for p, q in zip([q_a] + ways[:-1], ways):
+        assert joint_path_check(ik, p, q).ok
 
 
 def test_head_exempt_near_approach_end_only_as_close_as_the_approach():
