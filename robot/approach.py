@@ -185,7 +185,8 @@ def _body_path_clearance(ik: ProbeIK, Q: np.ndarray) -> float:
 def lifted_joints(ik: ProbeIK, q_approach: np.ndarray, lift_m: float) -> np.ndarray | None:
     """The approach pose moved a further `lift_m` back along the probe axis, on the branch nearest
     q_approach (a transit waypoint from which the approach is a short move down the axis), or None
-    when that pose is outside the joint margins."""
+    when that pose is out of the arm's reach (no closed-form branch: on the phantom the usual
+    reason at 120-200 mm, and at every height from R3-3) or outside the joint margins."""
     from .kinematics import fk
     T = fk(ik.model, q_approach, ik.T_flange_probe)
     T = T.copy()
