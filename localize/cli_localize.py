@@ -89,6 +89,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             from ..registration.rgbd import prefetch_fused_views
             prefetch_fused_views(s, cal.intrinsics or s.intrinsics, decoder)
         from ..robot.plan import write_plan
+        from ..robot.planner import PlannerConfig
         from ..robot.safety import SafetyGates
         from .pipeline import LocalizeConfig, localize_session
         from .planning import localization_to_plan, plan_localization
@@ -96,7 +97,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
         cfg.registration.ct_cache = not no_ct_cache
         cfg.registration.head_base = HEADS[head] if head else None
-        gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0)
+        # A target the IK cannot reach safely is marked refused, not the end of the run: the plan
+        # keeps the others, and `ugrt move` takes it only with --skip-refused.
+        gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0, allow_refused_targets=True)
         t0 = time.perf_counter()
         with _stages("localising") as stage:
             loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
@@ -104,7 +107,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             if no_ik:
                 plan = localization_to_plan(loc, cfg.T_flange_probe)
             else:
-                plan = plan_localization(loc, cfg.T_flange_probe, gates)
+                plan = plan_localization(loc, cfg.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
+                plan.warnings += [f"target {t.name} refused: {t.message} (`ugrt move --skip-refused` moves "
+                                  "through the others)" for t in plan.targets if t.status == "refused"]
         plan.timing_s["total"] = time.perf_counter() - t0
     finally:
         # waits at most for the view in hand: a helper left behind would outlive the command
