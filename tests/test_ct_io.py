@@ -84,6 +84,15 @@ def test_dicom_series_folder(tmp_path):
     _check_geometry(v, ref, atol=2e-6)
 
 
+def _name_segments(img, segments) -> None:
+    """Slicer's segment header keys for a layered .seg.nrrd: (name, layer) per segment, value 1 each."""
+    for i, (name, layer) in enumerate(segments):
+        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
+        img.SetMetaData(f"Segment{i}_Name", name)
+        img.SetMetaData(f"Segment{i}_LabelValue", "1")
+        img.SetMetaData(f"Segment{i}_Layer", str(layer))
+
+
 def test_seg_nrrd_names_and_layers(tmp_path):
     """A 3D Slicer segmentation: two layers (overlapping segments), names in SegmentN_* keys."""
     shape = (4, 6, 8)
@@ -94,11 +103,7 @@ def test_seg_nrrd_names_and_layers(tmp_path):
     img = sitk.Compose([sitk.GetImageFromArray(l0), sitk.GetImageFromArray(l1)])
     img.SetSpacing((1.0, 1.0, 2.0))
     img.SetOrigin((10.0, -20.0, 5.0))
-    for i, (name, layer) in enumerate([("Body", 0), ("Tumor", 1)]):
-        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
-        img.SetMetaData(f"Segment{i}_Name", name)
-        img.SetMetaData(f"Segment{i}_LabelValue", "1")
-        img.SetMetaData(f"Segment{i}_Layer", str(layer))
+    _name_segments(img, [("Body", 0), ("Tumor", 1)])
     sitk.WriteImage(img, str(tmp_path / "labels.seg.nrrd"), True)
     lab = read_labels(tmp_path / "labels.seg.nrrd")
     body, tumour = find_label(lab.names, "body"), find_label(lab.names, "tumor")
@@ -128,11 +133,7 @@ def test_seg_nrrd_overlap_keeps_the_smaller_segment(tmp_path):
     tum[2, 2:4, 3:5] = 1
     img = sitk.Compose([sitk.GetImageFromArray(body), sitk.GetImageFromArray(tum)])
     # the tumour is segment 0, the body segment 1: painted in order, the body would cover it
-    for i, (name, layer) in enumerate([("tumor", 1), ("body", 0)]):
-        img.SetMetaData(f"Segment{i}_ID", f"Segment_{i + 1}")
-        img.SetMetaData(f"Segment{i}_Name", name)
-        img.SetMetaData(f"Segment{i}_LabelValue", "1")
-        img.SetMetaData(f"Segment{i}_Layer", str(layer))
+    _name_segments(img, [("tumor", 1), ("body", 0)])
     sitk.WriteImage(img, str(tmp_path / "labels.seg.nrrd"), True)
     lab = read_labels(tmp_path / "labels.seg.nrrd")
     t, b = find_label(lab.names, "tumor"), find_label(lab.names, "body")
