@@ -170,6 +170,25 @@ def test_cli_refuses_over_the_radius_gate(world: World, tmp_path, monkeypatch, c
     assert not out.exists()
 
 
+def test_cli_marks_an_unreachable_target_and_plans_the_others(world: World, tmp_path, monkeypatch, capsys):
+    # a marker on the patient's back, where the body lies on the couch: on the skin, out of the probe's reach
+    from ugrt.datasets.markups import Markup, read_markups, write_mrk_json
+
+    markers = read_markups(world.session_dir / "ct" / "targets.mrk.json")[:2]
+    verts = world.loc.registration.ct_model.vertices_ct
+    back = verts[np.argmax(verts[:, 1])]           # LPS +y: posterior
+    write_mrk_json(tmp_path / "targets.mrk.json", markers + [Markup("BACK", back)])
+    out = tmp_path / "plan.json"
+    code, stdout, err = _ugrt(monkeypatch, capsys, "localize", str(world.session_dir), "--calibration",
+                              str(world.calibration_path), "--targets", str(tmp_path / "targets.mrk.json"),
+                              "-o", str(out))
+    assert code == 0, err
+    status = {t.name: t.status for t in read_plan(out).targets}
+    assert status["BACK"] == "refused"
+    assert [status[m.name] for m in markers] == ["planned", "planned"]
+    assert "target BACK refused" in " ".join(stdout.split()) and "--skip-refused" in stdout
+
+
 def test_demo_end_to_end(world: World, tmp_path, monkeypatch):
     from ugrt.localize import demo as demo_mod
     from ugrt.localize.evaluate import EvalConfig
