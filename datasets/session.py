@@ -440,7 +440,8 @@ def find_ct(ct_dir: Path) -> CTFiles | None:
     if volume is None:
         raise FormatError(ct_dir, None, f"no CT volume: expected one of {CT_VOLUME_NAMES}, "
                                         "or the DICOM files of one series in this folder")
-    labels = next((ct_dir / n for n in ("labels.nii.gz", "labels.nii", "labels.nrrd", "labels.seg.nrrd", "labels.mha")
+    labels = next((ct_dir / n for n in ("labels.nii.gz", "labels.nii", "labels.nrrd", "labels.seg.nrrd", "labels.nhdr",
+                                       "labels.mha", "labels.mhd")
                    if (ct_dir / n).exists()), None)
     lj = ct_dir / "labels.json"
     names = read_label_names(lj) if lj.exists() else None

@@ -11,6 +11,7 @@ cache serves reads no volume and need not load it.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -254,4 +255,26 @@ def write_volume(path: Path | str, vol: Volume) -> Path:
     img.SetSpacing((vol.spacing_m * 1000.0).tolist())
     img.SetOrigin((vol.origin_m * 1000.0).tolist())
     img.SetDirection(vol.direction.ravel().tolist())
+    path = Path(path)
+    if path.name.lower().endswith((".nhdr", ".mhd")):
+        return _write_detached(path, lambda p: sitk.WriteImage(img, str(p), True))
     return atomic_write_with(path, lambda p: sitk.WriteImage(img, str(p), True))
+
+
+def _write_detached(path: Path, writer) -> Path:
+    """A header + voxel-file pair: the header names its data file, so both are written under their
+    final names in a hidden sibling folder, then moved in, the header last (a reader finds either
+    the old pair or the new one's data before its header, never a header naming a missing file)."""
+    import shutil
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.tmp."))
+    try:
+        writer(tmp / path.name)
+        header = tmp / path.name
+        for f in sorted(tmp.iterdir(), key=lambda f: f == header):   # data files first
+            os.replace(f, path.parent / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return path

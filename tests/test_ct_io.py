@@ -200,3 +200,12 @@ def test_a_ct_given_as_labels_is_refused(tmp_path):
     sitk.WriteImage(sitk.GetImageFromArray(hu), str(p))
     with pytest.raises(FormatError, match=r"ct.nii.gz.*not a label map.*-1000"):
         read_labels(p)
+
+
+@pytest.mark.parametrize("name", ["ct.nhdr", "ct.mhd"])
+def test_detached_header_names_its_final_data_file(tmp_path, name):
+    vol = Volume(np.arange(24, dtype=np.float32).reshape(2, 3, 4), np.full(3, 0.001), np.zeros(3), np.eye(3))
+    write_volume(tmp_path / name, vol)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []   # no temporaries left
+    back = read_volume(tmp_path / name)
+    np.testing.assert_array_equal(back.array, vol.array)

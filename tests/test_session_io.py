@@ -270,6 +270,8 @@ def test_find_ct_detached_nrrd_and_dicom_without_suffix(tmp_path):
     (a / "ct.nhdr").write_text("NRRD0004\ndata file: ct.raw\n")
     (a / "ct.raw").write_bytes(b"\0" * 8)
     assert find_ct(a).volume == a / "ct.nhdr"
+    (a / "labels.nhdr").write_text("NRRD0004\ndata file: labels.raw\n")
+    assert find_ct(a).labels == a / "labels.nhdr"
     b = tmp_path / "b"
     b.mkdir()
     (b / "labels.json").write_text("{}")
