@@ -4,7 +4,6 @@ Realman SDK talking to our simulator on 127.0.0.1. Interruptions keep every fini
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -24,6 +23,8 @@ from ugrt.robot.errors import UgrtError  # noqa: E402
 from ugrt.robot.realman import RealmanArm  # noqa: E402
 from ugrt.robot.simulator import ArmSimulator  # noqa: E402
 from ugrt.robot.transforms import pose_error  # noqa: E402
+
+from cli_runner import run_ugrt   # tests/cli_runner.py
 
 W, H = 424, 240   # small frames keep these tests quick; 848x480 runs in test_capture_phantom / test_realsense
 UNITS = 0.0001
@@ -216,17 +217,7 @@ def test_line_cut_by_a_kill_is_dropped_on_resume(scan_recording, arm, tmp_path):
 
 # ---- the command line -------------------------------------------------------------------
 
-def _ugrt(monkeypatch, capsys, *args) -> tuple[int, str, str]:
-    from ugrt.localize.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["ugrt", *map(str, args)])
-    code = 0
-    try:
-        main()
-    except SystemExit as e:
-        code = e.code or 0
-    out = capsys.readouterr()
-    return code, out.out, out.err
+_ugrt = run_ugrt
 
 
 def test_cli_scan_import(source, scan_recording, monkeypatch, capsys, tmp_path):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +16,13 @@ from ugrt.datasets.session import (BoardSpec, CameraIntrinsics, SessionInfo, Sta
                                    write_board, write_intrinsics, write_png, write_session_info, write_stations)
 from ugrt.robot.transforms import T_to_quat_xyzw, inv_T, make_T, rot_x, rot_z
 
+from cli_runner import run_ugrt   # tests/cli_runner.py
+
 
 def _ugrt(monkeypatch, capsys, *args) -> tuple[int, str]:
-    """Run `ugrt ARGS` through the entry point's own error handler: (exit code, stdout + stderr)."""
-    from ugrt.localize.cli import main
-
-    monkeypatch.setattr(sys, "argv", ["ugrt", *map(str, args)])
-    code = 0
-    try:
-        main()
-    except SystemExit as e:
-        code = e.code or 0
-    out = capsys.readouterr()
-    return code, out.out + out.err
+    """`ugrt ARGS` through the entry point's own error handler: (exit code, stdout + stderr)."""
+    code, out, err = run_ugrt(monkeypatch, capsys, *args)
+    return code, out + err
 
 
 def _refused(code: int, out: str, *named: str) -> None:
