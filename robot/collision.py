@@ -43,6 +43,23 @@ class CollisionModel:
         return [c.name for c in self.capsules]
 
 
+def head_reach_m(cm: CollisionModel, T_flange_probe: np.ndarray) -> float:
+    """How far the probe head (`transit_capsules` fixed to the tool: probe or flange frame) reaches
+    past the tip along the probe axis (+z); 0 for a head whose face ends in the tip plane, 0 without
+    a head. At an approach pose over flat skin the head's clearance is the stand-off less this."""
+    T_probe_flange = np.linalg.inv(np.asarray(T_flange_probe, dtype=float))
+    reach = [0.0]
+    for c in cm.transit_capsules:
+        if c.frame == PROBE_FRAME:
+            z = [c.a[2], c.b[2]]
+        elif c.frame == 6:
+            z = [(T_probe_flange[:3, :3] @ p + T_probe_flange[:3, 3])[2] for p in (c.a, c.b)]
+        else:                 # on a link before the flange: not rigid with the probe, not its head
+            continue
+        reach.append(max(z) + c.radius_m)
+    return float(max(reach))
+
+
 DEFAULT_FILE = "collision_rm65.yaml"
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml's safe loader: same result, ~10x faster
 

@@ -6,7 +6,13 @@
 # design) is not among `capsules`: the IK, the contact pose and the straight descent/retreat
 # except it. It is in `transit_capsules`, which the joint moves (transits, the move back to
 # the start) check as well: they keep the margin with it, except next to an approach pose,
-# where it may come as close as that pose itself has it (the stand-off minus its radius).
+# where it may come as close as that pose itself has it.
+# The head is a curvilinear abdominal probe: a 60 x 30 mm housing over a 60 x 20 mm face whose
+# array (along the probe frame's x axis) lies on a 50 mm radius through the tip. No capsule may
+# reach past the tip plane (a capsule's round end there would touch the skin at the stand-off):
+# the housing is two capsules along x, the face two capsules from one radius above the tip out
+# along the arc (within about 1 mm of it out to 28 mm from the axis). Another probe: change these (a point-like
+# probe: keep only a housing a radius above the tip).
 model: RM65-6F
 margin_m: 0.020
 capsules:
@@ -20,4 +26,7 @@ capsules:
   - {name: camera,      kind: camera, frame: 6, a: [-0.045, -0.075, 0.030], b: [0.045, -0.075, 0.030], radius: 0.022}
   - {name: probe_body,  kind: tool,   frame: probe, a: [0, 0, -0.160], b: [0, 0, -0.070], radius: 0.030}
 transit_capsules:
-  - {name: probe_head,  kind: tool,   frame: probe, a: [0, 0, -0.070], b: [0, 0, 0.0],     radius: 0.030}
+  - {name: probe_housing, kind: tool,  frame: probe, a: [-0.015, 0, -0.050], b: [0.015, 0, -0.050], radius: 0.015}
+  - {name: probe_neck,  kind: tool,   frame: probe, a: [-0.015, 0, -0.030], b: [0.015, 0, -0.030], radius: 0.015}
+  - {name: probe_face_a, kind: tool,  frame: probe, a: [0, 0, -0.010], b: [-0.020, 0, -0.0141], radius: 0.010}
+  - {name: probe_face_b, kind: tool,  frame: probe, a: [0, 0, -0.010], b: [0.020, 0, -0.0141], radius: 0.010}

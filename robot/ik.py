@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .collision import CollisionModel, capsule_segments, capsule_segments_sx, point_segment_distance
+from .collision import CollisionModel, capsule_segments, head_reach_m, capsule_segments_sx, point_segment_distance
 from .analytic_ik import ik_all
 from .kinematics import ArmModel, fk, link_frames
 from .scene import Scene
@@ -142,6 +142,13 @@ class ProbeIK:
         self._head_frame = np.array([model.dof + 1 if cap.frame == "probe" else cap.frame for cap in heads], dtype=int)
         self._head_a = np.array([cap.a for cap in heads]).reshape(-1, 3)[:, :, None]
         self._head_b = np.array([cap.b for cap in heads]).reshape(-1, 3)[:, :, None]
+        self.head_reach_m = head_reach_m(collision, self.T_flange_probe)   # past the tip along +z
+        # the head capsules fixed to the tool, in the probe frame: their place needs a probe pose, no joints
+        rigid = [cap for cap in heads if cap.frame in ("probe", model.dof)]
+        to_probe = [np.eye(4) if cap.frame == "probe" else self.T_probe_flange for cap in rigid]
+        self._tool_head_radii = np.array([cap.radius_m for cap in rigid])
+        self._tool_head_ab = np.array([[T[:3, :3] @ e + T[:3, 3] for e in (cap.a, cap.b)]
+                                       for cap, T in zip(rigid, to_probe)]).reshape(-1, 2, 3)
         self._solver = None            # the Ipopt NLP, built when a target first needs it
         self._grids: dict = {}         # `prepare`d closed-form spin grids, by target
 
@@ -412,7 +419,47 @@ class ProbeIK:
         out[:, :, 1] = (R @ self._head_b)[..., 0] + t
         return out
 
+    def tool_head_clearances(self, T_base_probe: np.ndarray) -> np.ndarray:
+        """(B,) smallest clearance of the head capsules fixed to the tool (probe or flange frame)
+        at probe poses (B,4,4): how the face sits over the skin at a pose, before any IK."""
+        T = np.asarray(T_base_probe, dtype=float).reshape(-1, 4, 4)
+        if len(self._tool_head_radii) == 0:
+            return np.full(len(T), np.inf)
+        segs = np.einsum("bij,hej->bhei", T[:, :3, :3], self._tool_head_ab) + T[:, None, None, :3, 3]
+        return self.scene.min_clearances(segs, self._tool_head_radii)
+
     # ---- solve -------------------------------------------------------------------------
+
+    def solve_at_spins(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray,
+                       spins_rad: np.ndarray, max_checks: int = 16) -> ProbeIKResult:
+        """The perpendicular pose at one of `spins_rad` (about the probe axis, `probe_frame`'s
+        convention) with the least joint motion from q_current: the closed form only (every branch
+        at every spin, inside the joint margins, nearest first, up to `max_checks` through the
+        independent check). Axis error 0; used when the spin itself matters (the face must fit)."""
+        t0 = time.perf_counter()
+        p, n_in = self._target(p_target, normal_out)
+        q_ref = np.asarray(q_current, dtype=float).reshape(self.model.dof)
+        spins = np.asarray(spins_rad, dtype=float).reshape(-1)
+        T = np.zeros((len(spins), 4, 4))
+        T[:, :3, :3] = probe_frame(n_in, spins)
+        T[:, :3, 3], T[:, 3, 3] = p, 1.0
+        Q, valid = ik_all(self.model, T @ self.T_probe_flange)
+        Q, valid = Q.reshape(-1, 6), valid.reshape(-1)
+        for j in range(6):       # joints with a range beyond +-pi take the turn nearest q_ref
+            if self.ubx[j] - self.lbx[j] > 2 * np.pi:
+                Q[:, j] += 2 * np.pi * np.round((q_ref[j] - Q[:, j]) / (2 * np.pi))
+        Q = Q[valid & np.all((Q >= self.lbx) & (Q <= self.ubx), axis=1)]
+        Q = Q[np.argsort(np.sum(self.w * (Q - q_ref) ** 2, axis=1))][:max_checks]
+        chk = None
+        for q in Q:
+            chk = self.check(q, p, n_in)
+            if chk.ok:
+                return self._result(True, q, chk, "ok", len(Q), 0, False, t0, "closed-form")
+        why = chk.why if chk is not None else "no arm configuration inside the joint margins at those spins"
+        if chk is None:
+            chk = _Check(False, np.inf, np.inf, np.full(self._C, -np.inf), 0.0, why)
+        return self._result(False, Q[0] if len(Q) else q_ref, chk, why, len(Q), 0, False, t0, "none")
+
 
     def solve(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray) -> ProbeIKResult:
         t0 = time.perf_counter()

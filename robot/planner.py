@@ -5,8 +5,12 @@ Targets are visited in plan order. For each: the probe IK from the previous conf
 straight descent, and a checked joint-space transit from the previous configuration. Transits
 are checked with the probe head (`approach.joint_path_check`): it keeps the margin except next
 to an approach pose, where it may come as close as that pose has it. The approach pose's own
-head clearance is gated: at least the stand-off minus the head radius, less
-`approach_head_tol_m` (closer means other skin next to the descent). A transit is searched over
+head clearance is gated: at least the stand-off minus how far the head reaches past the tip
+(`collision.head_reach_m`; 0 for the packaged probe, whose face ends in the tip plane), less
+`approach_head_tol_m` (closer means other skin next to the descent). When the least-motion
+turn about the probe axis fails that gate, the turns of a `spin_step_deg` grid whose face keeps
+it (measured from the probe pose alone) are solved in closed form and the least-motion one taken;
+when no turn fits, the target is refused, saying so. A transit is searched over
 waypoints: directly, lifted `lift_m` further back along the probe axis out of the previous
 approach and/or into the next one, and through the start configuration; the first that keeps
 the clearance is taken. When none does, a sampled route (`joint_rrt`: RRT-Connect inside the IK's
@@ -40,7 +44,7 @@ import numpy as np
 from .approach import HEAD_RAMP, HEAD_TOL_M, PathCheck, head_clearance_at, joint_path_check, lifted_joints, plan_approach
 from .collision import CollisionModel, load_collision_model
 from .errors import SafetyError
-from .ik import IKConfig, ProbeIK
+from .ik import IKConfig, ProbeIK, probe_frame
 from .joint_rrt import rrt_connect
 from .kinematics import arm_model, fk
 from .plan import Plan
@@ -59,7 +63,8 @@ class PlannerConfig:
     home_rad: np.ndarray = field(default_factory=lambda: DEFAULT_HOME_RAD.copy())
     head_tol_m: float = HEAD_TOL_M            # a transit's head may come this much closer than its approach pose
     head_ramp: float = HEAD_RAMP              # ... back to the margin by this per metre away from it
-    approach_head_tol_m: float = 0.003        # approach pose head clearance >= stand-off - head radius - this
+    approach_head_tol_m: float = 0.003        # approach pose head clearance >= stand-off - head reach - this
+    spin_step_deg: float = 5.0                # turns about the probe axis tried when the face does not fit
     lift_m: tuple[float, ...] = (0.06, 0.12, 0.20)   # transit waypoints lifted this much further back along
                                                      # the probe axis (each tried in turn, nearest first)
     # when those fixed routes fail: a sampled route (joint_rrt), the same checks on every line
@@ -111,12 +116,17 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
             _refuse(t, app.message, refused)
             continue
         c_app = head_clearance_at(ik, app.q_approach)
-        need_app = config.standoff_m - float(ik.head_radii.max(initial=0.0)) - config.approach_head_tol_m
+        need_app = config.standoff_m - ik.head_reach_m - config.approach_head_tol_m
         if c_app < need_app:
-            _refuse(t, f"the approach pose puts the probe head within {c_app * 1e3:.1f} mm of the body or couch "
-                       f"(the {config.standoff_m * 1e3:.0f} mm stand-off allows no less than {need_app * 1e3:.1f} mm)",
-                    refused)
-            continue
+            # the least-motion turn about the probe axis does not fit the face over the skin: another may
+            fit = _turned_to_fit(ik, t, q_prev, need_app, config)
+            if isinstance(fit, str):
+                _refuse(t, f"the approach pose puts the probe head within {c_app * 1e3:.1f} mm of the body or couch "
+                           f"(the {config.standoff_m * 1e3:.0f} mm stand-off allows no less than "
+                           f"{need_app * 1e3:.1f} mm: the skin beside the target rises into the probe face); {fit}",
+                        refused)
+                continue
+            res, app, c_app = fit
         transit, chk = _transit(ik, q_prev, c_prev, app.q_approach, c_app, q_start, config, key=i)
         if transit is None:
             _refuse(t, "no collision-free joint move to its approach pose (directly, lifted along the probe axis "
@@ -157,6 +167,31 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
         raise SafetyError("refused " + "; ".join(f"target {name}: {why}" if name != "back to start"
                                                  else f"back to start: {why}" for name, why in refused))
     return plan
+
+
+def _turned_to_fit(ik: ProbeIK, t, q_prev: np.ndarray, need_m: float, config: PlannerConfig):
+    """The contact, approach and approach head clearance at the least-motion turn about the probe
+    axis whose face keeps `need_m` from the skin at the approach pose (`spin_step_deg` grid), or
+    why there is none."""
+    n_in = -np.asarray(t.normal_base, dtype=float) / np.linalg.norm(t.normal_base)
+    spins = np.radians(np.arange(0.0, 360.0, config.spin_step_deg))
+    T = np.zeros((len(spins), 4, 4))
+    T[:, :3, :3] = probe_frame(n_in, spins)
+    T[:, :3, 3], T[:, 3, 3] = np.asarray(t.base_m, dtype=float) - config.standoff_m * n_in, 1.0
+    c = ik.tool_head_clearances(T)
+    if not np.any(c >= need_m):
+        return (f"no turn of the probe about its axis fits it (at best {c.max() * 1e3:.1f} mm, "
+                f"{len(spins)} turns tried)")
+    res = ik.solve_at_spins(t.base_m, t.normal_base, q_prev, spins[c >= need_m])
+    if not res.success:
+        return f"the turns of the probe that fit it are not reachable ({res.message})"
+    app = plan_approach(ik, res.q, res.T_base_probe, config.standoff_m, config.descent_step_m)
+    if not app.ok:
+        return f"at the turns of the probe that fit it: {app.message}"
+    c_app = head_clearance_at(ik, app.q_approach)
+    if c_app < need_m:      # the tool-fixed head fitted; a head capsule on a link did not
+        return f"at the turn of the probe that fits it the head comes within {c_app * 1e3:.1f} mm"
+    return res, app, c_app
 
 
 def _reset(t) -> None:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .collision import head_reach_m, load_collision_model
 from .errors import SafetyError
 from .kinematics import arm_model, fk
 from .plan import Plan
@@ -57,8 +58,10 @@ class SafetyGates:
     max_axis_error_rad: float = float(np.radians(1.0))   # probe axis vs the inward normal at contact
     max_cov_inconsistency: float = 1.5    # propagated cov_T_base_ct / a target's cov_m2, in variance
     cov_floor_m2: float = 1e-5 ** 2       # 10 um: below it covariances are not compared
-    probe_head_radius_m: float = 0.030    # the probe head capsule (collision file's transit_capsules)
-    approach_head_tol_m: float = 0.003    # approach_head_clearance_m >= stand-off - head radius - this
+    # how far the probe head reaches past the tip (collision.head_reach_m); None: the packaged
+    # collision model's head on the plan's probe tool
+    probe_head_reach_m: float | None = None
+    approach_head_tol_m: float = 0.003    # approach_head_clearance_m >= stand-off - head reach - this
 
 
 def radius95_m(cov_m2: np.ndarray) -> float:
@@ -102,7 +105,7 @@ def _target_ct_point(plan: Plan, t) -> np.ndarray:
     return (inv_T(plan.T_base_ct) @ np.append(t.base_m, 1.0))[:3]
 
 
-def _geometry_fails(plan: Plan, model, t, g: SafetyGates) -> list[str]:
+def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> list[str]:
     """The commanded poses of a target against the checked joints (see the module docstring)."""
     fails: list[str] = []
     pre = f"target {t.name}"
@@ -136,7 +139,7 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates) -> list[str]:
     # the probe head at the approach pose: no closer to the skin than the stand-off allows (closer
     # means other skin beside the descent); the planner measured it (joint moves check the head)
     c_head = t.extra.get("approach_head_clearance_m")
-    need = standoff - g.probe_head_radius_m - g.approach_head_tol_m
+    need = standoff - head_reach - g.approach_head_tol_m
     if not (isinstance(c_head, (int, float)) and c_head >= need - 1e-6):
         fails.append(f"{pre}: approach_head_clearance_m {c_head!r} < {need * 1e3:.1f} mm (the probe head at the "
                      f"approach pose; a plan without it predates the head check on joint moves: re-run `ugrt plan`)")
@@ -173,6 +176,9 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
         raise SafetyError(f"plan robot: {e}") from None
     lo, hi = model.lower_rad + g.joint_margin_rad, model.upper_rad - g.joint_margin_rad
     planned = [t for t in plan.targets if t.planned]
+    head_reach = g.probe_head_reach_m
+    if head_reach is None and planned:
+        head_reach = head_reach_m(load_collision_model(), plan.T_flange_probe)
     if not plan.targets:
         fails.append("the plan has no targets")
     refused = [t for t in plan.targets if not t.planned]
@@ -212,7 +218,7 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
                 if np.any(p < g.workspace_lo_m) or np.any(p > g.workspace_hi_m):
                     fails.append(f"target {t.name}: {label} {what} at {np.round(p, 3).tolist()} m "
                                  "outside the workspace box")
-        fails.extend(_geometry_fails(plan, model, t, g))
+        fails.extend(_geometry_fails(plan, model, t, g, head_reach))
         if t.joints_rad is not None and t.T_base_probe is not None:
             tip = fk(model, t.joints_rad, plan.T_flange_probe)[:3, 3]
             if np.linalg.norm(tip - t.base_m) > 1e-3:

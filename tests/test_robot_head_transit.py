@@ -32,7 +32,7 @@ def test_transit_head_near_skin_is_caught():
     Q = q_a + np.linspace(0, 1, n)[:, None] * (q_b - q_a)
     assert _body_path_clearance(ik, Q) > ik.margin_m + 0.02   # without the head: ample clearance
     chk = joint_path_check(ik, q_a, q_b)
-    assert not chk.ok and chk.head_m < 0.0                    # the head (30 mm radius) within 4 mm of the patch
+    assert not chk.ok and abs(chk.head_m - 0.004) < 1e-4      # the face (in the tip plane) 4 mm from the patch
     assert joint_path_clearance(ik, q_a, q_b) < ik.margin_m   # the defect: this reported > 40 mm
     # no lifted waypoints, no sampled route: refused
     ways, c = _transit(ik, q_a, None, q_b, np.inf, q_a, PlannerConfig(lift_m=(), rrt_max_checks=0))
