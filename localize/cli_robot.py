@@ -78,8 +78,11 @@ def move_cmd(
     execute: bool = typer.Option(False, "--execute", help="really move the arm (default: dry run)"),
     dwell_s: float = typer.Option(0.0, help="seconds in contact at each target"),
     skip_refused: bool = typer.Option(False, "--skip-refused", help="move through the planned targets only"),
+    collision: Optional[Path] = typer.Option(None, help="the capsule file the plan was made with (its probe head "
+                                                        "sets the approach gate; default: the packaged model)"),
 ) -> None:
     """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm."""
+    from ..robot.collision import head_reach_m, load_collision_model
     from ..robot.drivers import connect_arm
     from ..robot.motion import execute_plan
     from ..robot.realman import RealmanAddress
@@ -89,7 +92,8 @@ def move_cmd(
     plan = _read_plan(plan_file)
     if robot.startswith("realman://"):
         RealmanAddress.parse(robot)    # a bad URI fails before anything else
-    gates = SafetyGates(allow_refused_targets=skip_refused)
+    reach = None if collision is None else head_reach_m(load_collision_model(collision), plan.T_flange_probe)
+    gates = SafetyGates(allow_refused_targets=skip_refused, probe_head_reach_m=reach)
 
     def out(line: str) -> None:
         console.print(line, markup=False, highlight=False)

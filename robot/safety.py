@@ -140,9 +140,13 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> 
     # means other skin beside the descent); the planner measured it (joint moves check the head)
     c_head = t.extra.get("approach_head_clearance_m")
     need = standoff - head_reach - g.approach_head_tol_m
-    if not (isinstance(c_head, (int, float)) and c_head >= need - 1e-6):
-        fails.append(f"{pre}: approach_head_clearance_m {c_head!r} < {need * 1e3:.1f} mm (the probe head at the "
-                     f"approach pose; a plan without it predates the head check on joint moves: re-run `ugrt plan`)")
+    if not isinstance(c_head, (int, float)):
+        fails.append(f"{pre}: approach_head_clearance_m {c_head!r} is not a number (a plan without it predates "
+                     "the head check on joint moves: re-run `ugrt plan`)")
+    elif not c_head >= need - 1e-6:
+        fails.append(f"{pre}: approach_head_clearance_m {c_head * 1e3:.1f} mm < {need * 1e3:.1f} mm (the probe head "
+                     f"at the approach pose, reaching {head_reach * 1e3:.0f} mm past the tip: skin beside the "
+                     "descent; a plan made with another collision file needs that file: `ugrt move --collision`)")
     axis_err = float(np.arccos(np.clip(-(z @ t.normal_base), -1.0, 1.0)))
     if not axis_err <= g.max_axis_error_rad:
         fails.append(f"{pre}: joints_rad put the probe axis {np.degrees(axis_err):.2f} deg off the inward normal "

@@ -235,6 +235,24 @@ def test_cli_plan_then_move_dry_run_then_execute(files):
         assert _tip_reached(sim, plan)
 
 
+def test_cli_move_takes_the_head_of_the_collision_file_the_plan_was_made_with(files):
+    from importlib import resources
+    text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
+    ball = files / "ball_head.yaml"     # a head whose round end reaches 30 mm past the tip
+    ball.write_text(text[:text.index("transit_capsules:")] + "transit_capsules:\n"
+                    "  - {name: h, kind: tool, frame: probe, a: [0, 0, -0.07], b: [0, 0, 0], radius: 0.03}\n")
+    runner = CliRunner()
+    r = runner.invoke(app, ["plan", str(files / "plan.json"), "--scene", str(files / "scene.ply"),
+                            "--collision", str(ball), "-o", str(files / "ball.json")])
+    assert r.exit_code == 0, r.output
+    assert all(t.extra["approach_head_clearance_m"] < 0.005 for t in read_plan(files / "ball.json").targets)
+    r = runner.invoke(app, ["move", str(files / "ball.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code != 0 and "approach_head_clearance_m" in str(r.exception)   # the packaged head needs ~27 mm
+    r = runner.invoke(app, ["move", str(files / "ball.json"), "--robot", "realman://127.0.0.1:9",
+                            "--collision", str(ball)])
+    assert r.exit_code == 0, r.output                                        # a dry run: nothing is contacted
+
+
 def test_cli_errors_are_one_line_messages(files, capsys):
     from ugrt.localize.cli import main
     import sys

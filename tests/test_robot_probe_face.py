@@ -99,3 +99,6 @@ def test_move_gate_needs_the_stand_off_less_the_head_reach():
     with pytest.raises(Exception, match="approach_head_clearance_m"):
         check_plan(plan)
     check_plan(plan, SafetyGates(probe_head_reach_m=0.030))                 # a head that reaches 30 mm past the tip
+    del t.extra["approach_head_clearance_m"]                                 # a plan from before the head check
+    with pytest.raises(Exception, match="re-run `ugrt plan`"):
+        check_plan(plan, SafetyGates(probe_head_reach_m=0.030))
