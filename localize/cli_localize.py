@@ -64,6 +64,8 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
                                                 "(+x, -x, +y, -y; the room's set-up): one set-up start, not four"),
              gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
              no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`"),
+             collision: Optional[Path] = typer.Option(None, "--collision", help="capsule file of the arm and probe "
+                                                      "(default: the packaged RM65-6F model; `ugrt move` needs it too)"),
              no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract the CT surface afresh instead of "
                                               "using the per-CT cache ($UGRT_CACHE_DIR or ~/.cache/ugrt/ct)"),
              rrd: Optional[Path] = typer.Option(None, "--rrd", help="also write a rerun recording (.rrd) of the run "
@@ -81,6 +83,8 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         from .visualize import INSTALL_HINT, VisualizationUnavailable, rerun_available
         if not rerun_available():   # say so before minutes of work, not after
             raise VisualizationUnavailable(f"--rrd: {INSTALL_HINT}")
+    from ..robot.collision import head_reach_m, load_collision_model
+    arm_geometry = None if collision is None else load_collision_model(collision)   # a bad file fails first
     cal = read_calibration(calibration)
     s = read_session(session)
     decoder = _fusion_pool()
@@ -99,7 +103,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         cfg.registration.head_base = HEADS[head] if head else None
         # A target the IK cannot reach safely is marked refused, not the end of the run: the plan
         # keeps the others, and `ugrt move` takes it only with --skip-refused.
-        gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0, allow_refused_targets=True)
+        reach = None if arm_geometry is None else head_reach_m(arm_geometry, cfg.T_flange_probe)
+        gates = SafetyGates(max_target_radius95_m=gate_mm / 1000.0, allow_refused_targets=True,
+                            probe_head_reach_m=reach)
         t0 = time.perf_counter()
         with _stages("localising") as stage:
             loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
@@ -107,7 +113,8 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             if no_ik:
                 plan = localization_to_plan(loc, cfg.T_flange_probe)
             else:
-                plan = plan_localization(loc, cfg.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
+                plan = plan_localization(loc, cfg.T_flange_probe, gates,
+                                         PlannerConfig(on_failure="mark", collision_file=collision))
                 plan.warnings += [f"target {t.name} refused: {t.message} (`ugrt move --skip-refused` moves "
                                   "through the others)" for t in plan.targets if t.status == "refused"]
         plan.timing_s["total"] = time.perf_counter() - t0

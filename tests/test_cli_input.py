@@ -228,6 +228,15 @@ def test_out_of_range_options_are_refused_by_name(case, monkeypatch, capsys, tmp
     assert list(tmp_path.iterdir()) == []
 
 
+def test_bad_collision_file_is_refused_before_the_session_is_read(monkeypatch, capsys, tmp_path):
+    bad = tmp_path / "arm.yaml"
+    bad.write_text("model: x\ncapsules: 3\n")
+    code, out = _ugrt(monkeypatch, capsys, "localize", tmp_path / "no-session", "-c", tmp_path / "no-cal.json",
+                      "--collision", bad, "-o", tmp_path / "plan.json")
+    _refused(code, out, str(bad), "capsules")
+    assert not (tmp_path / "plan.json").exists()
+
+
 def test_calib_plan_without_stations_is_an_error_not_a_file(monkeypatch, capsys, tmp_path):
     code, out = _ugrt(monkeypatch, capsys, "calib", "plan", "--board", "5,5,5", "--n", "3", "--candidates", "15",
                       "-o", tmp_path / "p.json")

@@ -189,6 +189,33 @@ def test_cli_marks_an_unreachable_target_and_plans_the_others(world: World, tmp_
     assert "target BACK refused" in " ".join(stdout.split()) and "--skip-refused" in stdout
 
 
+def test_cli_concave_marker_takes_a_slim_probe_not_a_wide_one(world: World, tmp_path, monkeypatch, capsys):
+    # R2-1 lies at the bottom of the concave region (14 mm deep, ~70 mm across): a flat 100 mm
+    # face meets the skin beside it at every turn; a slim probe fits (the collision file the user passes)
+    from importlib import resources
+
+    from ugrt.datasets.markups import read_markups, write_mrk_json
+
+    marker = [m for m in read_markups(world.session_dir / "ct" / "targets.mrk.json") if m.name == "R2-1"]
+    assert marker
+    write_mrk_json(tmp_path / "targets.mrk.json", marker)
+    text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
+    arm = text[:text.index("transit_capsules:")] + "transit_capsules:\n"
+    heads = {"slim": "  - {name: h, kind: tool, frame: probe, a: [0, 0, -0.07], b: [0, 0, -0.012], radius: 0.012}\n",
+             "wide": "  - {name: h, kind: tool, frame: probe, a: [-0.04, 0, -0.01], b: [0.04, 0, -0.01], radius: 0.01}\n"}
+    got = {}
+    for name, head in heads.items():
+        (tmp_path / f"{name}.yaml").write_text(arm + head)
+        out = tmp_path / f"{name}.json"
+        code, _, err = _ugrt(monkeypatch, capsys, "localize", str(world.session_dir), "--calibration",
+                             str(world.calibration_path), "--targets", str(tmp_path / "targets.mrk.json"),
+                             "--collision", str(tmp_path / f"{name}.yaml"), "-o", str(out))
+        assert code == 0, err
+        got[name] = next(t for t in read_plan(out).targets if t.name == "R2-1")
+    assert got["wide"].status == "refused" and "no turn of the probe" in got["wide"].message
+    assert got["slim"].planned, got["slim"].message
+
+
 def test_demo_end_to_end(world: World, tmp_path, monkeypatch):
     from ugrt.localize import demo as demo_mod
     from ugrt.localize.evaluate import EvalConfig
