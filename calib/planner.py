@@ -21,7 +21,7 @@ from ..robot.ik_numeric import solve_ik
 from ..robot.kinematics import RM65_6F, ArmModel, fk
 from ..robot.transforms import inv_T, make_T, rot_x, rot_z
 from .arm_noise import flange_prior_cov
-from .station_info import greedy_d_optimal, hand_eye_cov, station_information
+from .station_info import greedy_d_optimal, hand_eye_cov, hand_eye_logdet, station_information
 from .synthetic import camera_poses_around
 from .targets import Target
 
@@ -81,7 +81,7 @@ def default_T_base_board(center_xyz=(0.30, 0.0, -0.05), yaw_rad: float = 0.0,
 
 def _hand_eye_logdet_info(info: np.ndarray) -> float:
     """log det of the hand-eye information with the board pose and scale marginalised."""
-    return -float(np.linalg.slogdet(hand_eye_cov(info))[1])
+    return -hand_eye_logdet(info)
 
 
 def _sigmas(info: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -38,6 +38,20 @@ def hand_eye_cov(info: np.ndarray) -> np.ndarray:
     return np.linalg.inv(info)[:6, :6]
 
 
+def hand_eye_logdet(info: np.ndarray) -> float:
+    """log det of `hand_eye_cov(info)` without an inverse, +inf where the hand-eye is unobservable.
+
+    By the Schur complement det(info) = det(info_rest) det(S) and the hand-eye covariance is S^-1,
+    so its log det is logdet(info_rest) - logdet(info). A near-singular sum (the first stations of
+    a greedy pick, under a tiny ridge) made the inverse fail outright on some LAPACK builds.
+    """
+    s_all, l_all = np.linalg.slogdet(info)
+    s_rest, l_rest = np.linalg.slogdet(info[6:, 6:])
+    if s_all <= 0 or s_rest <= 0:
+        return float("inf")
+    return float(l_rest - l_all)
+
+
 def greedy_d_optimal(infos: list[np.ndarray], n: int, prior: np.ndarray | None = None) -> list[int]:
     """Indices of n stations, each step the one that most lowers log det of the hand-eye covariance.
 
@@ -48,7 +62,7 @@ def greedy_d_optimal(infos: list[np.ndarray], n: int, prior: np.ndarray | None =
     chosen: list[int] = []
     free = list(range(len(infos)))
     for _ in range(min(n, len(infos))):
-        vals = [np.linalg.slogdet(hand_eye_cov(info + infos[i]))[1] for i in free]
+        vals = [hand_eye_logdet(info + infos[i]) for i in free]
         best = free[int(np.argmin(vals))]
         chosen.append(best)
         free.remove(best)

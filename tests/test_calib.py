@@ -374,6 +374,16 @@ def test_station_information_marginalises_the_flange_pose():
     # the greedy pick is at least as good as the first four stations
     logdet = lambda ids: np.linalg.slogdet(hand_eye_cov(1e-6 * np.eye(13) + sum(infos[i] for i in ids)))[1]
     assert logdet(chosen) <= logdet([0, 1, 2, 3]) + 1e-9
+    # the inverse-free log det agrees where the inverse is sound, and is +inf where nothing is observed
+    from ugrt.calib.station_info import hand_eye_logdet
+    full = 1e-6 * np.eye(13) + sum(infos)
+    assert hand_eye_logdet(full) == pytest.approx(np.linalg.slogdet(hand_eye_cov(full))[1], abs=1e-6)
+    one = np.zeros((13, 13))
+    one[6:, 6:] = infos[0][6:, 6:]                   # board pose and scale seen, hand-eye not at all
+    assert hand_eye_logdet(one) == np.inf            # where the inverse raised "Singular matrix"
+    with pytest.raises(np.linalg.LinAlgError):
+        hand_eye_cov(one)
+    assert len(set(greedy_d_optimal(infos, 3, prior=np.zeros((13, 13))))) == 3
 
 
 def test_certified_board_scale_replaces_the_loose_prior(eih_session, tmp_path):
