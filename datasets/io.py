@@ -125,6 +125,21 @@ def atomic_write_all(writers: list[tuple[Path, Callable[[Path], Any]]]) -> list[
     return [Path(p) for p, _ in writers]
 
 
+def ply_bytes(vertices: np.ndarray, triangles: np.ndarray | None = None, comment: str = "") -> bytes:
+    """Binary little-endian PLY (double vertices, int faces when given): deterministic bytes."""
+    V = np.ascontiguousarray(np.asarray(vertices, dtype=float).reshape(-1, 3), "<f8")
+    head = "ply\nformat binary_little_endian 1.0\n" + "".join(f"comment {c}\n" for c in comment.splitlines())
+    head += f"element vertex {len(V)}\nproperty double x\nproperty double y\nproperty double z\n"
+    body = V.tobytes()
+    if triangles is not None:
+        faces = np.zeros(len(triangles), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        faces["n"] = 3
+        faces["i"] = triangles
+        head += f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+        body += faces.tobytes()
+    return (head + "end_header\n").encode() + body
+
+
 def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
     return atomic_write_with(path, lambda tmp: tmp.write_bytes(data))
 

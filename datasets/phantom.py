@@ -52,7 +52,7 @@ import numpy as np
 
 from ..robot.kinematics import RM65_6F, fk
 from ..robot.transforms import apply_T, inv_T, look_at, make_T, rot_x, rot_y, rot_z
-from .io import FormatError, atomic_write_bytes, atomic_write_json
+from .io import FormatError, atomic_write_bytes, atomic_write_json, ply_bytes
 from .markups import Markup, write_mrk_json
 from .phantom_body import BodyModel, make_body
 from .phantom_board import BoardPlate
@@ -156,13 +156,7 @@ def _created(seed: int) -> str:
 
 def write_ply(path: Path, vertices: np.ndarray, triangles: np.ndarray) -> Path:
     """Binary little-endian PLY (double vertices, int faces): deterministic bytes."""
-    head = (f"ply\nformat binary_little_endian 1.0\ncomment ugrt phantom: skin and couch, base frame, metres\n"
-            f"element vertex {len(vertices)}\nproperty double x\nproperty double y\nproperty double z\n"
-            f"element face {len(triangles)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
-    faces = np.zeros(len(triangles), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    faces["n"] = 3
-    faces["i"] = triangles
-    return atomic_write_bytes(path, head + np.ascontiguousarray(vertices, "<f8").tobytes() + faces.tobytes())
+    return atomic_write_bytes(path, ply_bytes(vertices, triangles, "ugrt phantom: skin and couch, base frame, metres"))
 
 
 @dataclass

@@ -127,7 +127,11 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         if bad:
             from ..robot.errors import SafetyError
             raise SafetyError(f"targets {bad} exceed the {gate_mm} mm 95 % radius gate; nothing written")
-    write_plan(output, plan)
+    if no_ik:
+        write_plan(output, plan)
+    else:       # with the surface it was planned against, for `ugrt move` to measure again
+        from ..robot.scene_record import write_plan_with_scene
+        write_plan_with_scene(output, plan, loc.registration.body_cloud_base)
     if rrd is not None:
         from .visualize import write_rrd
         write_rrd(rrd, loc, plan, s)
@@ -191,4 +195,5 @@ def demo(out: Path = typer.Option(Path("demo-out"), "--out", help="folder for th
         tab.add_row(k, f"{v:.2f}")
     console.print(tab)
     console.print(f"outputs in {out}/: session/, truth/, calibration.json, registration.json, plan.json, "
+                  "plan_scene.ply (the surface it was planned against), "
                   "evaluation.json, report.md, *.png")

@@ -55,6 +55,7 @@ def plan_cmd(
     from ..robot.plan import write_plan
     from ..robot.planner import PlannerConfig, plan_targets
     from ..robot.scene import load_scene
+    from ..robot.scene_record import record_scene
 
     number_option("--margin-m", margin_m, nonnegative=True)
     number_option("--standoff-m", standoff_m, positive=True)
@@ -67,6 +68,7 @@ def plan_cmd(
         plan = plan_targets(plan, load_scene(scene), cfg)
     for t in plan.targets:
         console.print(f"{t.name:10s} {t.status:8s} {t.message}", markup=False, highlight=False)
+    record_scene(plan, scene, output or plan_file)     # for `ugrt move` to measure again
     out = write_plan(output or plan_file, plan)
     console.print(f"wrote {out} ({plan.timing_s.get('plan', 0):.2f} s)")
 
@@ -80,29 +82,45 @@ def move_cmd(
     skip_refused: bool = typer.Option(False, "--skip-refused", help="move through the planned targets only"),
     collision: Optional[Path] = typer.Option(None, help="the capsule file the plan was made with (its probe head "
                                                         "sets the approach gate; default: the packaged model)"),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="body + couch surface (PLY, base frame) to measure "
+                                         "every motion's clearance against (default: the one plan.json names)"),
 ) -> None:
-    """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm."""
+    """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm.
+
+    Every motion's clearance is measured again against the scene before anything moves."""
     from ..robot.collision import head_reach_m, load_collision_model
     from ..robot.drivers import connect_arm
     from ..robot.motion import execute_plan
+    from ..robot.errors import SafetyError
     from ..robot.realman import RealmanAddress
-    from ..robot.safety import SafetyGates
+    from ..robot.safety import SafetyGates, check_plan
+    from ..robot.scene import load_scene
+    from ..robot.scene_record import recorded_scene
+
+    def out(line: str) -> None:
+        console.print(line, markup=False, highlight=False)
 
     number_option("--dwell-s", dwell_s, nonnegative=True)
     plan = _read_plan(plan_file)
     if robot.startswith("realman://"):
         RealmanAddress.parse(robot)    # a bad URI fails before anything else
-    reach = None if collision is None else head_reach_m(load_collision_model(collision), plan.T_flange_probe)
+    arm_geometry = None if collision is None else load_collision_model(collision)
+    reach = None if arm_geometry is None else head_reach_m(arm_geometry, plan.T_flange_probe)
     gates = SafetyGates(allow_refused_targets=skip_refused, probe_head_reach_m=reach)
-
-    def out(line: str) -> None:
-        console.print(line, markup=False, highlight=False)
+    scene_file = scene or recorded_scene(plan, plan_file)
+    if scene_file is None:
+        check_plan(plan, gates)      # the plan's own failures first
+        raise SafetyError(f"{plan_file} names no scene and --scene was not given: the clearance of its motions "
+                          "cannot be measured again (pass the body surface it was planned against, or re-plan "
+                          "with this version of `ugrt localize` / `ugrt plan`)")
+    world = load_scene(scene_file)
+    kw = dict(out=out, dwell_s=dwell_s, scene=world, collision=arm_geometry)
     if not execute:
-        execute_plan(plan, None, gates, execute=False, out=out, dwell_s=dwell_s)
+        execute_plan(plan, None, gates, execute=False, **kw)
         return
     arm = connect_arm(robot)
     try:
-        execute_plan(plan, arm, gates, execute=True, out=out, dwell_s=dwell_s)
+        execute_plan(plan, arm, gates, execute=True, **kw)
     finally:
         arm.close()
 

@@ -21,9 +21,10 @@ from ..datasets.phantom import PhantomConfig, make_phantom
 from ..datasets.session import read_session
 from ..datasets.truth import read_truth
 from ..registration.result import write_registration
-from ..robot.plan import write_plan
 from ..robot.planner import PlannerConfig
 from ..robot.safety import SafetyGates
+from ..robot.scene import load_scene
+from ..robot.scene_record import write_plan_with_scene
 from .evaluate import EvalConfig, Evaluation, evaluate_session
 from .pipeline import LocalizeConfig, Localization, localize_session
 from .planning import plan_localization
@@ -77,7 +78,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     # stopping the whole run at the first out-of-reach target; the uncertainty gates stay hard.
     gates = SafetyGates(allow_refused_targets=True)
     plan = plan_localization(loc, lc.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
-    write_plan(out_dir / "plan.json", plan)
+    write_plan_with_scene(out_dir / "plan.json", plan, loc.registration.body_cloud_base)
     refused = [t.name for t in plan.targets if not t.planned]
     if refused:
         say(f"not planned (see plan.json warnings): {', '.join(refused)}")
@@ -87,7 +88,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     if move_arm:
         t = time.perf_counter()
         stage("driving the simulated arm (official SDK)")
-        motions = _drive_simulated_arm(plan, gates, say)
+        motions = _drive_simulated_arm(plan, gates, say, load_scene(out_dir / "plan_scene.ply"))
         lap("arm", t)
 
     t = time.perf_counter()
@@ -113,7 +114,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     return DemoResult(out_dir, ev, loc, timing, motions)
 
 
-def _drive_simulated_arm(plan, gates: SafetyGates, say: Say) -> int:
+def _drive_simulated_arm(plan, gates: SafetyGates, say: Say, scene) -> int:
     from ..robot.motion import execute_plan
     from ..robot.realman import RealmanArm
     from ..robot.simulator import ArmSimulator
@@ -122,7 +123,8 @@ def _drive_simulated_arm(plan, gates: SafetyGates, say: Say) -> int:
     with ArmSimulator(host="127.0.0.1", port=0, q0_rad=plan.start_joints_rad, time_scale=0.02) as sim:
         arm = RealmanArm.connect(sim.uri)
         try:
-            steps = execute_plan(plan, arm, gates, execute=True, out=lambda m: None)
+            # as `ugrt move` does: every motion measured again against the surface the plan names
+            steps = execute_plan(plan, arm, gates, execute=True, out=lambda m: None, scene=scene)
         finally:
             arm.close()
         q_end = np.asarray(sim.completed[-1][1]) if sim.completed else None

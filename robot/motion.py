@@ -90,10 +90,12 @@ def motion_steps(plan: Plan, gates: SafetyGates | None = None, dwell_s: float = 
 
 
 def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None = None, execute: bool = False,
-                 out: Callable[[str], None] = print, dwell_s: float = 0.0, payload_kg: float = 0.0) -> list[MotionStep]:
-    """Print (dry run) or perform (execute=True) the plan's motions; returns the steps."""
+                 out: Callable[[str], None] = print, dwell_s: float = 0.0, payload_kg: float = 0.0,
+                 scene=None, collision=None) -> list[MotionStep]:
+    """Print (dry run) or perform (execute=True) the plan's motions; returns the steps. With
+    `scene`, the gates measure every motion's clearance there again (`check_plan`)."""
     g = gates or SafetyGates()
-    for note in check_plan(plan, g):
+    for note in check_plan(plan, g, scene, collision):
         out(f"gate ok: {note}")
     steps = motion_steps(plan, g, dwell_s)
     n = len(steps)

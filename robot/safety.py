@@ -161,8 +161,12 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> 
     return fails
 
 
-def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
-    """Raise `SafetyError` naming every failed gate; return the notes of the passed ones."""
+def check_plan(plan: Plan, gates: SafetyGates | None = None, scene=None, collision=None) -> list[str]:
+    """Raise `SafetyError` naming every failed gate; return the notes of the passed ones.
+
+    With `scene` (a `Scene` in the base frame) the clearance of every motion is measured again
+    there (`recheck.recheck_clearance`, with `collision` or the packaged capsules) instead of being
+    taken from the file."""
     g = gates or SafetyGates()
     fails: list[str] = []
     notes: list[str] = []
@@ -243,6 +247,13 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None) -> list[str]:
                      f"{g.min_clearance_m * 1e3:.0f} mm")
     if not 0 < g.near_patient_speed_frac <= g.approach_speed_frac <= g.max_speed_frac <= 1:
         fails.append("speed caps: need 0 < near-patient <= approach <= max speed <= 1")
+    if scene is not None and planned and not fails:     # the joints are sound: measure their motions
+        from .recheck import recheck_clearance
+        moved, worst = recheck_clearance(plan, scene, g.min_clearance_m, collision,
+                                         approach_head_tol_m=g.approach_head_tol_m)
+        if moved:
+            fails.append(f"clearance re-measured against {scene.source}: " + "; ".join(moved))
+        notes.append(f"clearance re-measured against {scene.source}: every motion keeps {worst * 1e3:.1f} mm")
     if fails:
         raise SafetyError("plan refused by the safety gates: " + "; ".join(fails))
     return notes

@@ -1,0 +1,118 @@
+"""`ugrt move` measures every motion's clearance again against the scene the plan names (QA: the
+gates took min_clearance_m from the file, so an edited transit through the patient passed)."""
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ugrt.localize.cli import app
+from ugrt.robot.analytic_ik import ik_all
+from ugrt.robot.demo_scene import TorsoOnCouch
+from ugrt.robot.errors import SafetyError
+from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk
+from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor, read_plan, write_plan
+from ugrt.robot.planner import PlannerConfig, plan_targets
+from ugrt.robot.safety import check_plan
+from ugrt.robot.scene import load_scene
+
+BODY = TorsoOnCouch()
+TOOL = default_probe_tool().T_flange_tool
+
+
+def _plan() -> Plan:
+    targets = []
+    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
+        p, n = BODY.surface(phi, y)
+        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * 0.3e-3 ** 2, n, region=i + 1))
+    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
+                targets, RegistrationQuality(0.92, 0.0008), extra={"registration_converged": True})
+
+
+@pytest.fixture(scope="module")
+def planned():
+    scene = BODY.scene()
+    return plan_targets(_plan(), scene, PlannerConfig()), scene
+
+
+def _through_the_body(plan: Plan) -> Plan:
+    """The second target's transit with a waypoint that puts the probe 40 mm inside the torso
+    (joints inside their limits, every other figure of the file untouched)."""
+    t = plan.targets[1]
+    T = fk(RM65_6F, t.joints_rad, TOOL)
+    T[:3, 3] += 0.040 * T[:3, 2]
+    Q, ok = ik_all(RM65_6F, T @ np.linalg.inv(TOOL))
+    Q = Q[0][ok[0]]
+    q = Q[np.argmin(np.max(np.abs(Q - t.joints_rad), axis=1))]
+    t.transit_joints_rad = [q] + list(t.transit_joints_rad)
+    return plan
+
+
+def test_a_transit_through_the_body_passes_the_file_but_not_the_scene(planned):
+    plan, scene = planned
+    notes = check_plan(plan, scene=scene)
+    assert any("clearance re-measured" in n for n in notes)
+    edited = _through_the_body(read_plan_copy(plan))
+    check_plan(edited)                              # the file's own figures still say 20+ mm
+    with pytest.raises(SafetyError, match=r"re-measured against .*target R2-1: on transit 1 the arm's clearance"):
+        check_plan(edited, scene=scene)
+
+
+def read_plan_copy(plan: Plan) -> Plan:
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as d:
+        write_plan(Path(d) / "p.json", plan)
+        return read_plan(Path(d) / "p.json")
+
+
+def test_the_couch_moved_into_a_descent_is_caught(planned):
+    plan, _ = planned
+    # the same surface 25 mm higher: the contact now lies inside it
+    with pytest.raises(SafetyError, match="re-measured against"):
+        check_plan(plan, scene=BODY.scene().translated(np.array([0.0, 0.0, 0.025])))
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    import open3d as o3d
+    d = tmp_path_factory.mktemp("recheck")
+    V, F = BODY.mesh()
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    o3d.io.write_triangle_mesh(str(d / "scene.ply"), mesh)
+    write_plan(d / "plan.json", _plan())
+    r = CliRunner().invoke(app, ["plan", str(d / "plan.json"), "--scene", str(d / "scene.ply"),
+                                 "-o", str(d / "planned.json")])
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_move_uses_the_scene_the_plan_names(files):
+    rec = read_plan(files / "planned.json").extra["scene"]
+    assert rec["file"] == "scene.ply" and len(rec["sha256"]) == 64
+    r = CliRunner().invoke(app, ["move", str(files / "planned.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code == 0, r.output
+    assert "clearance re-measured against" in r.output and str(files / "scene.ply") in r.output
+
+
+def test_move_refuses_an_edited_transit_a_changed_scene_and_no_scene(files, tmp_path):
+    runner = CliRunner()
+    uri = ["--robot", "realman://127.0.0.1:9"]
+    plan = _through_the_body(read_plan(files / "planned.json"))
+    write_plan(files / "edited.json", plan)
+    r = runner.invoke(app, ["move", str(files / "edited.json"), *uri])
+    assert r.exit_code != 0 and "re-measured against" in str(r.exception) and "R2-1" in str(r.exception)
+    # the scene file changed after planning
+    (tmp_path / "scene.ply").write_bytes((files / "scene.ply").read_bytes() + b"\n")
+    plan = read_plan(files / "planned.json")
+    plan.extra["scene"]["file"] = str(tmp_path / "scene.ply")
+    write_plan(files / "changed.json", plan)
+    r = runner.invoke(app, ["move", str(files / "changed.json"), *uri])
+    assert r.exit_code != 0 and "changed after the plan was made" in str(r.exception)
+    # a plan that names no scene: refused unless one is given
+    plan.extra.pop("scene")
+    write_plan(files / "bare.json", plan)
+    r = runner.invoke(app, ["move", str(files / "bare.json"), *uri])
+    assert r.exit_code != 0 and "names no scene" in str(r.exception)
+    r = runner.invoke(app, ["move", str(files / "bare.json"), *uri, "--scene", str(files / "scene.ply")])
+    assert r.exit_code == 0, r.output
+    assert load_scene(files / "scene.ply").source == str(files / "scene.ply")
