@@ -130,7 +130,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
     if no_ik:
         write_plan(output, plan)
     else:       # with the surface it was planned against, for `ugrt move` to measure again
-        from ..robot.scene_record import write_plan_with_scene
+        from ..robot.plan_inputs import write_plan_with_scene
         write_plan_with_scene(output, plan, loc.registration.body_cloud_base)
     if rrd is not None:
         from .visualize import write_rrd

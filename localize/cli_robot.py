@@ -55,7 +55,7 @@ def plan_cmd(
     from ..robot.plan import write_plan
     from ..robot.planner import PlannerConfig, plan_targets
     from ..robot.scene import load_scene
-    from ..robot.scene_record import record_scene
+    from ..robot.plan_inputs import record_scene
 
     number_option("--margin-m", margin_m, nonnegative=True)
     number_option("--standoff-m", standoff_m, positive=True)
@@ -80,22 +80,22 @@ def move_cmd(
     execute: bool = typer.Option(False, "--execute", help="really move the arm (default: dry run)"),
     dwell_s: float = typer.Option(0.0, help="seconds in contact at each target"),
     skip_refused: bool = typer.Option(False, "--skip-refused", help="move through the planned targets only"),
-    collision: Optional[Path] = typer.Option(None, help="the capsule file the plan was made with (its probe head "
-                                                        "sets the approach gate; default: the packaged model)"),
+    collision: Optional[Path] = typer.Option(None, help="the capsule file the plan was made with (default: the "
+                                                        "one plan.json names; it must be that one)"),
     scene: Optional[Path] = typer.Option(None, "--scene", help="body + couch surface (PLY, base frame) to measure "
                                          "every motion's clearance against (default: the one plan.json names)"),
 ) -> None:
     """Dry run (prints every motion) unless --execute; Ctrl-C or any error stops the arm.
 
     Every motion's clearance is measured again against the scene before anything moves."""
-    from ..robot.collision import head_reach_m, load_collision_model
+    from ..robot.collision import head_reach_m
     from ..robot.drivers import connect_arm
     from ..robot.motion import execute_plan
     from ..robot.errors import SafetyError
     from ..robot.realman import RealmanAddress
     from ..robot.safety import SafetyGates, check_plan
     from ..robot.scene import load_scene
-    from ..robot.scene_record import recorded_scene
+    from ..robot.plan_inputs import planned_collision, recorded_scene
 
     def out(line: str) -> None:
         console.print(line, markup=False, highlight=False)
@@ -104,9 +104,9 @@ def move_cmd(
     plan = _read_plan(plan_file)
     if robot.startswith("realman://"):
         RealmanAddress.parse(robot)    # a bad URI fails before anything else
-    arm_geometry = None if collision is None else load_collision_model(collision)
-    reach = None if arm_geometry is None else head_reach_m(arm_geometry, plan.T_flange_probe)
-    gates = SafetyGates(allow_refused_targets=skip_refused, probe_head_reach_m=reach)
+    arm_geometry = planned_collision(plan, plan_file, collision)    # its probe head sets the approach gate
+    gates = SafetyGates(allow_refused_targets=skip_refused,
+                        probe_head_reach_m=head_reach_m(arm_geometry, plan.T_flange_probe))
     scene_file = scene or recorded_scene(plan, plan_file)
     if scene_file is None:
         check_plan(plan, gates)      # the plan's own failures first

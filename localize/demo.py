@@ -24,7 +24,7 @@ from ..registration.result import write_registration
 from ..robot.planner import PlannerConfig
 from ..robot.safety import SafetyGates
 from ..robot.scene import load_scene
-from ..robot.scene_record import write_plan_with_scene
+from ..robot.plan_inputs import write_plan_with_scene
 from .evaluate import EvalConfig, Evaluation, evaluate_session
 from .pipeline import LocalizeConfig, Localization, localize_session
 from .planning import plan_localization

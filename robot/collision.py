@@ -8,6 +8,7 @@ capsule end points are built from the same `CollisionModel`.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -38,6 +39,8 @@ class CollisionModel:
     margin_m: float
     capsules: tuple[Capsule, ...]
     transit_capsules: tuple[Capsule, ...] = ()   # checked on joint moves only (the probe head)
+    source: str | None = None     # the file it was read from; None: the packaged model
+    sha256: str = ""              # of that file's text, for a plan to name the model it was made with
 
     def names(self) -> list[str]:
         return [c.name for c in self.capsules]
@@ -86,7 +89,8 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
         raise FormatError(where, "transit_capsules", "expected a list of capsules")
     transit = _capsules(where, extra, "transit_capsules")
     margin = float(doc.get("margin_m", 0.02))
-    return CollisionModel(str(doc.get("model", "")), margin, tuple(caps), tuple(transit))
+    return CollisionModel(str(doc.get("model", "")), margin, tuple(caps), tuple(transit),
+                          None if path is None else str(where.resolve()), hashlib.sha256(text.encode()).hexdigest())
 
 
 def _capsules(where: Path, items: list, key: str) -> list[Capsule]:

@@ -48,6 +48,7 @@ from .ik import IKConfig, ProbeIK, probe_frame
 from .joint_rrt import rrt_connect
 from .kinematics import arm_model, fk
 from .plan import Plan
+from .plan_inputs import record_collision
 from .safety import SafetyGates
 from .scene import Scene
 from .simulator import DEFAULT_HOME_RAD
@@ -97,6 +98,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     t0 = time.perf_counter()
     scene = _scene(scene_points_base)
     ik = build_ik(plan, scene, config)
+    record_collision(plan, ik.collision)     # `ugrt move` checks with the same capsules
     q_start = np.asarray(q_current if q_current is not None else
                          (plan.start_joints_rad if plan.start_joints_rad is not None else config.home_rad), dtype=float)
     plan.start_joints_rad = q_start.copy()

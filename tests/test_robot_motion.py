@@ -235,7 +235,8 @@ def test_cli_plan_then_move_dry_run_then_execute(files):
         assert _tip_reached(sim, plan)
 
 
-def test_cli_move_takes_the_head_of_the_collision_file_the_plan_was_made_with(files):
+def test_cli_move_takes_the_capsule_file_the_plan_was_made_with(files):
+    import json
     from importlib import resources
     text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
     ball = files / "ball_head.yaml"     # a head whose round end reaches 30 mm past the tip
@@ -245,12 +246,29 @@ def test_cli_move_takes_the_head_of_the_collision_file_the_plan_was_made_with(fi
     r = runner.invoke(app, ["plan", str(files / "plan.json"), "--scene", str(files / "scene.ply"),
                             "--collision", str(ball), "-o", str(files / "ball.json")])
     assert r.exit_code == 0, r.output
-    assert all(t.extra["approach_head_clearance_m"] < 0.005 for t in read_plan(files / "ball.json").targets)
-    r = runner.invoke(app, ["move", str(files / "ball.json"), "--robot", "realman://127.0.0.1:9"])
-    assert r.exit_code != 0 and "approach_head_clearance_m" in str(r.exception)   # the packaged head needs ~27 mm
-    r = runner.invoke(app, ["move", str(files / "ball.json"), "--robot", "realman://127.0.0.1:9",
-                            "--collision", str(ball)])
-    assert r.exit_code == 0, r.output                                        # a dry run: nothing is contacted
+    made = read_plan(files / "ball.json")
+    assert all(t.extra["approach_head_clearance_m"] < 0.005 for t in made.targets)
+    assert made.extra["collision"]["file"] == str(ball.resolve())
+    move = ["move", str(files / "ball.json"), "--robot", "realman://127.0.0.1:9"]
+    r = runner.invoke(app, move)
+    assert r.exit_code == 0, r.output        # the plan's own head: a dry run, nothing is contacted
+    assert "every motion keeps" in r.output
+    packaged = files / "packaged.yaml"
+    packaged.write_text(text)
+    r = runner.invoke(app, move + ["--collision", str(packaged)])
+    assert r.exit_code != 0 and "another capsule model" in str(r.exception) and "ball_head.yaml" in str(r.exception)
+    # a plan from before plans named their capsules is gated with the packaged head, which needs ~27 mm
+    doc = json.loads((files / "ball.json").read_text())
+    del doc["collision"]
+    (files / "old.json").write_text(json.dumps(doc))
+    r = runner.invoke(app, ["move", str(files / "old.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code != 0 and "approach_head_clearance_m" in str(r.exception)
+    ball.write_text(ball.read_text().replace("radius: 0.03}", "radius: 0.02}"))
+    r = runner.invoke(app, move)
+    assert r.exit_code != 0 and "changed after the plan was made" in str(r.exception)
+    ball.unlink()
+    r = runner.invoke(app, move)
+    assert r.exit_code != 0 and "collision.file" in str(r.exception) and "is missing" in str(r.exception)
 
 
 def test_cli_errors_are_one_line_messages(files, capsys):

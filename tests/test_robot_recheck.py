@@ -116,3 +116,17 @@ def test_move_refuses_an_edited_transit_a_changed_scene_and_no_scene(files, tmp_
     r = runner.invoke(app, ["move", str(files / "bare.json"), *uri, "--scene", str(files / "scene.ply")])
     assert r.exit_code == 0, r.output
     assert load_scene(files / "scene.ply").source == str(files / "scene.ply")
+
+
+def test_a_plan_made_with_another_packaged_capsule_model_is_refused(files):
+    plan = read_plan(files / "planned.json")
+    rec = plan.extra["collision"]
+    assert rec["file"] is None and len(rec["sha256"]) == 64        # the packaged model, by its digest
+    rec["sha256"] = "0" * 64                                         # as an older ugrt's model would be
+    write_plan(files / "older.json", plan)
+    r = CliRunner().invoke(app, ["move", str(files / "older.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code != 0 and "packaged capsule model" in str(r.exception) and "re-plan" in str(r.exception)
+    plan.extra["collision"] = {"file": 3}
+    write_plan(files / "broken.json", plan)
+    r = CliRunner().invoke(app, ["move", str(files / "broken.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code != 0 and "collision" in str(r.exception) and "sha256" in str(r.exception)
