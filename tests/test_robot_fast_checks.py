@@ -13,14 +13,12 @@ from ugrt.robot.analytic_ik import ik_all
 from ugrt.robot.approach import _descent_joints, plan_approach
 from ugrt.robot.cloud_distance import CloudDistance
 from ugrt.robot.collision import capsule_segments, load_collision_model, point_segment_distance
-from ugrt.robot.demo_scene import TorsoOnCouch
 from ugrt.robot.ik import IKConfig, ProbeIK
-from ugrt.robot.kinematics import RM65_6F, _link_transform, default_probe_tool, link_frames
+from ugrt.robot.kinematics import RM65_6F, _link_transform, link_frames
 from ugrt.robot.scene import WATCH_M, Scene
 from ugrt.robot.simulator import DEFAULT_HOME_RAD
 
-BODY = TorsoOnCouch()
-TOOL = default_probe_tool().T_flange_tool
+from torso_plan import BODY, TOOL, two_marker_plan   # tests/torso_plan.py
 CM = load_collision_model()
 RADII = np.array([c.radius_m for c in CM.capsules])
 
@@ -201,13 +199,7 @@ print("ok")
 # ---- the safety gates re-derive what the arm is commanded to, and re-check the file's figures ----
 
 def _gate_plan():
-    from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor
-    targets = []
-    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
-        p, n = BODY.surface(phi, y)
-        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * 0.3e-3 ** 2, n, region=i + 1))
-    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
-                targets, RegistrationQuality(0.92, 0.0008), extra={"registration_converged": True})
+    return two_marker_plan(extra={"registration_converged": True})
 
 
 @pytest.fixture(scope="module")

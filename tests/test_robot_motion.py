@@ -10,30 +10,24 @@ from typer.testing import CliRunner
 from ugrt.datasets.io import FormatError
 from ugrt.localize.cli import app
 from ugrt.robot.arm import ArmError
-from ugrt.robot.demo_scene import TorsoOnCouch
 from ugrt.robot.errors import SafetyError
-from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk
+from ugrt.robot.kinematics import RM65_6F, fk
 from ugrt.robot.motion import execute_plan
-from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor, read_plan, write_plan
+from ugrt.robot.plan import Plan, RegistrationQuality, read_plan, write_plan
 from ugrt.robot.planner import PlannerConfig, plan_targets
 from ugrt.robot.safety import SafetyGates, check_plan, radius95_m
 from ugrt.robot.simulator import ArmSimulator
 
+from torso_plan import BODY, two_marker_plan, write_torso_ply   # tests/torso_plan.py
+
 pytest.importorskip("Robotic_Arm.rm_robot_interface")
 from ugrt.robot.realman import RealmanArm  # noqa: E402
 
-BODY = TorsoOnCouch()
-TOOL = default_probe_tool().T_flange_tool
 SIGMA = 0.3e-3
 
 
 def _plan() -> Plan:
-    targets = []
-    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
-        p, n = BODY.surface(phi, y)
-        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * SIGMA ** 2, n, region=i + 1))
-    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
-                targets, RegistrationQuality(0.92, 0.0008), timing_s={"localize": 1.0})
+    return two_marker_plan(SIGMA, timing_s={"localize": 1.0})
 
 
 @pytest.fixture(scope="module")
@@ -204,11 +198,8 @@ def test_execute_refuses_an_arm_away_from_the_start(planned):
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    import open3d as o3d
     d = tmp_path_factory.mktemp("cli")
-    V, F = BODY.mesh()
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
-    o3d.io.write_triangle_mesh(str(d / "scene.ply"), mesh)
+    write_torso_ply(d / "scene.ply")
     write_plan(d / "plan.json", _plan())
     return d
 

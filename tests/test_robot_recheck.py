@@ -7,25 +7,19 @@ from typer.testing import CliRunner
 
 from ugrt.localize.cli import app
 from ugrt.robot.analytic_ik import ik_all
-from ugrt.robot.demo_scene import TorsoOnCouch
 from ugrt.robot.errors import SafetyError
-from ugrt.robot.kinematics import RM65_6F, default_probe_tool, fk
-from ugrt.robot.plan import Plan, PlanTarget, RegistrationQuality, Tumor, read_plan, write_plan
+from ugrt.robot.kinematics import RM65_6F, fk
+from ugrt.robot.plan import Plan, read_plan, write_plan
 from ugrt.robot.planner import PlannerConfig, plan_targets
 from ugrt.robot.safety import check_plan
 from ugrt.robot.scene import load_scene
 
-BODY = TorsoOnCouch()
-TOOL = default_probe_tool().T_flange_tool
+from torso_plan import BODY, TOOL, two_marker_plan, write_torso_ply   # tests/torso_plan.py
+
 
 
 def _plan() -> Plan:
-    targets = []
-    for i, (phi, y) in enumerate([(0.15, 0.03), (0.4, -0.04)]):
-        p, n = BODY.surface(phi, y)
-        targets.append(PlanTarget(f"R{i + 1}-1", p, np.eye(3) * 0.3e-3 ** 2, n, region=i + 1))
-    return Plan(TOOL, np.eye(4), np.eye(6) * 1e-8, Tumor(np.array([-0.4, 0.0, -0.1]), np.eye(3) * 1e-6),
-                targets, RegistrationQuality(0.92, 0.0008), extra={"registration_converged": True})
+    return two_marker_plan(extra={"registration_converged": True})
 
 
 @pytest.fixture(scope="module")
@@ -74,11 +68,8 @@ def test_the_couch_moved_into_a_descent_is_caught(planned):
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    import open3d as o3d
     d = tmp_path_factory.mktemp("recheck")
-    V, F = BODY.mesh()
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
-    o3d.io.write_triangle_mesh(str(d / "scene.ply"), mesh)
+    write_torso_ply(d / "scene.ply")
     write_plan(d / "plan.json", _plan())
     r = CliRunner().invoke(app, ["plan", str(d / "plan.json"), "--scene", str(d / "scene.ply"),
                                  "-o", str(d / "planned.json")])
