@@ -65,7 +65,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
              gate_mm: float = typer.Option(2.0, "--gate-mm", help="refuse when a target's 95 % radius exceeds this"),
              no_ik: bool = typer.Option(False, "--no-ik", help="targets and probe axes only; plan the IK later with `ugrt plan`"),
              collision: Optional[Path] = typer.Option(None, "--collision", help="capsule file of the arm and probe "
-                                                      "(default: the packaged RM65-6F model; `ugrt move` needs it too)"),
+                                                      "(default: the packaged RM65-6F model; plan.json names it for `ugrt move`)"),
              no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract the CT surface afresh instead of "
                                               "using the per-CT cache ($UGRT_CACHE_DIR or ~/.cache/ugrt/ct)"),
              rrd: Optional[Path] = typer.Option(None, "--rrd", help="also write a rerun recording (.rrd) of the run "

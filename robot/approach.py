@@ -10,10 +10,10 @@ keep the clearance; the arm's controller then executes it as one linear move. Th
 Joint-space moves (transits, the move back to the start) are checked along the joint-space line
 the controller follows, with the probe head as well (`joint_path_check`): the head keeps the
 margin, except next to an end that is an approach pose, where it may come as close as that pose
-has it (about the stand-off, less how far the head reaches past the tip) less `head_tol_m`; the requirement grows back to
-the margin at `head_ramp` per metre the head moves away from that pose (a rigid move of the head
-by d changes its clearance by at most d, so a move straight out along the probe axis passes and
-a sideways swing at stand-off height does not).
+has it (about the stand-off, less how far the head reaches past the tip) less `head_tol_m`; the
+requirement grows back to the margin at `head_ramp` per metre the head moves away from that pose
+(a rigid move of the head by d changes its clearance by at most d, so a move straight out along
+the probe axis passes and a sideways swing at stand-off height does not).
 """
 
 from __future__ import annotations

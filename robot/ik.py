@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .collision import CollisionModel, capsule_segments, head_reach_m, capsule_segments_sx, point_segment_distance
+from .collision import CollisionModel, capsule_segments, capsule_segments_sx, head_reach_m, point_segment_distance
 from .analytic_ik import ik_all
 from .kinematics import ArmModel, fk, link_frames
 from .scene import Scene
@@ -459,7 +459,6 @@ class ProbeIK:
         if chk is None:
             chk = _Check(False, np.inf, np.inf, np.full(self._C, -np.inf), 0.0, why)
         return self._result(False, Q[0] if len(Q) else q_ref, chk, why, len(Q), 0, False, t0, "none")
-
 
     def solve(self, p_target: np.ndarray, normal_out: np.ndarray, q_current: np.ndarray) -> ProbeIKResult:
         t0 = time.perf_counter()

@@ -118,11 +118,11 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> 
         return fails                                      # named by the waypoint loop
     T_c = fk(model, t.joints_rad, plan.T_flange_probe)
     T_a = fk(model, t.approach_joints_rad, plan.T_flange_probe)
-    for field, T_file, T_fk, src in (("T_base_probe", t.T_base_probe, T_c, "joints_rad"),
-                                     ("approach_T_base_probe", t.approach_T_base_probe, T_a, "approach_joints_rad")):
+    for key, T_file, T_fk, src in (("T_base_probe", t.T_base_probe, T_c, "joints_rad"),
+                                   ("approach_T_base_probe", t.approach_T_base_probe, T_a, "approach_joints_rad")):
         dp, dr = _pose_gap(T_file, T_fk)
         if not (dp <= g.pose_tol_m and dr <= g.pose_tol_rad):
-            fails.append(f"{pre}: {field} is {dp * 1e3:.2f} mm / {np.degrees(dr):.2f} deg from FK({src}) through "
+            fails.append(f"{pre}: {key} is {dp * 1e3:.2f} mm / {np.degrees(dr):.2f} deg from FK({src}) through "
                          f"the probe tool (tolerance {g.pose_tol_m * 1e3:.1f} mm / {np.degrees(g.pose_tol_rad):.1f} deg)")
     # the approach: the contact moved back along the probe axis (+z into the body) by the stand-off
     z = T_c[:3, 2]
@@ -146,7 +146,7 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> 
     elif not c_head >= need - 1e-6:
         fails.append(f"{pre}: approach_head_clearance_m {c_head * 1e3:.1f} mm < {need * 1e3:.1f} mm (the probe head "
                      f"at the approach pose, reaching {head_reach * 1e3:.0f} mm past the tip: skin beside the "
-                     "descent; a plan made with another collision file needs that file: `ugrt move --collision`)")
+                     "descent; a plan made with another capsule file is gated with it: plan.json names it, or `--collision`)")
     axis_err = float(np.arccos(np.clip(-(z @ t.normal_base), -1.0, 1.0)))
     if not axis_err <= g.max_axis_error_rad:
         fails.append(f"{pre}: joints_rad put the probe axis {np.degrees(axis_err):.2f} deg off the inward normal "
