@@ -21,7 +21,7 @@ from ..robot.ik_numeric import solve_ik
 from ..robot.kinematics import RM65_6F, ArmModel, fk
 from ..robot.transforms import inv_T, make_T, rot_x, rot_z
 from .arm_noise import flange_prior_cov
-from .station_info import greedy_d_optimal, hand_eye_cov, hand_eye_logdet, station_information
+from .station_info import greedy_d_optimal, hand_eye_cov, hand_eye_logdet, station_information, weak_prior
 from .synthetic import camera_poses_around
 from .targets import Target
 
@@ -126,13 +126,13 @@ def plan_stations(target: Target, k_pinhole: np.ndarray, image_size: tuple[int, 
     if n < 3:
         plan.notes.append(f"only {len(cands)} reachable candidates with the board in view: move the board closer to the arm")
         return plan
-    ridge = 1e-6 * np.eye(infos[0].shape[0])
-    chosen = greedy_d_optimal(infos, n, ridge)
-    info = ridge + sum(infos[i] for i in chosen)
+    prior = weak_prior()
+    chosen = greedy_d_optimal(infos, n, prior)
+    info = prior + sum(infos[i] for i in chosen)
     plan.stations = [cands[i] for i in chosen]
     plan.sigma_rot_deg, plan.sigma_trans_mm = _sigmas(info)
     pick = rng.choice(len(cands), n, replace=False)
-    info_random = ridge + sum(infos[i] for i in pick)
+    info_random = prior + sum(infos[i] for i in pick)
     plan.random_sigma_rot_deg, plan.random_sigma_trans_mm = _sigmas(info_random)
     plan.logdet_info = _hand_eye_logdet_info(info)
     plan.random_logdet_info = _hand_eye_logdet_info(info_random)

@@ -52,13 +52,23 @@ def hand_eye_logdet(info: np.ndarray) -> float:
     return float(l_rest - l_all)
 
 
+def weak_prior() -> np.ndarray:
+    """(13, 13) information of what is known before calibrating: the hand-eye within ~10 deg and
+    0.1 m of the mount's drawing, the board within ~30 deg and 1 m, its print within 1 %.
+
+    It defines the first greedy steps, before two stations make the hand-eye observable, in sound
+    arithmetic: under a 1e-6 ridge those steps were decided by round-off (a 1e-5 ridge picked other
+    stations, and each LAPACK build its own). A station's information is ~1e6-1e9 times larger, so
+    the prior does not steer the choice once the hand-eye is observed."""
+    sig = np.r_[[np.radians(10.0)] * 3, [0.1] * 3, [np.radians(30.0)] * 3, [1.0] * 3, [0.01]]
+    return np.diag(1.0 / sig ** 2)
+
+
 def greedy_d_optimal(infos: list[np.ndarray], n: int, prior: np.ndarray | None = None) -> list[int]:
     """Indices of n stations, each step the one that most lowers log det of the hand-eye covariance.
 
-    `prior` (default: a tiny ridge, so the first steps are defined) is added to the sum; it is
-    far below any station's information, so it does not steer the choice.
-    """
-    info = 1e-6 * np.eye(infos[0].shape[0]) if prior is None else np.asarray(prior, float).copy()
+    `prior` (default: `weak_prior()`) is added to the sum."""
+    info = weak_prior() if prior is None else np.asarray(prior, float).copy()
     chosen: list[int] = []
     free = list(range(len(infos)))
     for _ in range(min(n, len(infos))):

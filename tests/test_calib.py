@@ -354,7 +354,7 @@ def test_planner_proposes_reachable_informative_stations():
 def test_station_information_marginalises_the_flange_pose():
     """Woodbury form equals the dense J^T (s^2 I + J_F P J_F^T)^-1 J, and arm noise only removes information."""
     from ugrt.calib.factors import reprojection_residual
-    from ugrt.calib.station_info import greedy_d_optimal, hand_eye_cov, station_information
+    from ugrt.calib.station_info import greedy_d_optimal, hand_eye_cov, station_information, weak_prior
     t, X, W, obs = _world("eye-in-hand", 6, 3, 0.0)
     P = np.diag([np.deg2rad(0.01) ** 2] * 3 + [(0.05e-3) ** 2] * 3)
     infos = []
@@ -372,7 +372,7 @@ def test_station_information_marginalises_the_flange_pose():
     chosen = greedy_d_optimal(infos, 4)
     assert len(set(chosen)) == 4
     # the greedy pick is at least as good as the first four stations
-    logdet = lambda ids: np.linalg.slogdet(hand_eye_cov(1e-6 * np.eye(13) + sum(infos[i] for i in ids)))[1]
+    logdet = lambda ids: np.linalg.slogdet(hand_eye_cov(weak_prior() + sum(infos[i] for i in ids)))[1]
     assert logdet(chosen) <= logdet([0, 1, 2, 3]) + 1e-9
     # the inverse-free log det agrees where the inverse is sound, and is +inf where nothing is observed
     from ugrt.calib.station_info import hand_eye_logdet
@@ -384,6 +384,24 @@ def test_station_information_marginalises_the_flange_pose():
     with pytest.raises(np.linalg.LinAlgError):
         hand_eye_cov(one)
     assert len(set(greedy_d_optimal(infos, 3, prior=np.zeros((13, 13))))) == 3
+
+
+def test_station_choice_is_not_decided_by_round_off():
+    """Under the weak prior, information perturbed at round-off size (1e-12) picks the same stations
+    (under a 1e-6 ridge, no two of ten such runs agreed: each LAPACK build made its own phantom)."""
+    from ugrt.calib.station_info import greedy_d_optimal, station_information
+    t, X, W, obs = _world("eye-in-hand", 12, 3, 0.0)
+    P = np.diag([np.deg2rad(0.01) ** 2] * 3 + [(0.05e-3) ** 2] * 3)
+    infos = [station_information(X, W, o.T_base_flange, t.corners_board, KP, 0.2, P) for o in obs]
+    rng = np.random.default_rng(0)
+
+    def jitter(info):
+        E = rng.normal(size=info.shape) * 1e-12 * np.abs(info).max()
+        return info + (E + E.T) / 2
+
+    chosen = greedy_d_optimal(infos, 6)
+    for _ in range(10):
+        assert greedy_d_optimal([jitter(i) for i in infos], 6) == chosen
 
 
 def test_certified_board_scale_replaces_the_loose_prior(eih_session, tmp_path):

@@ -201,7 +201,7 @@ def test_cli_concave_marker_takes_a_slim_probe_not_a_wide_one(world: World, tmp_
     write_mrk_json(tmp_path / "targets.mrk.json", marker)
     text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
     arm = text[:text.index("transit_capsules:")] + "transit_capsules:\n"
-    heads = {"slim": "  - {name: h, kind: tool, frame: probe, a: [0, 0, -0.07], b: [0, 0, -0.012], radius: 0.012}\n",
+    heads = {"slim": "  - {name: h, kind: tool, frame: probe, a: [0, 0, -0.07], b: [0, 0, -0.008], radius: 0.008}\n",
              "wide": "  - {name: h, kind: tool, frame: probe, a: [-0.04, 0, -0.01], b: [0.04, 0, -0.01], radius: 0.01}\n"}
     got = {}
     for name, head in heads.items():
