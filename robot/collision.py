@@ -76,7 +76,10 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
         where = Path(path)
         if not where.is_file():
             raise FormatError(where, None, "file not found")
-        text = where.read_text()
+        try:
+            text = where.read_text(encoding="utf-8")
+        except UnicodeDecodeError as e:
+            raise FormatError(where, None, f"expected a UTF-8 YAML capsule file (byte {e.start} is not UTF-8)") from None
     try:
         doc = yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
@@ -88,8 +91,10 @@ def load_collision_model(path: Path | str | None = None) -> CollisionModel:
     if not isinstance(extra, list):
         raise FormatError(where, "transit_capsules", "expected a list of capsules")
     transit = _capsules(where, extra, "transit_capsules")
-    margin = float(doc.get("margin_m", 0.02))
-    return CollisionModel(str(doc.get("model", "")), margin, tuple(caps), tuple(transit),
+    margin = doc.get("margin_m", 0.02)
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < 1:
+        raise FormatError(where, "margin_m", f"expected a clearance in metres (0 to 1), got {margin!r}")
+    return CollisionModel(str(doc.get("model", "")), float(margin), tuple(caps), tuple(transit),
                           None if path is None else str(where.resolve()), hashlib.sha256(text.encode()).hexdigest())
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 from pathlib import Path
 
 from ..datasets.io import FormatError
@@ -26,9 +27,15 @@ def file_sha256(path: Path | str) -> str:
     return h.hexdigest()
 
 
+def _folder(plan_file: Path | str) -> Path:
+    """The folder a plan's relative names are taken from: where plan_file is named, not where a
+    symlink to it points (a plan updated in place through a link keeps finding its scene)."""
+    return Path(os.path.abspath(plan_file)).parent
+
+
 def record_scene(plan: Plan, scene_file: Path | str, plan_file: Path | str) -> None:
     """Name `scene_file` (as it is now) in the plan that will be written to `plan_file`."""
-    scene_file, folder = Path(scene_file).resolve(), Path(plan_file).resolve().parent
+    scene_file, folder = Path(os.path.abspath(scene_file)), _folder(plan_file)
     try:
         name = os.path.relpath(scene_file, folder) if scene_file.is_relative_to(folder) else str(scene_file)
     except ValueError:
@@ -40,11 +47,14 @@ def _record(plan: Plan, plan_file: Path | str, key: str, file_may_be_null: bool 
     rec = plan.extra.get(key)
     if rec is None:
         return None
-    name_ok = isinstance(rec, dict) and (isinstance(rec.get("file"), str) or (file_may_be_null and rec.get("file") is None))
-    if not (name_ok and isinstance(rec.get("sha256"), str)):
-        raise FormatError(Path(plan_file), key, f'expected {{"file": path{" or null" if file_may_be_null else ""}, '
-                                                '"sha256": hex digest}')
-    return rec
+    file = rec.get("file") if isinstance(rec, dict) else None
+    name_ok = isinstance(rec, dict) and ((isinstance(file, str) and file.strip() not in ("", "."))
+                                         or (file_may_be_null and file is None))
+    digest = rec.get("sha256") if isinstance(rec, dict) else None
+    if not (name_ok and isinstance(digest, str) and re.fullmatch(r"[0-9a-fA-F]{64}", digest)):
+        raise FormatError(Path(plan_file), key, f'expected {{"file": a file\'s path{" or null" if file_may_be_null else ""}, '
+                                                f'"sha256": 64 hex digits}}, got {rec!r}')
+    return {"file": file, "sha256": digest.lower()}
 
 
 def recorded_scene(plan: Plan, plan_file: Path | str) -> Path | None:
@@ -52,12 +62,13 @@ def recorded_scene(plan: Plan, plan_file: Path | str) -> Path | None:
     rec = _record(plan, plan_file, "scene")
     if rec is None:
         return None
-    path = Path(plan_file).resolve().parent / rec["file"]
+    path = _folder(plan_file) / rec["file"]
     if not path.is_file():
-        raise FormatError(Path(plan_file), "scene.file", f"the scene the plan was made with, {path}, is missing")
+        raise FormatError(Path(plan_file), "scene.file", f"the scene the plan was made with, {path}, is missing "
+                                                         "(or not a file): pass it with --scene")
     if file_sha256(path) != rec["sha256"]:
-        raise FormatError(path, None, "this scene changed after the plan was made (sha256 differs from "
-                                      "plan.json's scene.sha256): re-plan, or pass the scene with --scene")
+        raise FormatError(path, None, f"this scene changed after {plan_file} was made (its sha256 differs from the "
+                                      "plan's scene.sha256): re-plan, or pass the scene with --scene")
     return path
 
 
@@ -93,13 +104,14 @@ def planned_collision(plan: Plan, plan_file: Path | str, given: Path | str | Non
         return cm
     if rec is None:
         return load_collision_model()
-    if rec["file"] is not None and not Path(rec["file"]).is_file():
-        raise FormatError(Path(plan_file), "collision.file", f"the capsule file the plan was made with, {rec['file']}, "
-                                                              "is missing: pass it with --collision")
-    cm = load_collision_model(rec["file"])
+    file = None if rec["file"] is None else _folder(plan_file) / rec["file"]    # absolute names stay as they are
+    if file is not None and not file.is_file():
+        raise FormatError(Path(plan_file), "collision.file", f"the capsule file the plan was made with, {file}, "
+                                                              "is missing (or not a file): pass it with --collision")
+    cm = load_collision_model(file)
     if cm.sha256 != rec["sha256"]:
-        what = rec["file"] or "the packaged capsule model (another ugrt version)"
-        raise FormatError(Path(rec["file"] or plan_file), None if rec["file"] else "collision",
-                          f"{what} changed after the plan was made (its sha256 differs from plan.json's "
+        what = file or "the packaged capsule model (another ugrt version)"
+        raise FormatError(file or Path(plan_file), None if file else "collision",
+                          f"{what} changed after {plan_file} was made (its sha256 differs from the plan's "
                           "collision.sha256): re-plan")
     return cm

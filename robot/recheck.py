@@ -42,12 +42,17 @@ def recheck_clearance(plan: Plan, scene: Scene, margin_m: float, collision: Coll
                         f"(at least {chk.head_need_m * 1e3:.1f} mm)")
                 fails.append(f"{name}: on {labels[k]} {what}")
 
+    if plan.start_joints_rad is None:
+        fails.append("start_joints_rad is missing: the first joint move cannot be measured")
     q_prev, c_prev = plan.start_joints_rad, None
     for t in plan.targets:
         if not t.planned:
             continue
         q_c, q_a = np.asarray(t.joints_rad, float), np.asarray(t.approach_joints_rad, float)
         T_c = fk(ik.model, q_c, plan.T_flange_probe)
+        off = scene.off_surface(T_c[:3, 3])
+        if off:
+            fails.append(f"target {t.name}: {off}")
         standoff = float((T_c[:3, 3] - fk(ik.model, q_a, plan.T_flange_probe)[:3, 3]) @ T_c[:3, 2])
         c_app = head_clearance_at(ik, q_a)
         need = standoff - ik.head_reach_m - approach_head_tol_m

@@ -35,6 +35,18 @@ from .transforms import bounds
 CHECK_STEP_M = 0.002      # capsule axis sampling of the one-segment reference check
 WATCH_M = 0.05            # capsules closer than this get exact clearances; farther ones may get a bound
 FAR_M = 0.3               # beyond this from the scene a capsule axis reports this distance (a bound)
+MAX_SPAN_M = 10.0         # a couch and patient span ~2 m; a scene in millimetres spans thousands
+SURFACE_TOL_M = 0.010     # a target's contact lies this near the scene's surface, or the scene is not its body
+
+
+def _checked_points(P: np.ndarray, source: str) -> np.ndarray:
+    if len(P) == 0 or not np.all(np.isfinite(P)):
+        raise FormatError(source or "scene", None, "the scene has no points, or some coordinates are not finite")
+    span = float(np.max(P.max(axis=0) - P.min(axis=0)))
+    if span > MAX_SPAN_M:
+        raise FormatError(source or "scene", None, f"the scene spans {span:.4g} in its units; expected metres in "
+                                                   f"the robot base frame (at most {MAX_SPAN_M:g} m): is it in millimetres?")
+    return P
 
 
 @dataclass
@@ -73,10 +85,10 @@ class Scene:
     @classmethod
     def from_points(cls, points_base: np.ndarray, normals_base: np.ndarray | None = None,
                     ik_voxel_m: float = 0.01, source: str = "") -> "Scene":
-        P = np.asarray(points_base, dtype=float).reshape(-1, 3)
-        if len(P) == 0 or not np.all(np.isfinite(P)):
-            raise FormatError(source or "scene", None, "the scene has no (finite) points")
+        P = _checked_points(np.asarray(points_base, dtype=float).reshape(-1, 3), source)
         N = None if normals_base is None else np.asarray(normals_base, dtype=float).reshape(-1, 3)
+        if N is not None and (N.shape != P.shape or not np.all(np.isfinite(N))):
+            raise FormatError(source or "scene", "normals", "expected one finite normal per point")
         if N is None:
             return cls(P, None, voxel_downsample(P, ik_voxel_m), None, source, None, ik_voxel_m)
         ik_P, ik_N = voxel_downsample(P, ik_voxel_m, N)
@@ -85,8 +97,11 @@ class Scene:
     @classmethod
     def from_mesh(cls, vertices: np.ndarray, triangles: np.ndarray, ik_voxel_m: float = 0.01,
                   source: str = "") -> "Scene":
-        V = np.asarray(vertices, dtype=float).reshape(-1, 3)
+        V = _checked_points(np.asarray(vertices, dtype=float).reshape(-1, 3), source)
         F = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        if len(F) == 0 or F.min() < 0 or F.max() >= len(V):
+            raise FormatError(source or "scene", "face", f"expected faces indexing its {len(V)} vertices "
+                                                         f"(0-{len(V) - 1})" + (f", got {F.min()}-{F.max()}" if len(F) else ""))
         samples, sample_normals = sample_mesh(V, F, spacing_m=ik_voxel_m / 2)
         ik_P, ik_N = voxel_downsample(np.vstack([V, samples]), ik_voxel_m,
                                       np.vstack([vertex_normals(V, F), sample_normals]))
@@ -101,6 +116,23 @@ class Scene:
         return moved
 
     # ---- queries -----------------------------------------------------------------------
+
+    def surface_distances(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (m) of each point (N,3) to the nearest surface point (a cloud's points)."""
+        X = np.asarray(points, dtype=float).reshape(-1, 3)
+        if self.triangles is not None:
+            return np.abs(self._closest(X)[1])
+        return self._tree.query(X)[0]
+
+    def off_surface(self, contact_base: np.ndarray, tol_m: float = SURFACE_TOL_M) -> str | None:
+        """Why a probe contact is not on this scene's surface, or None when it is: the clearances
+        measured here are of another body (a scene in another frame) or miss the skin touched."""
+        d = float(self.surface_distances(contact_base)[0])
+        if d <= tol_m:
+            return None
+        return (f"no surface of {self.source or 'the scene'} within {tol_m * 1e3:.0f} mm of its contact (nearest "
+                f"{d * 1e3:.0f} mm): the skin there was not scanned, or the scene is not this patient in the robot "
+                "base frame, in metres")
 
     def nearest_ik_points(self, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
         """The k down-sampled points nearest to segment a-b (fewer if the scene is smaller)."""
@@ -564,17 +596,31 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> tuple[np.ndar
 
 
 def load_scene(path: Path | str, ik_voxel_m: float = 0.01) -> Scene:
-    """A PLY in the base frame: a triangle mesh, or a point cloud (normals used when present)."""
+    """A PLY in the base frame: a triangle mesh, or a point cloud (normals used when present).
+
+    Refused: a file that holds fewer elements than its header declares (cut short), coordinates
+    that are not finite or span more than MAX_SPAN_M (millimetres, or another frame's units), and
+    faces naming vertices the file does not have."""
+    from ..datasets.io import ply_element_counts
     from ..registration._o3d import o3d   # Open3D without its dash viewer
     path = Path(path)
     if not path.is_file():
         raise FormatError(path, None, "scene file not found")
-    mesh = o3d.io.read_triangle_mesh(str(path))
-    if len(mesh.triangles) > 0:
-        return Scene.from_mesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), ik_voxel_m, str(path))
+    declared = ply_element_counts(path)
+    n_v, n_f = declared.get("vertex", 0), declared.get("face", 0)
+    if n_f > 0:
+        mesh = o3d.io.read_triangle_mesh(str(path))
+        V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        if len(V) != n_v or len(F) < n_f:
+            raise FormatError(path, None, f"the header declares {n_v} vertices and {n_f} faces, the file holds "
+                                          f"{len(V)} and {len(F)}: is it cut short?")
+        return Scene.from_mesh(V, F, ik_voxel_m, str(path))
+    if n_v == 0:
+        raise FormatError(path, "element vertex", "expected a PLY triangle mesh or point cloud in the robot base "
+                                                  "frame; found no points")
     cloud = o3d.io.read_point_cloud(str(path))
-    if len(cloud.points) == 0:
-        raise FormatError(path, None, "expected a PLY triangle mesh or point cloud in the robot base frame; "
-                                      "found no points")
+    if len(cloud.points) != n_v:
+        raise FormatError(path, None, f"the header declares {n_v} points, the file holds {len(cloud.points)}: "
+                                      "is it cut short?")
     normals = np.asarray(cloud.normals) if cloud.has_normals() else None
     return Scene.from_points(np.asarray(cloud.points), normals, ik_voxel_m, str(path))

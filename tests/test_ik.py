@@ -99,11 +99,12 @@ def test_target_reachable_only_through_an_obstacle_is_refused():
 
 
 def test_planner_marks_or_raises_and_names_each_refused_target(scene):
+    # the far corner of the couch top: on the scene, 0.9 m from the base
     good = BODY.surface(0.2, 0.0)
-    plan = _plan([good, (np.array([-0.95, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))])
+    plan = _plan([good, (np.array([0.66, 0.58, -0.2]), np.array([0.0, 0.0, 1.0]))])
     with pytest.raises(SafetyError, match="target T1: no collision-free perpendicular probe pose: out of reach"):
         plan_targets(plan, scene, PlannerConfig())
-    plan = plan_targets(_plan([good, (np.array([-0.95, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))]), scene,
+    plan = plan_targets(_plan([good, (np.array([0.66, 0.58, -0.2]), np.array([0.0, 0.0, 1.0]))]), scene,
                         PlannerConfig(on_failure="mark"))
     assert [t.status for t in plan.targets] == ["planned", "refused"]
     assert any("T1 refused" in w for w in plan.warnings)

@@ -256,7 +256,7 @@ def test_cli_move_takes_the_capsule_file_the_plan_was_made_with(files):
     assert r.exit_code != 0 and "approach_head_clearance_m" in str(r.exception)
     ball.write_text(ball.read_text().replace("radius: 0.03}", "radius: 0.02}"))
     r = runner.invoke(app, move)
-    assert r.exit_code != 0 and "changed after the plan was made" in str(r.exception)
+    assert r.exit_code != 0 and "ball_head.yaml changed after" in str(r.exception)
     ball.unlink()
     r = runner.invoke(app, move)
     assert r.exit_code != 0 and "collision.file" in str(r.exception) and "is missing" in str(r.exception)

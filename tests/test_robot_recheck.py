@@ -98,7 +98,7 @@ def test_move_refuses_an_edited_transit_a_changed_scene_and_no_scene(files, tmp_
     plan.extra["scene"]["file"] = str(tmp_path / "scene.ply")
     write_plan(files / "changed.json", plan)
     r = runner.invoke(app, ["move", str(files / "changed.json"), *uri])
-    assert r.exit_code != 0 and "changed after the plan was made" in str(r.exception)
+    assert r.exit_code != 0 and f"changed after {files / 'changed.json'} was made" in str(r.exception)
     # a plan that names no scene: refused unless one is given
     plan.extra.pop("scene")
     write_plan(files / "bare.json", plan)
@@ -121,3 +121,36 @@ def test_a_plan_made_with_another_packaged_capsule_model_is_refused(files):
     write_plan(files / "broken.json", plan)
     r = CliRunner().invoke(app, ["move", str(files / "broken.json"), "--robot", "realman://127.0.0.1:9"])
     assert r.exit_code != 0 and "collision" in str(r.exception) and "sha256" in str(r.exception)
+
+
+def test_a_scene_that_is_not_the_patient_is_refused(planned):
+    """The patient's surface 5 m away (another frame): every clearance is large, and meaningless."""
+    plan, scene = planned
+    away = scene.translated(np.array([5.0, 0.0, 0.0]))
+    with pytest.raises(SafetyError, match=r"target R1-1: no surface of .* within 10 mm of its contact"):
+        check_plan(plan, scene=away)
+    replanned = plan_targets(_plan(), away, PlannerConfig(on_failure="mark"))
+    assert [t.status for t in replanned.targets] == ["refused", "refused"]
+    assert all("robot base frame, in metres" in t.message for t in replanned.targets)
+
+
+def test_a_plan_without_its_start_joints_is_refused(planned):
+    plan, scene = planned
+    bare = read_plan_copy(plan)
+    bare.start_joints_rad = None
+    with pytest.raises(SafetyError, match="start_joints_rad is missing"):
+        check_plan(bare, scene=scene)
+
+
+def test_a_plan_at_the_largest_stand_off_passes_the_gates():
+    from ugrt.robot.safety import SafetyGates
+    scene = BODY.scene()
+    plan = plan_targets(_plan(), scene, PlannerConfig(standoff_m=SafetyGates().max_standoff_m))
+    check_plan(plan, scene=scene)
+
+
+def test_execute_contacts_the_arm_only_after_the_gates(files):
+    """Port 9 has no controller: a plan the gates refuse is refused before it is tried."""
+    write_plan(files / "inside.json", _through_the_body(read_plan(files / "planned.json")))
+    r = CliRunner().invoke(app, ["move", str(files / "inside.json"), "--robot", "realman://127.0.0.1:9", "--execute"])
+    assert r.exit_code != 0 and "re-measured against" in str(r.exception)

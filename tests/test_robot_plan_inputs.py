@@ -1,0 +1,102 @@
+"""The files `ugrt plan` / `ugrt move` take beside plan.json: the scene PLY, the capsule file, and
+the records naming them (QA: a scene in millimetres, with NaNs or cut short reached a traceback
+or was planned with NaN clearances; a plan updated through a symlink lost its scene)."""
+
+import numpy as np
+import pytest
+
+from ugrt.datasets.io import FormatError, ply_bytes
+from ugrt.robot.collision import load_collision_model
+from ugrt.robot.plan import read_plan, write_plan
+from ugrt.robot.plan_inputs import file_sha256, recorded_scene, record_scene
+from ugrt.robot.scene import load_scene
+
+from torso_plan import BODY, two_marker_plan   # tests/torso_plan.py
+
+V, F = BODY.mesh()
+
+
+@pytest.mark.parametrize("name, data, expected", [
+    ("millimetres", ply_bytes(V * 1000, F), "is it in millimetres"),
+    ("a NaN vertex", ply_bytes(np.vstack([V, [[np.nan, 0, 0]]]), F), "not finite"),
+    ("a face past the vertices", ply_bytes(V, np.vstack([F, [[0, 1, len(V) + 5]]])), "field 'face'"),
+    ("a mesh cut short", ply_bytes(V, F)[:-1000], "cut short"),
+    ("a cloud cut short", ply_bytes(V)[:-100], "cut short"),
+    ("no points", ply_bytes(np.zeros((0, 3))), "found no points"),
+    ("not a PLY", b"solid stl\n", "expected a PLY file"),
+])
+def test_a_bad_scene_file_is_named_and_refused(tmp_path, name, data, expected):
+    path = tmp_path / "scene.ply"
+    path.write_bytes(data)
+    with pytest.raises(FormatError, match=expected) as e:
+        load_scene(path)
+    assert str(path) in str(e.value)
+
+
+def test_a_sound_scene_loads_as_mesh_and_as_cloud(tmp_path):
+    (tmp_path / "mesh.ply").write_bytes(ply_bytes(V, F))
+    (tmp_path / "cloud.ply").write_bytes(ply_bytes(V))
+    mesh, cloud = load_scene(tmp_path / "mesh.ply"), load_scene(tmp_path / "cloud.ply")
+    assert mesh.triangles is not None and len(mesh.triangles) == len(F)
+    assert cloud.triangles is None and len(cloud.points_base) == len(V)
+    # a contact on the skin is on both; one 20 mm above it on neither
+    p, n = BODY.surface(0.15, 0.03)
+    for scene in (mesh, cloud):
+        assert scene.off_surface(p) is None
+        assert "no surface" in scene.off_surface(p + 0.02 * n)
+
+
+def test_a_plan_updated_through_a_symlink_finds_its_scene(tmp_path):
+    """The plan is written through a link in another folder (the rename replaces the link): the
+    scene's name is taken from where the plan is named, in both the record and the lookup."""
+    real, linked = tmp_path / "real", tmp_path / "linked"
+    real.mkdir(), linked.mkdir()
+    (real / "scene.ply").write_bytes(ply_bytes(V, F))
+    write_plan(real / "plan.json", two_marker_plan())
+    (linked / "plan.json").symlink_to(real / "plan.json")
+    plan = read_plan(linked / "plan.json")
+    record_scene(plan, real / "scene.ply", linked / "plan.json")
+    write_plan(linked / "plan.json", plan)
+    assert not (linked / "plan.json").is_symlink()
+    assert recorded_scene(read_plan(linked / "plan.json"), linked / "plan.json") == real / "scene.ply"
+
+
+def test_a_scene_record_is_checked_as_a_digest_of_a_file(tmp_path):
+    (tmp_path / "scene.ply").write_bytes(ply_bytes(V, F))
+    plan = two_marker_plan()
+    digest = file_sha256(tmp_path / "scene.ply")
+    plan.extra["scene"] = {"file": "scene.ply", "sha256": digest.upper()}       # case is not a change
+    assert recorded_scene(plan, tmp_path / "plan.json") == tmp_path / "scene.ply"
+    for bad in ({"file": "scene.ply", "sha256": "abc"}, {"file": "", "sha256": digest},
+                {"file": ".", "sha256": digest}, {"file": None, "sha256": digest}):
+        plan.extra["scene"] = bad
+        with pytest.raises(FormatError, match=r"plan.json: field 'scene'.*64 hex digits"):
+            recorded_scene(plan, tmp_path / "plan.json")
+    plan.extra["scene"] = {"file": "gone.ply", "sha256": digest}
+    with pytest.raises(FormatError, match="missing.*--scene"):
+        recorded_scene(plan, tmp_path / "plan.json")
+    plan.extra["scene"] = {"file": "scene.ply", "sha256": "0" * 64}
+    with pytest.raises(FormatError, match=r"changed after .*plan.json was made"):
+        recorded_scene(plan, tmp_path / "plan.json")
+
+
+def test_a_capsule_file_that_is_not_utf8_or_has_a_bad_margin_is_named(tmp_path):
+    path = tmp_path / "arm.yaml"
+    path.write_bytes(b"capsules:\n  - {name: \xff}\n")
+    with pytest.raises(FormatError, match="UTF-8") as e:
+        load_collision_model(path)
+    assert str(path) in str(e.value)
+    from importlib import resources
+    text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
+    path.write_text(text + "\nmargin_m: twenty\n")
+    with pytest.raises(FormatError, match="margin_m"):
+        load_collision_model(path)
+
+
+def test_ugrt_plan_names_a_scene_in_millimetres_without_a_traceback(tmp_path, monkeypatch, capsys):
+    from cli_runner import run_ugrt
+    write_plan(tmp_path / "plan.json", two_marker_plan())
+    (tmp_path / "scene.ply").write_bytes(ply_bytes(V * 1000, F))
+    code, out, err = run_ugrt(monkeypatch, capsys, "plan", tmp_path / "plan.json", "--scene", tmp_path / "scene.ply")
+    assert code != 0 and "scene.ply" in err and "millimetres" in err and "Traceback" not in err
+    assert "scene" not in read_plan(tmp_path / "plan.json").extra         # the plan was not touched
