@@ -113,16 +113,9 @@ def move_cmd(
         raise SafetyError(f"{plan_file} names no scene and --scene was not given: the clearance of its motions "
                           "cannot be measured again (pass the body surface it was planned against, or re-plan "
                           "with this version of `ugrt localize` / `ugrt plan`)")
-    world = load_scene(scene_file)
-    kw = dict(out=out, dwell_s=dwell_s, scene=world, collision=arm_geometry)
-    if not execute:
-        execute_plan(plan, None, gates, execute=False, **kw)
-        return
-    arm = connect_arm(robot)
-    try:
-        execute_plan(plan, arm, gates, execute=True, **kw)
-    finally:
-        arm.close()
+    # the arm is contacted only once every gate has passed
+    execute_plan(plan, None, gates, execute=execute, out=out, dwell_s=dwell_s, scene=load_scene(scene_file),
+                 collision=arm_geometry, connect=lambda: connect_arm(robot))
 
 
 @app.command("sim-arm")

@@ -91,9 +91,10 @@ def motion_steps(plan: Plan, gates: SafetyGates | None = None, dwell_s: float = 
 
 def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None = None, execute: bool = False,
                  out: Callable[[str], None] = print, dwell_s: float = 0.0, payload_kg: float = 0.0,
-                 scene=None, collision=None) -> list[MotionStep]:
+                 scene=None, collision=None, connect: Callable[[], Arm] | None = None) -> list[MotionStep]:
     """Print (dry run) or perform (execute=True) the plan's motions; returns the steps. With
-    `scene`, the gates measure every motion's clearance there again (`check_plan`)."""
+    `scene`, the gates measure every motion's clearance there again (`check_plan`). Without
+    `arm`, `connect()` gives one once every gate has passed (and it is closed at the end)."""
     g = gates or SafetyGates()
     for note in check_plan(plan, g, scene, collision):
         out(f"gate ok: {note}")
@@ -104,6 +105,18 @@ def execute_plan(plan: Plan, arm: Arm | None = None, gates: SafetyGates | None =
         for i, s in enumerate(steps, 1):
             out(f"[{i}/{n}] {s.describe()}")
         return steps
+    if arm is None and connect is not None:
+        arm = connect()
+        try:
+            return _perform(plan, arm, steps, out, payload_kg)
+        finally:
+            arm.close()
+    return _perform(plan, arm, steps, out, payload_kg)
+
+
+def _perform(plan: Plan, arm: Arm | None, steps: list[MotionStep], out: Callable[[str], None],
+             payload_kg: float) -> list[MotionStep]:
+    n = len(steps)
     if arm is None:
         raise SafetyError("execute=True needs a connected arm")
     if getattr(arm, "model_name", plan.robot) != plan.robot:

@@ -130,7 +130,7 @@ def _geometry_fails(plan: Plan, model, t, g: SafetyGates, head_reach: float) -> 
     standoff = float(d @ z)
     lateral = float(np.linalg.norm(d - standoff * z))
     dr = float(rotation_angle(T_c[:3, :3].T @ T_a[:3, :3]))
-    if not (g.min_standoff_m <= standoff <= g.max_standoff_m):
+    if not (g.min_standoff_m - 1e-6 <= standoff <= g.max_standoff_m + 1e-6):    # FK round-off at the bounds
         fails.append(f"{pre}: approach_joints_rad put the probe {standoff * 1e3:.1f} mm back along its axis from "
                      f"the contact; the stand-off must be {g.min_standoff_m * 1e3:.0f}-{g.max_standoff_m * 1e3:.0f} mm")
     if not (lateral <= g.pose_tol_m and dr <= g.pose_tol_rad):
@@ -195,6 +195,9 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None, scene=None, collisi
                                                         for t in refused))
     if not planned and plan.targets:
         fails.append("no target is planned: run `ugrt plan` first")
+    if planned and plan.start_joints_rad is None:
+        fails.append("start_joints_rad is missing: the first joint move, from where the arm stands, was never "
+                     "checked (run `ugrt plan` on it)")
     for t in planned:
         C_reg = propagated_cov_m2(plan.T_base_ct, plan.cov_T_base_ct, _target_ct_point(plan, t))
         r95_file, r95_reg = radius95_m(t.cov_m2), radius95_m(C_reg)
@@ -213,7 +216,7 @@ def check_plan(plan: Plan, gates: SafetyGates | None = None, scene=None, collisi
                 fails.append(f"target {t.name}: {label} "
                              f"{'unknown' if c is None else f'{c * 1e3:.1f} mm'} < {g.min_clearance_m * 1e3:.0f} mm")
         waypoints = [("contact", t.joints_rad), ("approach", t.approach_joints_rad)] + \
-            [(f"transit {k}", q) for k, q in enumerate(t.transit_joints_rad)]
+            [(f"transit {k + 1}", q) for k, q in enumerate(t.transit_joints_rad)]
         for label, q in waypoints:
             if q is None:
                 fails.append(f"target {t.name}: {label} joints missing")
