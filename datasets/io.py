@@ -125,47 +125,6 @@ def atomic_write_all(writers: list[tuple[Path, Callable[[Path], Any]]]) -> list[
     return [Path(p) for p, _ in writers]
 
 
-_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
-
-
-def ply_element_counts(path: Path | str) -> dict[str, int]:
-    """The element counts a PLY header declares ({"vertex": N, "face": M, ...}), checked against the
-    file's size when it is binary: readers return a cut-short file's missing elements as zeros or
-    fewer elements rather than an error (lists are counted as triangles, the least a face holds)."""
-    path = Path(path)
-    with open(path, "rb") as f:
-        head = f.read(1 << 16)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0:
-        raise FormatError(path, None, "expected a PLY file (a 'ply' header ending in 'end_header')")
-    counts: dict[str, int] = {}
-    least = 0                                  # bytes of the body, at least
-    binary, element, per = False, None, 0
-    for line in head[:end].decode("ascii", "replace").splitlines():
-        words = line.split()
-        if words[:1] == ["format"]:
-            binary = len(words) > 1 and words[1].startswith("binary")
-        elif words[:1] == ["element"] and len(words) == 3:
-            try:
-                counts[words[1]] = int(words[2])
-            except ValueError:
-                raise FormatError(path, f"element {words[1]}", f"expected a count, got {words[2]!r}") from None
-            least += per * counts.get(element, 0)
-            element, per = words[1], 0
-        elif words[:1] == ["property"] and len(words) >= 3:
-            if words[1] == "list" and len(words) >= 5:
-                per += _PLY_SIZES.get(words[2], 0) + 3 * _PLY_SIZES.get(words[3], 0)
-            else:
-                per += _PLY_SIZES.get(words[1], 0)
-    least += per * counts.get(element, 0)
-    body = path.stat().st_size - (head.find(b"\n", end) + 1)
-    if binary and body < least:
-        raise FormatError(path, None, f"the header declares {counts} but the file ends after {body} of the "
-                                      f"{least} bytes those need at least: is it cut short?")
-    return counts
-
-
 def ply_bytes(vertices: np.ndarray, triangles: np.ndarray | None = None, comment: str = "") -> bytes:
     """Binary little-endian PLY (double vertices, int faces when given): deterministic bytes."""
     V = np.ascontiguousarray(np.asarray(vertices, dtype=float).reshape(-1, 3), "<f8")

@@ -43,7 +43,8 @@ def plan_cmd(
     plan_file: Path = typer.Argument(..., help="plan.json (from `ugrt localize`)"),
     scene: Path = typer.Option(..., "--scene", help="body + couch surface in the robot base frame (PLY mesh or cloud)"),
     output: Optional[Path] = typer.Option(None, "-o", "--output", help="write here (default: update plan.json)"),
-    margin_m: float = typer.Option(0.020, help="clearance of links, camera and tool body (m)"),
+    margin_m: Optional[float] = typer.Option(None, help="clearance of links, camera and tool body (m; default: "
+                                             "the capsule file's margin_m, 0.02 in the packaged one)"),
     standoff_m: float = typer.Option(0.030, help="approach stand-off along the normal (m)"),
     axis_tol_deg: float = typer.Option(0.5, help="probe axis within this angle of the normal"),
     collision: Optional[Path] = typer.Option(None, help="capsule file (default: the packaged RM65-6F model)"),
@@ -57,7 +58,8 @@ def plan_cmd(
     from ..robot.scene import load_scene
     from ..robot.plan_inputs import record_scene
 
-    number_option("--margin-m", margin_m, nonnegative=True)
+    if margin_m is not None:
+        number_option("--margin-m", margin_m, nonnegative=True)
     number_option("--standoff-m", standoff_m, positive=True)
     number_option("--axis-tol-deg", axis_tol_deg, positive=True)
     _within_move_gates(standoff_m, axis_tol_deg)

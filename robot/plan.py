@@ -206,6 +206,13 @@ def read_plan(path: Path | str) -> Plan:
         raise FormatError(path, "targets", f"target names must be unique; repeated: {dup}")
     known = {"schema", "robot", "T_flange_probe", "T_base_ct", "cov_T_base_ct", "tumor", "targets",
              "registration", "timing_s", "warnings", "start_joints_rad"}
+    extra = {k: v for k, v in d.items() if k not in known}
+    lifts = extra.get("return_transit_joints_rad")
+    if lifts is not None:      # the arm moves through them: as strict as the targets' transits
+        if not isinstance(lifts, list) or None in lifts:
+            raise FormatError(path, "return_transit_joints_rad", "expected a list of joint vectors")
+        extra["return_transit_joints_rad"] = [_joints(q, path, f"return_transit_joints_rad[{k}]")
+                                              for k, q in enumerate(lifts)]
     return Plan(
         T_flange_probe=as_pose(get(d, "T_flange_probe", path), path, "T_flange_probe"),
         T_base_ct=as_pose(get(d, "T_base_ct", path), path, "T_base_ct"),
@@ -220,5 +227,5 @@ def read_plan(path: Path | str) -> Plan:
         warnings=[str(w) for w in warnings],
         robot=str(d.get("robot", "RM65-6F")),
         start_joints_rad=_joints(d.get("start_joints_rad"), path, "start_joints_rad"),
-        extra={k: v for k, v in d.items() if k not in known},
+        extra=extra,
     )

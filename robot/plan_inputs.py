@@ -33,6 +33,14 @@ def _folder(plan_file: Path | str) -> Path:
     return Path(os.path.abspath(plan_file)).parent
 
 
+def _named(plan_file: Path | str, name: str) -> Path:
+    """The file a plan names: beside where plan_file is named, else beside the file a symlink
+    plan_file points to (the digest tells whether it is the one); absolute names as they are."""
+    here = _folder(plan_file) / name
+    there = Path(plan_file).resolve().parent / name
+    return here if here.is_file() or not there.is_file() else there
+
+
 def record_scene(plan: Plan, scene_file: Path | str, plan_file: Path | str) -> None:
     """Name `scene_file` (as it is now) in the plan that will be written to `plan_file`."""
     scene_file, folder = Path(os.path.abspath(scene_file)), _folder(plan_file)
@@ -62,7 +70,7 @@ def recorded_scene(plan: Plan, plan_file: Path | str) -> Path | None:
     rec = _record(plan, plan_file, "scene")
     if rec is None:
         return None
-    path = _folder(plan_file) / rec["file"]
+    path = _named(plan_file, rec["file"])
     if not path.is_file():
         raise FormatError(Path(plan_file), "scene.file", f"the scene the plan was made with, {path}, is missing "
                                                          "(or not a file): pass it with --scene")
@@ -93,8 +101,8 @@ def record_collision(plan: Plan, collision: CollisionModel) -> None:
 
 def planned_collision(plan: Plan, plan_file: Path | str, given: Path | str | None = None) -> CollisionModel:
     """The capsule model to move the plan with: `given` when it is the one the plan names (or the
-    plan names none), else the one the plan names, checked against its digest. A plan naming none
-    (made before plans named theirs) takes `given` or the packaged model."""
+    plan names none), else the one the plan names, checked against its digest. A plan naming neither
+    scene nor capsules (made before plans named theirs) takes `given` or the packaged model."""
     rec = _record(plan, plan_file, "collision", file_may_be_null=True)
     if given is not None:
         cm = load_collision_model(given)
@@ -103,8 +111,11 @@ def planned_collision(plan: Plan, plan_file: Path | str, given: Path | str | Non
                               f"({rec['file'] or 'the packaged one'}): re-plan with this file, or leave out --collision")
         return cm
     if rec is None:
+        if "scene" in plan.extra:    # written together since plans name either: one went missing
+            raise FormatError(Path(plan_file), "collision", "the plan names the scene it was made with but not its "
+                                                            "capsule model: re-plan, or pass it with --collision")
         return load_collision_model()
-    file = None if rec["file"] is None else _folder(plan_file) / rec["file"]    # absolute names stay as they are
+    file = None if rec["file"] is None else _named(plan_file, rec["file"])
     if file is not None and not file.is_file():
         raise FormatError(Path(plan_file), "collision.file", f"the capsule file the plan was made with, {file}, "
                                                               "is missing (or not a file): pass it with --collision")

@@ -23,9 +23,11 @@ from .scene import Scene
 
 def recheck_clearance(plan: Plan, scene: Scene, margin_m: float, collision: CollisionModel | None = None,
                       approach_head_tol_m: float = 0.003, descent_step_m: float = 0.002) -> tuple[list[str], float]:
-    """(failures, smallest clearance over every motion) of the plan's planned targets in `scene`."""
-    ik = ProbeIK(arm_model(plan.robot), plan.T_flange_probe, collision or load_collision_model(), scene,
-                 IKConfig(margin_m=margin_m))
+    """(failures, smallest clearance over every motion) of the plan's planned targets in `scene`;
+    each motion must keep `margin_m` or the capsule file's margin_m, the larger."""
+    collision = collision or load_collision_model()
+    margin_m = max(margin_m, collision.margin_m)
+    ik = ProbeIK(arm_model(plan.robot), plan.T_flange_probe, collision, scene, IKConfig(margin_m=margin_m))
     fails: list[str] = []
     worst = np.inf
     kw = dict(head_tol_m=HEAD_TOL_M, head_ramp=HEAD_RAMP)

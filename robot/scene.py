@@ -598,29 +598,13 @@ def sample_mesh(V: np.ndarray, F: np.ndarray, spacing_m: float) -> tuple[np.ndar
 def load_scene(path: Path | str, ik_voxel_m: float = 0.01) -> Scene:
     """A PLY in the base frame: a triangle mesh, or a point cloud (normals used when present).
 
-    Refused: a file that holds fewer elements than its header declares (cut short), coordinates
-    that are not finite or span more than MAX_SPAN_M (millimetres, or another frame's units), and
-    faces naming vertices the file does not have."""
-    from ..datasets.io import ply_element_counts
-    from ..registration._o3d import o3d   # Open3D without its dash viewer
+    Read strictly (`datasets.ply`: a file cut short or counts that lie are refused); refused too:
+    coordinates that are not finite or span more than MAX_SPAN_M (millimetres, or another frame)."""
+    from ..datasets.ply import read_ply
     path = Path(path)
     if not path.is_file():
         raise FormatError(path, None, "scene file not found")
-    declared = ply_element_counts(path)
-    n_v, n_f = declared.get("vertex", 0), declared.get("face", 0)
-    if n_f > 0:
-        mesh = o3d.io.read_triangle_mesh(str(path))
-        V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-        if len(V) != n_v or len(F) < n_f:
-            raise FormatError(path, None, f"the header declares {n_v} vertices and {n_f} faces, the file holds "
-                                          f"{len(V)} and {len(F)}: is it cut short?")
-        return Scene.from_mesh(V, F, ik_voxel_m, str(path))
-    if n_v == 0:
-        raise FormatError(path, "element vertex", "expected a PLY triangle mesh or point cloud in the robot base "
-                                                  "frame; found no points")
-    cloud = o3d.io.read_point_cloud(str(path))
-    if len(cloud.points) != n_v:
-        raise FormatError(path, None, f"the header declares {n_v} points, the file holds {len(cloud.points)}: "
-                                      "is it cut short?")
-    normals = np.asarray(cloud.normals) if cloud.has_normals() else None
-    return Scene.from_points(np.asarray(cloud.points), normals, ik_voxel_m, str(path))
+    ply = read_ply(path)
+    if ply.triangles is not None and len(ply.triangles):
+        return Scene.from_mesh(ply.vertices, ply.triangles, ik_voxel_m, str(path))
+    return Scene.from_points(ply.vertices, ply.normals, ik_voxel_m, str(path))

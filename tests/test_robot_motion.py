@@ -248,11 +248,17 @@ def test_cli_move_takes_the_capsule_file_the_plan_was_made_with(files):
     packaged.write_text(text)
     r = runner.invoke(app, move + ["--collision", str(packaged)])
     assert r.exit_code != 0 and "another capsule model" in str(r.exception) and "ball_head.yaml" in str(r.exception)
-    # a plan from before plans named their capsules is gated with the packaged head, which needs ~27 mm
+    # a plan from before plans named their scene and capsules is gated with the packaged head,
+    # which needs ~27 mm; one naming its scene but no capsules has lost a record
     doc = json.loads((files / "ball.json").read_text())
     del doc["collision"]
+    (files / "lost.json").write_text(json.dumps(doc))
+    r = runner.invoke(app, ["move", str(files / "lost.json"), "--robot", "realman://127.0.0.1:9"])
+    assert r.exit_code != 0 and "not its capsule model" in str(r.exception)
+    del doc["scene"]
     (files / "old.json").write_text(json.dumps(doc))
-    r = runner.invoke(app, ["move", str(files / "old.json"), "--robot", "realman://127.0.0.1:9"])
+    r = runner.invoke(app, ["move", str(files / "old.json"), "--robot", "realman://127.0.0.1:9",
+                            "--scene", str(files / "scene.ply")])
     assert r.exit_code != 0 and "approach_head_clearance_m" in str(r.exception)
     ball.write_text(ball.read_text().replace("radius: 0.03}", "radius: 0.02}"))
     r = runner.invoke(app, move)

@@ -16,14 +16,32 @@ from torso_plan import BODY, two_marker_plan   # tests/torso_plan.py
 V, F = BODY.mesh()
 
 
+def _ascii(V, F=None) -> bytes:
+    head = f"ply\nformat ascii 1.0\nelement vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+    rows = [f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in V]
+    if F is not None:
+        head += f"element face {len(F)}\nproperty list uchar int vertex_indices\n"
+        rows += [f"3 {a} {b} {c}" for a, b, c in F]
+    return (head + "end_header\n" + "\n".join(rows) + "\n").encode()
+
+
 @pytest.mark.parametrize("name, data, expected", [
     ("millimetres", ply_bytes(V * 1000, F), "is it in millimetres"),
     ("a NaN vertex", ply_bytes(np.vstack([V, [[np.nan, 0, 0]]]), F), "not finite"),
-    ("a face past the vertices", ply_bytes(V, np.vstack([F, [[0, 1, len(V) + 5]]])), "field 'face'"),
+    ("a face past the vertices", ply_bytes(V, np.vstack([F, [[0, 1, len(V) + 5]]])), "element face"),
+    # the header undercounts the vertices: the rest was read as face lists (Open3D crashed)
+    ("a vertex count too small", ply_bytes(V, F).replace(b"element vertex %d" % len(V), b"element vertex %d" % (len(V) - 1)),
+     "element face"),
+    ("an ASCII cloud cut short", _ascii(V)[:-30], "cut short"),
+    ("an ASCII cloud's last z missing", _ascii(V)[:_ascii(V).rindex(b" ")] + b"\n", "numbers per line"),
+    ("an ASCII cloud counted large", _ascii(V).replace(b"vertex %d" % len(V), b"vertex %d" % (len(V) + 100)), "cut short"),
+    ("an ASCII count of 2e9", _ascii(V[:2]).replace(b"vertex 2", b"vertex 2000000000"), "cut short"),
+    ("an ASCII mesh cut inside its last face", _ascii(V, F)[:-4], "no line end"),
+    ("a negative count", ply_bytes(V).replace(b"vertex %d" % len(V), b"vertex -1"), "count >= 0"),
     ("a mesh cut short", ply_bytes(V, F)[:-1000], "cut short"),
     ("a cloud cut short", ply_bytes(V)[:-100], "cut short"),
-    ("no points", ply_bytes(np.zeros((0, 3))), "found no points"),
-    ("not a PLY", b"solid stl\n", "expected a PLY file"),
+    ("no points", ply_bytes(np.zeros((0, 3))), "found none"),
+    ("not a PLY", b"solid stl\nendsolid\n", "expected a PLY"),
 ])
 def test_a_bad_scene_file_is_named_and_refused(tmp_path, name, data, expected):
     path = tmp_path / "scene.ply"
@@ -31,6 +49,26 @@ def test_a_bad_scene_file_is_named_and_refused(tmp_path, name, data, expected):
     with pytest.raises(FormatError, match=expected) as e:
         load_scene(path)
     assert str(path) in str(e.value)
+
+
+def test_the_strict_reader_reads_what_open3d_writes(tmp_path):
+    """ASCII and binary, meshes with normals and clouds: the same vertices and faces as Open3D reads."""
+    import open3d as o3d
+    from ugrt.datasets.ply import read_ply
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    mesh.compute_vertex_normals()
+    for ascii_ in (False, True):
+        path = tmp_path / f"mesh_{ascii_}.ply"
+        o3d.io.write_triangle_mesh(str(path), mesh, write_ascii=ascii_)
+        ply, ref = read_ply(path), o3d.io.read_triangle_mesh(str(path))
+        assert np.allclose(ply.vertices, np.asarray(ref.vertices), atol=1e-6)
+        assert np.array_equal(ply.triangles, np.asarray(ref.triangles))
+        assert np.allclose(ply.normals, np.asarray(ref.vertex_normals), atol=1e-6)
+    quad = b"ply\nformat binary_big_endian 1.0\nelement vertex 4\nproperty double x\nproperty double y\n" \
+           b"property double z\nelement face 1\nproperty list uchar uint vertex_indices\nend_header\n" + \
+           np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], ">f8").tobytes() + b"\x04" + np.arange(4, dtype=">u4").tobytes()
+    (tmp_path / "quad.ply").write_bytes(quad)
+    assert read_ply(tmp_path / "quad.ply").triangles.tolist() == [[0, 1, 2], [0, 2, 3]]
 
 
 def test_a_sound_scene_loads_as_mesh_and_as_cloud(tmp_path):
@@ -100,3 +138,26 @@ def test_ugrt_plan_names_a_scene_in_millimetres_without_a_traceback(tmp_path, mo
     code, out, err = run_ugrt(monkeypatch, capsys, "plan", tmp_path / "plan.json", "--scene", tmp_path / "scene.ply")
     assert code != 0 and "scene.ply" in err and "millimetres" in err and "Traceback" not in err
     assert "scene" not in read_plan(tmp_path / "plan.json").extra         # the plan was not touched
+
+
+def test_a_plan_read_through_a_symlink_finds_the_scene_beside_the_file(tmp_path):
+    real, linked = tmp_path / "real", tmp_path / "linked"
+    real.mkdir(), linked.mkdir()
+    (real / "scene.ply").write_bytes(ply_bytes(V, F))
+    plan = two_marker_plan()
+    record_scene(plan, real / "scene.ply", real / "plan.json")
+    assert plan.extra["scene"]["file"] == "scene.ply"
+    write_plan(real / "plan.json", plan)
+    (linked / "plan.json").symlink_to(real / "plan.json")
+    assert recorded_scene(read_plan(linked / "plan.json"), linked / "plan.json") == real / "scene.ply"
+
+
+@pytest.mark.parametrize("lifts", [["abc"], 5, [None], [[0.0] * 5]])
+def test_bad_return_transit_joints_are_named_by_the_reader(tmp_path, lifts):
+    import json
+    write_plan(tmp_path / "plan.json", two_marker_plan())
+    doc = json.loads((tmp_path / "plan.json").read_text())
+    doc["return_transit_joints_rad"] = lifts
+    (tmp_path / "plan.json").write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="return_transit_joints_rad"):
+        read_plan(tmp_path / "plan.json")

@@ -154,3 +154,20 @@ def test_execute_contacts_the_arm_only_after_the_gates(files):
     write_plan(files / "inside.json", _through_the_body(read_plan(files / "planned.json")))
     r = CliRunner().invoke(app, ["move", str(files / "inside.json"), "--robot", "realman://127.0.0.1:9", "--execute"])
     assert r.exit_code != 0 and "re-measured against" in str(r.exception)
+
+
+def test_the_capsule_files_margin_holds_in_plan_and_re_check(planned, tmp_path):
+    """A capsule file asking 30 mm: the planner keeps it, and the plan made at 20 mm fails it."""
+    import re
+    from importlib import resources
+    from ugrt.robot.collision import load_collision_model
+    from ugrt.robot.recheck import recheck_clearance
+    plan, scene = planned
+    text = resources.files("ugrt.robot").joinpath("collision_rm65.yaml").read_text()
+    wide = tmp_path / "m30.yaml"
+    wide.write_text(re.sub(r"(?m)^margin_m: .*$", "margin_m: 0.03", text))
+    fails, worst = recheck_clearance(plan, scene, 0.02, load_collision_model(wide))
+    assert worst < 0.03 and fails
+    replanned = plan_targets(_plan(), scene, PlannerConfig(collision_file=wide))
+    assert all(t.min_clearance_m >= 0.03 - 1e-6 for t in replanned.targets)
+    assert recheck_clearance(replanned, scene, 0.02, load_collision_model(wide))[0] == []
