@@ -116,8 +116,11 @@ def move_cmd(
                           "cannot be measured again (pass the body surface it was planned against, or re-plan "
                           "with this version of `ugrt localize` / `ugrt plan`)")
     # the arm is contacted only once every gate has passed
-    execute_plan(plan, None, gates, execute=execute, out=out, dwell_s=dwell_s, scene=load_scene(scene_file),
-                 collision=arm_geometry, connect=lambda: connect_arm(robot))
+    try:
+        execute_plan(plan, None, gates, execute=execute, out=out, dwell_s=dwell_s, scene=load_scene(scene_file),
+                     collision=arm_geometry, connect=lambda: connect_arm(robot))
+    except SafetyError as e:
+        raise SafetyError(f"{plan_file}: {e}") from None
 
 
 @app.command("sim-arm")

@@ -108,7 +108,7 @@ def plan_targets(plan: Plan, scene_points_base, config: PlannerConfig | None = N
     ik.prepare([(t.base_m, t.normal_base) for t in plan.targets])
     for i, t in enumerate(plan.targets):
         _reset(t)
-        off = scene.off_surface(t.base_m)     # clearances from another body (or none) would mean nothing
+        off = scene.off_surface(t.base_m, t.normal_base)     # clearances from another body (or none) would mean nothing
         if off:
             _refuse(t, off, refused)
             continue

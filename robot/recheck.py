@@ -52,7 +52,7 @@ def recheck_clearance(plan: Plan, scene: Scene, margin_m: float, collision: Coll
             continue
         q_c, q_a = np.asarray(t.joints_rad, float), np.asarray(t.approach_joints_rad, float)
         T_c = fk(ik.model, q_c, plan.T_flange_probe)
-        off = scene.off_surface(T_c[:3, 3])
+        off = scene.off_surface(T_c[:3, 3], t.normal_base)
         if off:
             fails.append(f"target {t.name}: {off}")
         standoff = float((T_c[:3, 3] - fk(ik.model, q_a, plan.T_flange_probe)[:3, 3]) @ T_c[:3, 2])

@@ -49,6 +49,16 @@ def _checked_points(P: np.ndarray, source: str) -> np.ndarray:
     return P
 
 
+def _opposed_normals(P: np.ndarray, N: np.ndarray, n_max: int = 20000) -> float:
+    """The fraction of points (a sample of n_max) whose nearest neighbour's normal points the other
+    way: ~0 on an oriented surface, ~0.5 for normals estimated without an orientation."""
+    if len(P) < 2:
+        return 0.0
+    idx = np.random.default_rng(0).choice(len(P), min(len(P), n_max), replace=False)
+    _, j = cKDTree(P).query(P[idx], k=2)
+    return float(np.mean(np.einsum("ij,ij->i", N[idx], N[j[:, 1]]) < -0.5))
+
+
 @dataclass
 class Scene:
     points_base: np.ndarray            # (N,3) full resolution (cloud points or mesh vertices)
@@ -89,6 +99,9 @@ class Scene:
         N = None if normals_base is None else np.asarray(normals_base, dtype=float).reshape(-1, 3)
         if N is not None and (N.shape != P.shape or not np.all(np.isfinite(N))):
             raise FormatError(source or "scene", "normals", "expected one finite normal per point")
+        if N is not None and (opposed := _opposed_normals(P, N)) > 0.2:
+            raise FormatError(source or "scene", "normals", f"{opposed:.0%} of neighbouring points have opposed "
+                              "normals: they are not oriented (orient them away from the body, or leave them out)")
         if N is None:
             return cls(P, None, voxel_downsample(P, ik_voxel_m), None, source, None, ik_voxel_m)
         ik_P, ik_N = voxel_downsample(P, ik_voxel_m, N)
@@ -124,15 +137,25 @@ class Scene:
             return np.abs(self._closest(X)[1])
         return self._tree.query(X)[0]
 
-    def off_surface(self, contact_base: np.ndarray, tol_m: float = SURFACE_TOL_M) -> str | None:
+    def off_surface(self, contact_base: np.ndarray, outward_base: np.ndarray | None = None,
+                    tol_m: float = SURFACE_TOL_M) -> str | None:
         """Why a probe contact is not on this scene's surface, or None when it is: the clearances
-        measured here are of another body (a scene in another frame) or miss the skin touched."""
+        measured here are of another body (a scene in another frame) or miss the skin touched.
+        With the target's outward normal, the scene's own normals there must agree: turned inward,
+        every point in front of the skin would count as inside the body."""
         d = float(self.surface_distances(contact_base)[0])
-        if d <= tol_m:
-            return None
-        return (f"no surface of {self.source or 'the scene'} within {tol_m * 1e3:.0f} mm of its contact (nearest "
-                f"{d * 1e3:.0f} mm): the skin there was not scanned, or the scene is not this patient in the robot "
-                "base frame, in metres")
+        src = self.source or "the scene"
+        if d > tol_m:
+            return (f"no surface of {src} within {tol_m * 1e3:.0f} mm of its contact (nearest {d * 1e3:.0f} mm): "
+                    "the skin there was not scanned, or the scene is not this patient in the robot base frame, "
+                    "in metres")
+        if outward_base is not None and self.ik_normals_base is not None:
+            _, i = self._ik_tree.query(np.asarray(contact_base, dtype=float).reshape(3))
+            if float(self.ik_normals_base[i] @ np.asarray(outward_base, dtype=float)) < 0:
+                return (f"the normals of {src} point into the body at its contact: orient them outward (a mesh's "
+                        "faces counter-clockwise seen from outside, a cloud's normals away from the body) or "
+                        "leave them out")
+        return None
 
     def nearest_ik_points(self, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
         """The k down-sampled points nearest to segment a-b (fewer if the scene is smaller)."""

@@ -161,3 +161,17 @@ def test_bad_return_transit_joints_are_named_by_the_reader(tmp_path, lifts):
     (tmp_path / "plan.json").write_text(json.dumps(doc))
     with pytest.raises(FormatError, match="return_transit_joints_rad"):
         read_plan(tmp_path / "plan.json")
+
+
+def test_normals_that_do_not_point_out_of_the_body_are_named():
+    """QA: a cloud with unoriented normals planned with '-382 mm' clearances and no hint."""
+    from ugrt.robot.scene import Scene, vertex_normals
+    N = vertex_normals(V, F)
+    flips = np.where(np.random.default_rng(1).random(len(V)) < 0.5, -1.0, 1.0)[:, None]
+    with pytest.raises(FormatError, match="not oriented"):
+        Scene.from_points(V, N * flips, source="scan.ply")
+    p, n = BODY.surface(0.15, 0.03)
+    assert Scene.from_points(V, N).off_surface(p, n) is None
+    for inward in (Scene.from_points(V, -N, source="scan.ply"), Scene.from_mesh(V, F[:, ::-1], source="scan.ply")):
+        assert "point into the body" in inward.off_surface(p, n)
+    assert Scene.from_mesh(V, F).off_surface(p, n) is None
