@@ -36,6 +36,8 @@ CHECK_STEP_M = 0.002      # capsule axis sampling of the one-segment reference c
 WATCH_M = 0.05            # capsules closer than this get exact clearances; farther ones may get a bound
 FAR_M = 0.3               # beyond this from the scene a capsule axis reports this distance (a bound)
 MAX_SPAN_M = 10.0         # a couch and patient span ~2 m; a scene in millimetres spans thousands
+OPPOSED_MAX = 0.05        # points with an opposed neighbour normal: ~0 on an oriented scan, ~3 % on a closed
+                          # body's underside lying on the couch top; 40 % for Open3D's unoriented estimate
 SURFACE_TOL_M = 0.010     # a target's contact lies this near the scene's surface, or the scene is not its body
 
 
@@ -50,13 +52,13 @@ def _checked_points(P: np.ndarray, source: str) -> np.ndarray:
 
 
 def _opposed_normals(P: np.ndarray, N: np.ndarray, n_max: int = 20000) -> float:
-    """The fraction of points (a sample of n_max) whose nearest neighbour's normal points the other
-    way: ~0 on an oriented surface, ~0.5 for normals estimated without an orientation."""
+    """The fraction of points (a sample of n_max) with one of their three nearest neighbours' normals
+    pointing the other way: ~0 on an oriented surface, most points for normals flipped at random."""
     if len(P) < 2:
         return 0.0
     idx = np.random.default_rng(0).choice(len(P), min(len(P), n_max), replace=False)
-    _, j = cKDTree(P).query(P[idx], k=2)
-    return float(np.mean(np.einsum("ij,ij->i", N[idx], N[j[:, 1]]) < -0.5))
+    _, j = cKDTree(P, balanced_tree=False, compact_nodes=False).query(P[idx], k=min(4, len(P)))
+    return float(np.mean(np.any(np.einsum("ij,ikj->ik", N[idx], N[j[:, 1:]]) < 0.0, axis=1)))
 
 
 @dataclass
@@ -99,7 +101,9 @@ class Scene:
         N = None if normals_base is None else np.asarray(normals_base, dtype=float).reshape(-1, 3)
         if N is not None and (N.shape != P.shape or not np.all(np.isfinite(N))):
             raise FormatError(source or "scene", "normals", "expected one finite normal per point")
-        if N is not None and (opposed := _opposed_normals(P, N)) > 0.2:
+        if N is not None:
+            N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+        if N is not None and (opposed := _opposed_normals(P, N)) > OPPOSED_MAX:
             raise FormatError(source or "scene", "normals", f"{opposed:.0%} of neighbouring points have opposed "
                               "normals: they are not oriented (orient them away from the body, or leave them out)")
         if N is None:

@@ -33,10 +33,10 @@ def _ascii(V, F=None) -> bytes:
     ("a vertex count too small", ply_bytes(V, F).replace(b"element vertex %d" % len(V), b"element vertex %d" % (len(V) - 1)),
      "element face"),
     ("an ASCII cloud cut short", _ascii(V)[:-30], "cut short"),
-    ("an ASCII cloud's last z missing", _ascii(V)[:_ascii(V).rindex(b" ")] + b"\n", "numbers per line"),
+    ("an ASCII cloud's last z missing", _ascii(V)[:_ascii(V).rindex(b" ")] + b"\n", "expected more numbers"),
     ("an ASCII cloud counted large", _ascii(V).replace(b"vertex %d" % len(V), b"vertex %d" % (len(V) + 100)), "cut short"),
     ("an ASCII count of 2e9", _ascii(V[:2]).replace(b"vertex 2", b"vertex 2000000000"), "cut short"),
-    ("an ASCII mesh cut inside its last face", _ascii(V, F)[:-4], "no line end"),
+    ("an ASCII mesh cut inside its last face", b" ".join(_ascii(V, F).split(b" ")[:-2]), "does not hold the"),
     ("a negative count", ply_bytes(V).replace(b"vertex %d" % len(V), b"vertex -1"), "count >= 0"),
     ("a mesh cut short", ply_bytes(V, F)[:-1000], "cut short"),
     ("a cloud cut short", ply_bytes(V)[:-100], "cut short"),
@@ -175,3 +175,75 @@ def test_normals_that_do_not_point_out_of_the_body_are_named():
     for inward in (Scene.from_points(V, -N, source="scan.ply"), Scene.from_mesh(V, F[:, ::-1], source="scan.ply")):
         assert "point into the body" in inward.off_surface(p, n)
     assert Scene.from_mesh(V, F).off_surface(p, n) is None
+
+
+def test_normals_estimated_without_an_orientation_are_refused():
+    """Open3D's estimate_normals on a one-sided scan (flipped in patches, not at random)."""
+    import open3d as o3d
+    from ugrt.robot.scene import Scene, sample_mesh
+    P, N = sample_mesh(V, F, 0.004)
+    seen = (P[:, 2] > BODY.axis_z_m - 0.02) | np.isclose(P[:, 2], BODY.couch_top_z_m)   # from above
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[seen]))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    with pytest.raises(FormatError, match="not oriented"):
+        Scene.from_points(P[seen], np.asarray(cloud.normals), source="scan.ply")
+    Scene.from_points(P[seen], N[seen])            # the same scan, oriented
+    Scene.from_points(P, N)                        # and the whole body on its couch, touching it
+
+
+def _binary_ply(header: str, body: bytes) -> bytes:
+    return ("ply\nformat binary_little_endian 1.0\n" + header + "end_header\n").encode() + body
+
+
+_TRI = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], "<f4")
+_XYZ = "element vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+
+
+def test_the_reader_takes_what_other_writers_add():
+    """Face colours (trimesh, MeshLab), mixed triangles and quads, extra elements, ASCII without
+    a final newline: read as Open3D reads them."""
+    from ugrt.datasets.ply import read_ply
+    import tempfile
+    from pathlib import Path
+    faces = np.zeros(2, [("n", "u1"), ("i", "<i4", (3,)), ("rgb", "u1", (3,))])
+    faces["n"], faces["i"], faces["rgb"] = 3, [[0, 1, 2], [0, 2, 3]], 200
+    colour = _binary_ply(_XYZ + "element face 2\nproperty list uchar int vertex_indices\nproperty uchar red\n"
+                         "property uchar green\nproperty uchar blue\nelement edge 0\nproperty int vertex1\n",
+                         _TRI.tobytes() + faces.tobytes())
+    mixed = _binary_ply(_XYZ.replace("vertex 4", "vertex 5") + "element face 2\nproperty list uchar uint vertex_index\n",
+                        np.vstack([_TRI, [[2, 0.5, 0]]]).astype("<f4").tobytes()
+                        + b"\x03" + np.array([0, 1, 2], "<u4").tobytes() + b"\x04" + np.array([0, 2, 3, 4], "<u4").tobytes())
+    text = (f"ply\nformat ascii 1.0\n{_XYZ}element face 1\nproperty list uchar int vertex_indices\n"
+            "property float quality\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3 0.5").encode()
+    with tempfile.TemporaryDirectory() as d:
+        for name, data, tris in (("colour", colour, [[0, 1, 2], [0, 2, 3]]),
+                                 ("mixed", mixed, [[0, 1, 2], [0, 2, 3], [0, 3, 4]]),
+                                 ("text", text, [[0, 1, 2], [0, 2, 3]])):
+            (Path(d) / name).write_bytes(data)
+            assert sorted(read_ply(Path(d) / name).triangles.tolist()) == tris, name
+
+
+@pytest.mark.parametrize("header, body, expected", [
+    ("element face 1\nproperty list char int vertex_indices\n", b"\xff" + b"\x00" * 12, "list vertex_indices of -1"),
+    ("element face 1\nproperty list float int vertex_indices\n", b"\x00" * 16, "a count of type float"),
+    ("element face 1\nproperty uchar flags\n", b"\x00", "one list of vertex indices"),
+    ("element tristrips 1\nproperty list uchar int vertex_indices\n", b"\x03" + b"\x00" * 12, "expected them in element face"),
+    ("element face 1\nproperty list uchar float vertex_indices\n", b"\x03" + b"\x00" * 12, "floating-point"),
+    ("element face 1\nproperty list uchar int vertex_indices\nproperty uchar red\nproperty uchar red\n",
+     b"\x03" + b"\x00" * 14, "red declared twice"),
+    ("element vertex 1\nproperty float x\n", b"\x00" * 4, "declared twice"),
+    ("element face 1\nproperty list uchar int vertex_indices\n", b"\x02" + b"\x00" * 8, "a face of 2 vertices"),
+])
+def test_malformed_faces_are_refused(tmp_path, header, body, expected):
+    from ugrt.datasets.ply import read_ply
+    (tmp_path / "s.ply").write_bytes(_binary_ply(_XYZ + header, _TRI.tobytes() + body))
+    with pytest.raises(FormatError, match=expected):
+        read_ply(tmp_path / "s.ply")
+
+
+def test_fractional_ascii_indices_are_refused(tmp_path):
+    from ugrt.datasets.ply import read_ply
+    (tmp_path / "s.ply").write_bytes((f"ply\nformat ascii 1.0\n{_XYZ}element face 1\nproperty list uchar int "
+                                      "vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n3 0 1.9 2.5\n").encode())
+    with pytest.raises(FormatError, match="whole numbers"):
+        read_ply(tmp_path / "s.ply")
