@@ -163,8 +163,8 @@ def crop_box(cloud: Cloud, lo: np.ndarray, hi: np.ndarray) -> Cloud:
 def ransac_plane(points: np.ndarray, distance_m: float, iterations: int, rng: np.random.Generator
                  ) -> tuple[np.ndarray, float, np.ndarray]:
     """The plane n.p + d = 0 (unit n) with the most points within `distance_m`: RANSAC over point
-    triples, all hypotheses scored at once, then a least-squares refit on the winner's inliers.
-    Returns (n, d, inlier indices)."""
+    triples, all hypotheses scored at once, then least-squares refits on the winner's inliers
+    while they lower the band-capped squared distance. Returns (n, d, inlier indices)."""
     p = np.asarray(points, dtype=np.float64)
     tri = p[rng.integers(0, len(p), size=(iterations, 3))]
     # hypotheses are ranked on a random subset (the winner's inliers are then found on all points)
@@ -178,14 +178,26 @@ def ransac_plane(points: np.ndarray, distance_m: float, iterations: int, rng: np
     d = -np.einsum("ij,ij->i", n, tri[ok, 0])
     score = (np.abs(sub @ n.T + d) < distance_m).sum(axis=0)
     best = int(np.argmax(score))
-    inl = np.flatnonzero(np.abs(p @ n[best] + d[best]) < distance_m)
-    c = p[inl].mean(axis=0)
-    nb = np.linalg.svd(p[inl] - c, full_matrices=False)[2][2]
-    db = -float(nb @ c)
-    refit = np.flatnonzero(np.abs(p @ nb + db) < distance_m)
-    if len(refit) >= len(inl):
-        return nb, db, refit
-    return n[best], float(d[best]), inl
+    nb, db = n[best], float(d[best])
+
+    def cost(n_, d_):       # MSAC: squared distance, capped at the band (what the count cannot see)
+        return float(np.minimum((p @ n_ + d_) ** 2, distance_m ** 2).sum())
+
+    # Least-squares refits while they lower the capped cost: a hypothesis tilted inside the band
+    # keeps its inlier count (the count cannot see the tilt), seen 5 mm off 0.4 m from where the
+    # views saw most of the couch.
+    best_cost = cost(nb, db)
+    for _ in range(10):
+        inl = np.flatnonzero(np.abs(p @ nb + db) < distance_m)
+        c = p[inl].mean(axis=0)
+        n2 = np.linalg.svd(p[inl] - c, full_matrices=False)[2][2]
+        d2 = -float(n2 @ c)
+        c2 = cost(n2, d2)
+        if not c2 < best_cost * (1 - 1e-6):
+            break
+        nb, db, best_cost = n2, d2, c2
+    inl = np.flatnonzero(np.abs(p @ nb + db) < distance_m)
+    return nb, db, inl
 
 
 def remove_couch(cloud: Cloud, up: np.ndarray = np.array([0.0, 0.0, 1.0]), distance_m: float = 0.006,

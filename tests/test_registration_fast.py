@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from ugrt.registration.icp import GridNearest, PlaneTarget, point_to_plane
@@ -225,6 +226,26 @@ def test_ransac_plane_finds_the_dominant_plane():
     n, d = (n, d) if n @ n_true > 0 else (-n, -d)
     assert np.degrees(np.arccos(min(1.0, n @ n_true))) < 0.2 and abs(d + 0.7) < 5e-4
     assert np.isin(np.arange(9000), inl).mean() > 0.99 and np.isin(np.arange(9000, 15000), inl).mean() < 0.05
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ransac_plane_is_not_left_tilted_inside_its_band(seed):
+    """A couch seen mostly at its far end, a body lying on it: the first hypothesis may sit tilted
+    inside the 6 mm band with as many inliers as the true plane; the refits must level it (before:
+    3-5 mm off at the couch's corners, enough to keep a strip of couch as 'body')."""
+    from ugrt.registration.filters import ransac_plane
+
+    rng = np.random.default_rng(seed)
+    xy = np.vstack([np.column_stack([rng.uniform(0.3, 0.6, 8000), rng.uniform(-0.3, 0.3, 8000)]),
+                    np.column_stack([rng.uniform(0.0, 0.1, 2000), rng.uniform(-0.3, 0.3, 2000)])])
+    couch = np.column_stack([xy, rng.normal(0, 0.0007, len(xy))])
+    phi = rng.uniform(-np.pi / 2, np.pi / 2, 12000)
+    body = np.column_stack([0.2 + 0.15 * np.sin(phi), rng.uniform(-0.3, 0.3, 12000), 0.1 * np.cos(phi)])
+    t = np.radians(1.5)
+    R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    n, d, _ = ransac_plane(np.vstack([couch, body]) @ R.T, 0.006, 200, np.random.default_rng(seed))
+    corners = np.array([[x, y, 0.0] for x in (0.0, 0.6) for y in (-0.3, 0.3)]) @ R.T
+    assert np.abs(corners @ n + d).max() < 1e-3
 
 
 def test_default_pipeline_imports_neither_open3d_nor_simpleitk():
