@@ -117,8 +117,7 @@ class RegistrationResult:
                               "sigma_m": self.joint.sigma_m, "per_view_rmse_m": self.joint.per_view_rmse_m,
                               "depth_scale_offset": self.joint.depth_scale_offset,
                               # each view's arm reading against its surface (calib/station_check.py), by view index
-                              "view_arm_test": [{"index": c.id, "statistic": c.statistic, "limit": c.limit, "dof": c.dof}
-                                                for c in self.joint.view_checks]}
+                              "view_arm_test": _view_arm_rows(self.joint.view_checks, len(self.joint.per_view_rmse_m))}
         return RegistrationRecord(self.T_base_ct, self.cov_T_base_ct, self.T_flange_cam, self.fitness, self.rmse_m,
                                   self.overlap, self.converged, self.timing_s, self.cov_T_flange_cam,
                                   list(self.warnings), self.failure, extra)
@@ -390,6 +389,15 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res
+
+
+def _view_arm_rows(checks, n_views: int) -> list[dict]:
+    """A row per view: its test, or null where its surface pins no direction of its pose beyond
+    what the arm's reading already does (nothing to test it with)."""
+    by_view = {c.id: c for c in checks}
+    return [{"index": i, "statistic": by_view[i].statistic, "limit": by_view[i].limit, "dof": by_view[i].dof}
+            if i in by_view else {"index": i, "statistic": None, "limit": None, "dof": 0}
+            for i in range(n_views)] if checks else []
 
 
 def _view_flange_cov(session: Session, view) -> np.ndarray | None:
