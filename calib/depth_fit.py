@@ -11,12 +11,14 @@ b the board-z row of T_board_cam; solved by iteratively reweighted (Huber) least
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..datasets.session import StreamIntrinsics
 from ..robot.transforms import inv_T
 from .observations import StationObservation
+from .pixels import depth_rays
 
 
 @dataclass
@@ -68,27 +70,50 @@ def fit_depth(observations: list[StationObservation], T_board_cam: dict[int, np.
 
 
 def fit_sensitivity(observations: list[StationObservation], mount: str, X: np.ndarray, W: np.ndarray,
-                    T_base_flange: dict[int, np.ndarray], fit: DepthFit, eps: float = 1e-6) -> np.ndarray:
-    """d(scale, offset) / d(X, W) (2 x 12), for right perturbations X Exp(xi), W Exp(xi) ([rot, trans]).
+                    T_base_flange: dict[int, np.ndarray], fit: DepthFit, eps: float = 1e-6,
+                    intrinsics: StreamIntrinsics | None = None, eps_px: float = 1e-3) -> np.ndarray:
+    """d(scale, offset) / d(X, W[, fx, fy, cx, cy]) (2 x 12, or 2 x 16 with `intrinsics`), for right
+    perturbations X Exp(xi), W Exp(xi) ([rot, trans]) and pixels of the intrinsics.
 
-    The fit holds the poses fixed, so its own covariance ignores theirs; this Jacobian carries the
-    graph's pose covariance into it. Numerical, with the fit's final weights held (a linear solve).
+    The fit holds the poses (and the rays) fixed, so its own covariance ignores theirs; this
+    Jacobian carries the graph's covariance into it. `intrinsics`: the refined ones the rays were
+    built through (aligned depth). Numerical, with the fit's final weights held (a linear solve).
     """
     import gtsam
 
-    def solve(Xp, Wp):
-        f = fit_depth(observations, {i: camera_in_board(mount, Xp, Wp, F) for i, F in T_base_flange.items()},
+    def solve(Xp, Wp, obs=observations):
+        f = fit_depth(obs, {i: camera_in_board(mount, Xp, Wp, F) for i, F in T_base_flange.items()},
                       weights=fit.weights)
         return np.array([f.scale, f.offset_m])
 
     x0 = solve(X, W)
-    J = np.zeros((2, 12))
+    cols = []
     for i in range(12):
         d = np.zeros(6)
         d[i % 6] = eps
         E = gtsam.Pose3.Expmap(d).matrix()
-        J[:, i] = (solve(X @ E, W) if i < 6 else solve(X, W @ E)) - x0
-    return J / eps
+        cols.append(((solve(X @ E, W) if i < 6 else solve(X, W @ E)) - x0) / eps)
+    if intrinsics is not None:
+        for name in ("fx", "fy", "cx", "cy"):
+            ds = replace(intrinsics, **{name: getattr(intrinsics, name) + eps_px})
+            cols.append((solve(X, W, with_depth_intrinsics(observations, ds)) - x0) / eps_px)
+    return np.stack(cols, axis=1)
+
+
+def with_depth_intrinsics(obs: list[StationObservation], ds: StreamIntrinsics) -> list[StationObservation]:
+    """The observations with their (aligned) depth rays rebuilt through the intrinsics `ds`.
+
+    Depth aligned to colour shares the colour camera's pixel grid, so when the graph refines the
+    colour intrinsics the depth rays must follow: through the factory focal lengths, a board
+    tilted by 40 deg is read at a depth off by tan(40 deg) x the focal error, which the depth
+    fit takes for a scale error (the `hard` phantom's 0.4 % focal error: 0.04-0.1 % scale).
+    """
+    out = []
+    for o in obs:
+        if o.depth is not None and o.depth.pixels_px is not None and o.depth.origin_cam is None:
+            o = replace(o, depth=replace(o.depth, rays_cam=depth_rays(o.depth.pixels_px, ds)))
+        out.append(o)
+    return out
 
 
 def camera_in_board(mount: str, X: np.ndarray, W: np.ndarray, T_base_flange: np.ndarray) -> np.ndarray:

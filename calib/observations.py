@@ -18,6 +18,8 @@ class DepthSamples:
     depth_m: np.ndarray       # (N,) as the camera reported it
     sigma_m: np.ndarray       # (N,) a-priori depth sigma of each pixel
     origin_cam: np.ndarray | None = None  # depth optical centre in the colour camera frame (None: 0)
+    pixels_px: np.ndarray | None = None   # (N, 2) the pixels as recorded (distorted), to rebuild the rays
+                                          # when the colour intrinsics are refined (aligned depth only)
 
 
 @dataclass

@@ -21,13 +21,14 @@ from ..robot.transforms import inv_T, pose_error
 from . import keys as K
 from .arm_noise import ENCODER_SIGMA_RAD, flange_prior_cov as arm_flange_prior_cov
 from .classical import CLASSICAL_METHODS, HAND_EYE_METHODS, board_pose_pnp, chain_rms_px
-from .depth_fit import camera_in_board, fit_depth, fit_sensitivity
+from .depth_fit import camera_in_board, fit_depth, fit_sensitivity, with_depth_intrinsics
 from .detection import Detection, DetectionConfig, detect, merge_frames
 from .graph import CalibrationGraph, GraphConfig, GraphSolution, build_calibration_graph, depth_residuals_sigma, residuals_px
 from .intrinsics import IntrinsicsResult, calibrate, from_camera
 from .jackknife import station_jackknife
 from .observability import ObservabilityConfig, ObservabilityReport, require_observable
 from .observations import DepthSamples, StationObservation
+from .pixels import depth_rays, undistort_px
 from .result import Calibration
 from .station_check import check_arm_readings, station_warnings
 from .targets import Target, make_target
@@ -80,19 +81,6 @@ class CalibrationRun:
     timing_s: dict[str, float] = field(default_factory=dict)
 
 
-# undistortPoints' default 5 iterations leave a radial error of ~0.05 px at the image edge: enough
-# to bias focal length and board scale; 50 iterations invert the distortion to ~1e-4 px.
-UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-
-
-def undistort_px(pixels: np.ndarray, intr: StreamIntrinsics) -> np.ndarray:
-    """Distorted pixels -> ideal pinhole pixels of the same K."""
-    if not np.any(intr.coeffs):
-        return np.asarray(pixels, float)
-    return cv2.undistortPoints(np.asarray(pixels, float).reshape(-1, 1, 2), intr.K, intr.coeffs, None, None, intr.K,
-                                   UNDISTORT_CRITERIA).reshape(-1, 2)
-
-
 def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.ndarray, corners_board: np.ndarray,
                   cfg: CalibConfig, depth_units_m: float) -> DepthSamples | None:
     """Depth pixels inside the detected corners' hull (shrunk 10 %, away from the board's edges)."""
@@ -114,14 +102,11 @@ def depth_samples(depth_m: np.ndarray, intr: CameraIntrinsics, T_cam_board: np.n
     us, vs = us[::step], vs[::step]
     d = depth_m[vs, us].astype(float)
     pix = np.stack([us, vs], axis=1).astype(float)
-    if np.any(ds.coeffs):
-        pix = undistort_px(pix, ds)
-    rays_d = np.c_[(pix[:, 0] - ds.cx) / ds.fx, (pix[:, 1] - ds.cy) / ds.fy, np.ones(len(d))]
-    rays_cam = rays_d @ T_cam_depth[:3, :3].T
+    rays_cam = depth_rays(pix, ds, T_cam_depth[:3, :3])
     n_cam = T_cam_board[:3, 2]
     sigma_z = np.hypot(d ** 2 * cfg.depth_subpixel / (ds.fx * cfg.depth_baseline_m), depth_units_m / np.sqrt(12))
     sigma = sigma_z * np.abs(rays_cam @ n_cam)
-    return DepthSamples(rays_cam, d, sigma, None if intr.aligned else T_cam_depth[:3, 3].copy())
+    return DepthSamples(rays_cam, d, sigma, None if intr.aligned else T_cam_depth[:3, 3].copy(), pix)
 
 
 def flange_prior_cov(model, joints_rad: np.ndarray, T_base_flange: np.ndarray, cfg: CalibConfig) -> np.ndarray:
@@ -252,6 +237,14 @@ def _choose_intrinsics_refinement(obs, intr, mount, cfg: CalibConfig, warnings: 
     return dataclasses.replace(cfg.graph, refine_intrinsics=use), probe.classical
 
 
+def refined_stream(intr: StreamIntrinsics, sol: GraphSolution) -> StreamIntrinsics | None:
+    """The colour stream with the graph's refined [fx, fy, cx, cy]; None when they were not refined."""
+    if K.INTRINSICS not in [int(x) for x in sol.values.keys()]:
+        return None
+    kk = sol.vector(K.INTRINSICS)
+    return StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs)
+
+
 def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsics, mount: str, method: str,
                        cfg: CalibConfig, warnings: list[str] | None = None) -> CalibrationRun:
     """Everything after detection; shared by sessions and precomputed pose pairs."""
@@ -358,14 +351,22 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
         elif cfg.use_depth:
             flange = {o.station_id: (sol.pose(K.T_BASE_FLANGE(o.station_id)) if cfg.graph.refine_flange else o.T_base_flange)
                       for o in obs}
-            fit = fit_depth(obs, {i: camera_in_board(mount, X, W, F) for i, F in flange.items()})
+            # aligned depth shares the colour pixels: refined colour intrinsics are the depth's too
+            k_refined = refined_stream(intr, sol) if intrinsics.aligned else None
+            dobs = obs if k_refined is None else with_depth_intrinsics(obs, k_refined)
+            fit = fit_depth(dobs, {i: camera_in_board(mount, X, W, F) for i, F in flange.items()})
             if fit is not None:
                 cal.depth_scale, cal.depth_offset_m = fit.scale, fit.offset_m
-                # The poses the fit held fixed are uncertain too: their covariance enters through
-                # the fit's sensitivity to them. The hand-eye's share is kept apart: in a scan it
-                # cancels (the depth was made to agree with that hand-eye), the board's does not.
-                Jd = fit_sensitivity(obs, mount, X, W, flange, fit)
+                # The poses (and intrinsics) the fit held fixed are uncertain too: their covariance
+                # enters through the fit's sensitivity to them. The hand-eye's share is kept apart:
+                # in a scan it cancels (the depth was made to agree with that hand-eye), the rest does not.
+                Jd = fit_sensitivity(dobs, mount, X, W, flange, fit, intrinsics=k_refined)
                 S = J
+                if k_refined is not None:
+                    # the model's joint covariance with the intrinsics, its pose block widened to the
+                    # envelope (which contains the model's, so S stays positive definite)
+                    S = sol.joint_covariance(keys + [K.INTRINSICS])
+                    S[:12, :12] = J
                 cov_board = Jd[:, 6:] @ S[6:, 6:] @ Jd[:, 6:].T
                 cov_all = fit.cov + Jd @ S @ Jd.T
                 cal.extra["depth_sigma"] = {"scale": float(np.sqrt(cov_all[0, 0])), "offset_m": float(np.sqrt(cov_all[1, 1]))}
@@ -378,11 +379,10 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 for row in per_station:
                     if row["id"] in fit.per_station_rms_m:
                         row["depth_rms_m"] = fit.per_station_rms_m[row["id"]]
-        cal.extra["intrinsics_refined"] = bool(K.INTRINSICS in [int(x) for x in sol.values.keys()])
-        if cal.extra["intrinsics_refined"]:
-            kk = sol.vector(K.INTRINSICS)
-            cal.intrinsics = CameraIntrinsics(StreamIntrinsics(intr.width, intr.height, *map(float, kk), intr.model, intr.coeffs),
-                                              intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
+        k_refined = refined_stream(intr, sol)
+        cal.extra["intrinsics_refined"] = k_refined is not None
+        if k_refined is not None:
+            cal.intrinsics = CameraIntrinsics(k_refined, intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
         cal.extra["sigmas"] = [s.to_json() for s in run.sigmas]
         cal.extra["noise"] = {"corner_sigma_px": cg.sigma_px, "depth_sigma_scale": cg.depth_sigma_scale,
                               "flange_sigma_scale": cg.flange_sigma_scale}

@@ -154,6 +154,25 @@ def eth_session(tmp_path_factory):
     return root, world
 
 
+def test_depth_scale_follows_refined_intrinsics(tmp_path):
+    """Factory focal lengths 0.4 % off (fx up, fy down, as the `hard` phantom writes them): the
+    graph refines them, and the depth pixels' rays must be rebuilt through the refined ones, or
+    the tilted boards read as a depth scale 0.13 % off (measured before the fix)."""
+    import dataclasses
+
+    from ugrt.datasets.session import CameraIntrinsics, write_intrinsics
+    root = tmp_path / "session"
+    write_synthetic_session(root, 12, seed=5, mount="eye-in-hand", depth_scale=1.012, depth_offset_m=0.0015)
+    c = read_session(root).intrinsics.color
+    factory = dataclasses.replace(c, fx=c.fx * 1.004, fy=c.fy * 0.996)
+    write_intrinsics(root, CameraIntrinsics(factory, factory))
+    cal = calibrate_session(read_session(root), "graph").calibration
+    assert cal.extra["intrinsics_refined"]
+    sigma = cal.extra["depth_sigma"]["scale"]
+    assert sigma < 5e-4
+    assert abs(cal.depth_scale - 1.012) < 3 * sigma
+
+
 def test_session_eye_in_hand_graph(eih_session):
     root, world = eih_session
     run = calibrate_session(read_session(root), "graph")
