@@ -14,9 +14,13 @@ station c moves by (H - H_c)^-1 g_c (H: the reduced information of all, g_c: sta
 reduced gradient). Jackknife covariance (G - 1) / G * sum_c (d_c - mean)(d_c - mean)^T.
 
 With 25 stations the jackknife alone is noisy (its ellipsoid held the real hand-eye in 65-70 %
-of the phantom's runs), so the reported covariance is the envelope: the model's, widened in
-every direction where the jackknife's is larger (bench/calib.py: 96 % of 50 runs against 86 %
-for the marginals alone, mean Mahalanobis^2 5.6 against chi2(6)'s 6).
+of the phantom's runs), so the reported covariance is an envelope: the model's, widened in
+every whitened direction where the jackknife's is larger than the jackknife of a world where
+the model holds would be. That null is simulated from the same linearisation (the stations'
+reduced information), so no threshold is tuned: a 25-station jackknife's largest whitened
+eigenvalue averages ~3.4 when nothing is wrong. Measured against 1, as before, the envelope
+held the truth in 100 % of 50 phantom runs (mean Mahalanobis^2 3.7 against chi2(6)'s 6);
+against its null, in 98 % (5.1); the marginals alone in 98 % (5.4).
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ class JackknifeResult:
     inflation: float           # largest variance ratio jackknife / model (1: the model held)
     stations: int
     shifts: dict[int, np.ndarray]   # station id -> how the keys' tangents move without that station
+    null_eigenvalues: np.ndarray | None = None   # the jackknife's whitened eigenvalues when the model holds
 
 
 def _dim(values: gtsam.Values, key: int) -> int:
@@ -51,14 +56,58 @@ def _dim(values: gtsam.Values, key: int) -> int:
         return 1
 
 
-def envelope(cov_model: np.ndarray, cov_other: np.ndarray) -> tuple[np.ndarray, float]:
+def envelope(cov_model: np.ndarray, cov_other: np.ndarray, null_eigenvalues: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The model's covariance widened along each of its whitened directions where `cov_other` is
-    larger (so it holds both ellipsoids), and the largest variance ratio other / model (>= 1)."""
+    larger, and the largest variance ratio other / model (>= 1).
+
+    `null_eigenvalues`: what the whitened eigenvalues of `cov_other` are on average, in ascending
+    order, when the model holds (`null_jackknife_eigenvalues`); each eigenvalue is then measured
+    against its own, not against 1. A jackknife of 25 stations spreads its eigenvalues widely
+    when nothing is wrong (the largest of 6 averages ~2.5), and widening by that raw figure made
+    the ellipsoid 3 x larger than the truth's spread (100 % coverage where 95 % was asked).
+    Without them the envelope holds both ellipsoids.
+    """
     L = np.linalg.cholesky(cov_model)
     M = np.linalg.solve(L, np.linalg.solve(L, cov_other).T)   # L^-1 C L^-T
     w, V = np.linalg.eigh(0.5 * (M + M.T))
+    if null_eigenvalues is not None:
+        # with fewer stations than unknowns the smallest eigenvalues are zero in both: no evidence there
+        null = np.asarray(null_eigenvalues, float)
+        w = np.where(null > 1e-3, w / np.maximum(null, 1e-3), 0.0)
     out = L @ (V * np.maximum(w, 1.0)) @ V.T @ L.T
     return 0.5 * (out + out.T), float(max(w.max(), 1.0))
+
+
+def _sqrt_psd(H: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    return V * np.sqrt(np.maximum(w, 0.0))
+
+
+def null_jackknife_eigenvalues(Hs: list[np.ndarray], H_shared: np.ndarray, idx: np.ndarray, draws: int = 200,
+                               seed: int = 0) -> np.ndarray:
+    """Mean whitened eigenvalues (ascending) of the station jackknife when the model holds.
+
+    Under the linearised model each station's reduced gradient at the truth is N(0, H_c) (its
+    whitened residuals are N(0, I)); the solution moves by H^-1 of their sum, which shifts each
+    gradient by -H_c dx. Drawn `draws` times, the jackknife is computed exactly as on the data and
+    whitened by the model's covariance of `idx`. Fixed seed: the same data give the same sigmas.
+    """
+    rng = np.random.default_rng(seed)
+    H_all = H_shared + sum(Hs)
+    cov_all = np.linalg.inv(H_all)
+    Li = np.linalg.inv(np.linalg.cholesky(cov_all[np.ix_(idx, idx)]))
+    G, n = len(Hs), H_all.shape[0]
+    Hc = np.array(Hs)                                                      # (G, n, n)
+    roots = np.array([_sqrt_psd(H) for H in Hs])
+    loo = np.linalg.inv(H_all[None] - Hc)[:, idx, :]                       # (G, k, n)
+    g = np.einsum("cij,dcj->dci", roots, rng.standard_normal((draws, G, n)))   # (draws, G, n)
+    dx = (g.sum(axis=1) + rng.standard_normal((draws, n)) @ _sqrt_psd(H_shared).T) @ cov_all
+    g = g - np.einsum("cij,dj->dci", Hc, dx)
+    D = np.einsum("cki,dci->dck", loo, g)                                  # (draws, G, k)
+    D = D - D.mean(axis=1, keepdims=True)
+    E = D @ Li.T                                                           # whitened
+    C = (G - 1) / G * np.einsum("dci,dcj->dij", E, E)
+    return np.linalg.eigvalsh(C).mean(axis=0)
 
 
 def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, station_factors: dict[int, list[int]],
@@ -135,5 +184,6 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     D = D - D.mean(axis=0)
     jack_all = (G - 1) / G * D.T @ D
     cov_model, cov_jack = cov_all[np.ix_(idx, idx)], jack_all[np.ix_(idx, idx)]
-    cov, inflation = envelope(cov_model, cov_jack)
-    return JackknifeResult(cov_model, cov_jack, cov, inflation, G, shifts)
+    null = null_jackknife_eigenvalues(Hs, H_shared, idx)
+    cov, inflation = envelope(cov_model, cov_jack, null)
+    return JackknifeResult(cov_model, cov_jack, cov, inflation, G, shifts, null)

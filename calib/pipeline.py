@@ -329,7 +329,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                                                        for sid, i in cg.reprojection.items()}, keys)
         if jk is not None:
             J = jk.cov
-            cal.extra["uncertainty"] = {"method": "envelope of the graph's marginals and a station jackknife",
+            cal.extra["uncertainty"] = {"method": "envelope of the graph's marginals and a station jackknife (against its spread under the marginals)",
                                         "jackknife_inflation": jk.inflation, "stations": jk.stations,
                                         f"cov_{he_name}_model": J_model[:6, :6].tolist()}
         warnings += station_warnings(check_arm_readings(cg, sol), jk, he_name, {r["id"]: r for r in per_station})

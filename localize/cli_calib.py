@@ -105,7 +105,7 @@ def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pa
     if "uncertainty" in cal.extra:
         u = cal.extra["uncertainty"]
         console.print(f"sigmas: the graph's marginals, widened up to {u['jackknife_inflation'] ** 0.5:.2f} x "
-                      f"where a jackknife over the {u['stations']} stations spreads wider", soft_wrap=True)
+                      f"where a jackknife over the {u['stations']} stations spreads wider than they predict", soft_wrap=True)
     if "board_scale" in cal.extra:
         console.print(f"board scale {cal.extra['board_scale']:.5f} +- {cal.extra['board_scale_sigma']:.5f}")
     if "depth_sigma" in cal.extra:

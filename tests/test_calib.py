@@ -527,6 +527,34 @@ def test_linearised_jackknife_matches_solves_without_each_station():
     assert np.allclose(sd_lin, sd_true, rtol=0.05), (sd_lin, sd_true)
 
 
+def test_jackknife_null_matches_its_spread_when_the_model_holds():
+    """Data drawn from the graph's own noise model (corner noise, flange noise at its prior): the
+    jackknife's whitened eigenvalues, averaged over seeds, are what the null simulation predicts,
+    and their largest is far above 1, which the raw envelope took for a model that failed."""
+    from ugrt.calib.jackknife import station_jackknife
+    cfg = GraphConfig(refine_intrinsics=False, estimate_board_scale=False)
+    keys = [K.T_FLANGE_CAM, K.T_BASE_BOARD]
+    seen, null, d2 = [], [], []
+    for seed in range(24):
+        t, X, W, obs = _world("eye-in-hand", 12, 100 + seed, 0.2)
+        obs = _with_flange_noise(obs, np.random.default_rng(200 + seed))
+        cg = build_calibration_graph(obs, KP, t, "eye-in-hand", cfg)
+        sol = cg.optimize()
+        jk = station_jackknife(sol.graph, sol.values, {sid: [i] for sid, i in cg.reprojection.items()}, keys)
+        L = np.linalg.cholesky(jk.cov_model)
+        M = np.linalg.solve(L, np.linalg.solve(L, jk.cov_jackknife).T)
+        seen.append(np.linalg.eigvalsh(0.5 * (M + M.T)))
+        null.append(jk.null_eigenvalues)
+        xi = _tangent_error(sol.pose(K.T_FLANGE_CAM), X)
+        d2.append(xi @ np.linalg.solve(jk.cov[:6, :6], xi))
+    seen, null = np.mean(seen, axis=0), np.mean(null, axis=0)
+    assert seen[-1] > 1.5 and null[-1] > 1.5
+    assert 0.75 < seen[-1] / null[-1] < 1.33 and 0.8 < seen.sum() / null.sum() < 1.25, (seen, null)
+    # the reported ellipsoid: chi2(6)'s mean is 6 (+-0.7 over 24 seeds); the model alone gives 6.0
+    # here, the envelope measured against 1 gave 4.2 (its ellipsoid too large), against its null 5.2
+    assert 4.6 < np.mean(d2) < 7.5
+
+
 def test_envelope_contains_both_covariances():
     from ugrt.calib.jackknife import envelope
     rng = np.random.default_rng(1)
@@ -537,6 +565,18 @@ def test_envelope_contains_both_covariances():
     assert infl > 1.0
     C_same, infl_same = envelope(Cm, 0.5 * Cm)   # a jackknife inside the model changes nothing
     assert np.allclose(C_same, Cm) and infl_same == 1.0
+    # measured against its null: a jackknife spread as the null predicts changes nothing, one
+    # 4 x as wide widens the model 4 x; directions the stations cannot spread (null 0) are kept
+    null = np.array([0.0, 0.3, 0.5, 0.9, 1.4, 2.6])
+    L = np.linalg.cholesky(Cm)
+    V = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    Cj = L @ V @ np.diag(null) @ V.T @ L.T
+    C1, infl1 = envelope(Cm, Cj, null)
+    assert np.allclose(C1, Cm) and abs(infl1 - 1.0) < 1e-9
+    C4, infl4 = envelope(Cm, 4 * Cj, null)
+    assert abs(infl4 - 4.0) < 1e-9
+    w = np.linalg.eigvalsh(np.linalg.solve(L, np.linalg.solve(L, C4).T))
+    assert np.allclose(np.sort(w), [1, 4, 4, 4, 4, 4])
 
 
 def test_reported_covariance_is_the_envelope(eih_session):
