@@ -38,7 +38,7 @@ class JackknifeResult:
     cov_model: np.ndarray      # the graph's linearised covariance of the requested keys
     cov_jackknife: np.ndarray
     cov: np.ndarray            # the envelope of the two
-    inflation: float           # largest variance ratio jackknife / model (1: the model held)
+    inflation: float           # largest variance ratio jackknife / model, against its null (1: the model held)
     stations: int
     shifts: dict[int, np.ndarray]   # station id -> how the keys' tangents move without that station
     null_eigenvalues: np.ndarray | None = None   # the jackknife's whitened eigenvalues when the model holds
@@ -63,8 +63,8 @@ def envelope(cov_model: np.ndarray, cov_other: np.ndarray, null_eigenvalues: np.
     `null_eigenvalues`: what the whitened eigenvalues of `cov_other` are on average, in ascending
     order, when the model holds (`null_jackknife_eigenvalues`); each eigenvalue is then measured
     against its own, not against 1. A jackknife of 25 stations spreads its eigenvalues widely
-    when nothing is wrong (the largest of 6 averages ~2.5), and widening by that raw figure made
-    the ellipsoid 3 x larger than the truth's spread (100 % coverage where 95 % was asked).
+    when nothing is wrong (hand-eye and board: the largest of 12 averages ~3.4), and widening by
+    that raw figure tripled the variance along it (100 % coverage where 95 % was asked).
     Without them the envelope holds both ellipsoids.
     """
     L = np.linalg.cholesky(cov_model)
