@@ -19,7 +19,7 @@ every whitened direction where the jackknife's is larger than the jackknife of a
 the model holds would be. That null is simulated from the same linearisation (the stations'
 reduced information), so no threshold is tuned: a 25-station jackknife's largest whitened
 eigenvalue averages ~3.4 when nothing is wrong. Measured against 1, as before, the envelope
-held the truth in 100 % of 50 phantom runs (mean Mahalanobis^2 3.7 against chi2(6)'s 6);
+held the phantom's hand-eye in 100 % of 50 runs (mean Mahalanobis^2 3.7 against chi2(6)'s 6);
 against its null, in 98 % (5.1); the marginals alone in 98 % (5.4).
 """
 
@@ -87,7 +87,7 @@ def null_jackknife_eigenvalues(Hs: list[np.ndarray], H_shared: np.ndarray, idx: 
                                seed: int = 0) -> np.ndarray:
     """Mean whitened eigenvalues (ascending) of the station jackknife when the model holds.
 
-    Under the linearised model each station's reduced gradient at the truth is N(0, H_c) (its
+    Under the linearised model each station's reduced gradient at the true unknowns is N(0, H_c) (its
     whitened residuals are N(0, I)); the solution moves by H^-1 of their sum, which shifts each
     gradient by -H_c dx. Drawn `draws` times, the jackknife is computed exactly as on the data and
     whitened by the model's covariance of `idx`. Fixed seed: the same data give the same sigmas.
