@@ -83,14 +83,15 @@ def _sqrt_psd(H: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.maximum(w, 0.0))
 
 
-def null_jackknife_eigenvalues(Hs: list[np.ndarray], H_shared: np.ndarray, idx: np.ndarray, draws: int = 200,
-                               seed: int = 0) -> np.ndarray:
+def null_jackknife_eigenvalues(Hs: list[np.ndarray], H_shared: np.ndarray, idx: np.ndarray, loo: np.ndarray,
+                               draws: int = 200, seed: int = 0) -> np.ndarray:
     """Mean whitened eigenvalues (ascending) of the station jackknife when the model holds.
 
     Under the linearised model each station's reduced gradient at the true unknowns is N(0, H_c) (its
     whitened residuals are N(0, I)); the solution moves by H^-1 of their sum, which shifts each
     gradient by -H_c dx. Drawn `draws` times, the jackknife is computed exactly as on the data and
-    whitened by the model's covariance of `idx`. Fixed seed: the same data give the same sigmas.
+    whitened by the model's covariance of `idx`. `loo`: (H - H_c)^-1 of each station, (G, n, n).
+    Fixed seed: the same data give the same sigmas.
     """
     rng = np.random.default_rng(seed)
     H_all = H_shared + sum(Hs)
@@ -99,7 +100,7 @@ def null_jackknife_eigenvalues(Hs: list[np.ndarray], H_shared: np.ndarray, idx: 
     G, n = len(Hs), H_all.shape[0]
     Hc = np.array(Hs)                                                      # (G, n, n)
     roots = np.array([_sqrt_psd(H) for H in Hs])
-    loo = np.linalg.inv(H_all[None] - Hc)[:, idx, :]                       # (G, k, n)
+    loo = loo[:, idx, :]                                                   # (G, k, n)
     g = np.einsum("cij,dcj->dci", roots, rng.standard_normal((draws, G, n)))   # (draws, G, n)
     dx = (g.sum(axis=1) + rng.standard_normal((draws, n)) @ _sqrt_psd(H_shared).T) @ cov_all
     g = g - np.einsum("cij,dj->dci", Hc, dx)
@@ -174,7 +175,8 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
         sids.append(sid)
     H_all = H_shared + sum(Hs)
     try:
-        D = np.array([np.linalg.solve(H_all - H, g) for H, g in zip(Hs, gs)])
+        loo = np.linalg.inv(H_all[None] - np.array(Hs))   # each station's leave-out inverse
+        D = np.einsum("cij,cj->ci", loo, np.array(gs))
         cov_all = np.linalg.inv(H_all)
     except np.linalg.LinAlgError:
         return None   # some station alone observes an unknown: no jackknife to be had
@@ -184,6 +186,6 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     D = D - D.mean(axis=0)
     jack_all = (G - 1) / G * D.T @ D
     cov_model, cov_jack = cov_all[np.ix_(idx, idx)], jack_all[np.ix_(idx, idx)]
-    null = null_jackknife_eigenvalues(Hs, H_shared, idx)
+    null = null_jackknife_eigenvalues(Hs, H_shared, idx, loo)
     cov, inflation = envelope(cov_model, cov_jack, null)
     return JackknifeResult(cov_model, cov_jack, cov, inflation, G, shifts, null)

@@ -342,6 +342,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
         if K.BOARD_SCALE in [int(x) for x in sol.values.keys()]:
             cal.extra["board_scale"] = sol.scalar(K.BOARD_SCALE)
             cal.extra["board_scale_sigma"] = float(np.sqrt(sol.marginals.marginalCovariance(K.BOARD_SCALE)[0, 0]))
+        k_refined = refined_stream(intr, sol)
         if cg.depth:
             ds = sol.vector(K.DEPTH)
             cal.depth_scale, cal.depth_offset_m = float(ds[0]), float(ds[1])
@@ -352,17 +353,17 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
             flange = {o.station_id: (sol.pose(K.T_BASE_FLANGE(o.station_id)) if cfg.graph.refine_flange else o.T_base_flange)
                       for o in obs}
             # aligned depth shares the colour pixels: refined colour intrinsics are the depth's too
-            k_refined = refined_stream(intr, sol) if intrinsics.aligned else None
-            dobs = obs if k_refined is None else with_depth_intrinsics(obs, k_refined)
+            k_depth = k_refined if intrinsics.aligned else None
+            dobs = obs if k_depth is None else with_depth_intrinsics(obs, k_depth)
             fit = fit_depth(dobs, {i: camera_in_board(mount, X, W, F) for i, F in flange.items()})
             if fit is not None:
                 cal.depth_scale, cal.depth_offset_m = fit.scale, fit.offset_m
                 # The poses (and intrinsics) the fit held fixed are uncertain too: their covariance
                 # enters through the fit's sensitivity to them. The hand-eye's share is kept apart:
                 # in a scan it cancels (the depth was made to agree with that hand-eye), the rest does not.
-                Jd = fit_sensitivity(dobs, mount, X, W, flange, fit, intrinsics=k_refined)
+                Jd = fit_sensitivity(dobs, mount, X, W, flange, fit, intrinsics=k_depth)
                 S = J
-                if k_refined is not None:
+                if k_depth is not None:
                     # the model's joint covariance with the intrinsics, its pose block widened to the
                     # envelope (which contains the model's, so S stays positive definite)
                     S = sol.joint_covariance(keys + [K.INTRINSICS])
@@ -379,7 +380,6 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
                 for row in per_station:
                     if row["id"] in fit.per_station_rms_m:
                         row["depth_rms_m"] = fit.per_station_rms_m[row["id"]]
-        k_refined = refined_stream(intr, sol)
         cal.extra["intrinsics_refined"] = k_refined is not None
         if k_refined is not None:
             cal.intrinsics = CameraIntrinsics(k_refined, intrinsics.depth, intrinsics.T_color_depth, intrinsics.aligned)
