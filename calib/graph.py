@@ -16,7 +16,7 @@ Factors: one reprojection factor per image, one depth-plane factor per depth ima
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -26,6 +26,7 @@ from ..robot.errors import DegenerateError
 from . import keys as K
 from .arm_noise import FLANGE_SIGMA_M, FLANGE_SIGMA_RAD
 from .classical import ClassicalRun, best_classical, run_all_classical
+from .depth_fit import with_depth_intrinsics
 from .factors import FactorKeys, depth_factor, reprojection_factor
 from .observations import StationObservation
 
@@ -276,7 +277,8 @@ def depth_residuals_sigma(cg: CalibrationGraph, values: gtsam.Values) -> dict[in
 
 def build_calibration_graph(observations: list[StationObservation], intrinsics: StreamIntrinsics | np.ndarray,
                             board=None, mount: str = "eye-in-hand", config: GraphConfig | None = None,
-                            classical: dict[str, ClassicalRun] | None = None) -> CalibrationGraph:
+                            classical: dict[str, ClassicalRun] | None = None,
+                            depth_aligned: bool = False) -> CalibrationGraph:
     """The reprojection (+ depth) problem, initialised from the best classical method.
 
     `intrinsics` gives the pinhole [fx, fy, cx, cy] of the undistorted pixels in `observations`.
@@ -287,6 +289,8 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
     converges in a few iterations.
     `board` is accepted for symmetry with the pipeline (corner positions come with the observations);
     `classical` reuses classical runs already made on the same observations.
+    `depth_aligned`: the depth images share the colour pixels, so with depth factors and refined
+    intrinsics each noise solve re-casts the depth rays through the intrinsics it found.
     """
     cfg = config or GraphConfig()
     if mount not in ("eye-in-hand", "eye-to-hand"):
@@ -325,6 +329,9 @@ def build_calibration_graph(observations: list[StationObservation], intrinsics: 
             dscale *= max(_robust_sigma(d), 1e-3)
         if cfg.refine_flange and cfg.estimate_flange_noise:
             fscale *= _flange_variance_factor(cg, obs, cfg, pre, fscale)
+        if depth_aligned and cg.depth and cfg.refine_intrinsics and isinstance(intrinsics, StreamIntrinsics):
+            obs = with_depth_intrinsics(obs, replace(intrinsics, **dict(zip(("fx", "fy", "cx", "cy"),
+                                                                             map(float, pre.values.atVector(K.INTRINSICS))))))
         classical = cg.classical
         cg = new_graph()
         cg.classical = classical

@@ -263,7 +263,7 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
         gcfg, classical = cfg.graph, None
         if cfg.intrinsics_refinement == "auto":
             gcfg, classical = _choose_intrinsics_refinement(obs, intr, mount, cfg, warnings)
-        cg = build_calibration_graph(obs, intr, None, mount, gcfg, classical)
+        cg = build_calibration_graph(obs, intr, None, mount, gcfg, classical, depth_aligned=intrinsics.aligned)
         sol = cg.optimize(cfg.graph.max_iterations)
         if not sol.converged:
             raise NotConvergedError(f"the calibration graph did not converge in {sol.iterations} iterations "

@@ -154,10 +154,12 @@ def eth_session(tmp_path_factory):
     return root, world
 
 
-def test_depth_scale_follows_refined_intrinsics(tmp_path):
+@pytest.mark.parametrize("in_graph", [False, True])
+def test_depth_scale_follows_refined_intrinsics(tmp_path, in_graph):
     """Factory focal lengths 0.4 % off (fx up, fy down, as the `hard` phantom writes them): the
     graph refines them, and the depth pixels' rays must be rebuilt through the refined ones, or
-    the tilted boards read as a depth scale 0.13 % off (measured before the fix)."""
+    the tilted boards read as a depth scale 0.13 % off (measured before the fix), whether the
+    depth is fitted after the graph or is an unknown of it."""
     import dataclasses
 
     from ugrt.datasets.session import CameraIntrinsics, write_intrinsics
@@ -166,8 +168,11 @@ def test_depth_scale_follows_refined_intrinsics(tmp_path):
     c = read_session(root).intrinsics.color
     factory = dataclasses.replace(c, fx=c.fx * 1.004, fy=c.fy * 0.996)
     write_intrinsics(root, CameraIntrinsics(factory, factory))
-    cal = calibrate_session(read_session(root), "graph").calibration
+    cfg = CalibConfig()
+    cfg.graph.use_depth = in_graph
+    cal = calibrate_session(read_session(root), "graph", config=cfg).calibration
     assert cal.extra["intrinsics_refined"]
+    assert cal.extra["depth_method"].startswith("graph" if in_graph else "fit")
     sigma = cal.extra["depth_sigma"]["scale"]
     assert sigma < 5e-4
     assert abs(cal.depth_scale - 1.012) < 3 * sigma
