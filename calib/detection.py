@@ -30,6 +30,10 @@ class DetectionConfig:
     # Each corner refitted as a blurred saddle (calib/saddle.py): about half the error of the
     # detector's cornerSubPix on rendered views; off gives OpenCV's corners as they are.
     saddle_fit: bool = True
+    # A still arm's burst repeats its corners to a few hundredths of a pixel; a frame whose
+    # corners sit further than this from the others' (median over its corners) was taken while
+    # the arm or board moved, or belongs to another station.
+    max_burst_shift_px: float = 0.5
 
 
 @dataclass
@@ -43,6 +47,7 @@ class Detection:
     reason: str = ""
     image_size: tuple[int, int] = (0, 0)
     frames: int = 1          # colour frames merged into these corners
+    note: str = ""           # frames of the burst left out, and why
 
     @property
     def n(self) -> int:
@@ -136,15 +141,37 @@ def merge_frames(target: Target, frames: list[Detection], K: np.ndarray | None =
     ok = [d for d in frames if d.accepted]
     if len(ok) <= 1:
         return ok[0] if ok else frames[0]
-    ids = np.unique(np.concatenate([d.ids for d in ok]))
-    stack = np.full((len(ok), ids.size, 2), np.nan)
-    for k, d in enumerate(ok):
-        stack[k, np.searchsorted(ids, d.ids)] = d.corners_px
-    merged = np.nanmedian(stack, axis=0)
-    out = Detection(ok[0].station_id, ok[0].image, ids.astype(int), merged, image_size=ok[0].image_size, frames=len(ok))
+    ids, merged = _median_corners(ok)
+    # Each frame against the burst: a median over its corners, so one misplaced corner is not a moved frame.
+    shift = [float(np.median(np.linalg.norm(d.corners_px - merged[np.searchsorted(ids, d.ids)], axis=1))) for d in ok]
+    moved = [k for k, s in enumerate(shift) if s > cfg.max_burst_shift_px]
+    note = ""
+    if moved:
+        names = ", ".join(ok[k].image for k in moved)
+        why = (f"the arm or board moved during the burst, or a frame belongs to another station "
+               f"(corners {max(shift):.2f} px apart, a still burst repeats them to {cfg.max_burst_shift_px} px)")
+        if 2 * len(moved) >= len(ok):   # no majority of frames that agree: which view is the station's?
+            return Detection(ok[0].station_id, ok[0].image, frames=len(ok), reason=f"its frames disagree: {why}")
+        ok = [d for k, d in enumerate(ok) if k not in moved]
+        note = f"{names} left out: {why}"
+        if len(ok) == 1:
+            ok[0].note = note
+            return ok[0]
+        ids, merged = _median_corners(ok)
+    out = Detection(ok[0].station_id, ok[0].image, ids.astype(int), merged, image_size=ok[0].image_size,
+                    frames=len(ok), note=note)
     out.homography_rms_px = homography_rms(target.corners_board[ids], merged, K, dist)
     if not out.homography_rms_px <= cfg.max_homography_rms_px:
         out.reason = f"homography error {out.homography_rms_px:.2f} px over {cfg.max_homography_rms_px} px"
     else:
         out.accepted = True
     return out
+
+
+def _median_corners(frames: list[Detection]) -> tuple[np.ndarray, np.ndarray]:
+    """Every corner id any frame found, at its median over the frames that found it."""
+    ids = np.unique(np.concatenate([d.ids for d in frames]))
+    stack = np.full((len(frames), ids.size, 2), np.nan)
+    for k, d in enumerate(frames):
+        stack[k, np.searchsorted(ids, d.ids)] = d.corners_px
+    return ids, np.nanmedian(stack, axis=0)

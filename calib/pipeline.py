@@ -29,7 +29,7 @@ from .jackknife import station_jackknife
 from .observability import ObservabilityConfig, ObservabilityReport, require_observable
 from .observations import DepthSamples, StationObservation
 from .pixels import depth_rays, undistort_px
-from .result import Calibration
+from .result import DEPTH_OFFSET_RANGE_M, DEPTH_SCALE_RANGE, Calibration
 from .station_check import check_arm_readings, station_warnings
 from .targets import Target, make_target
 from .uncertainty import PoseSigmas, pose_param_names, pose_sigmas, strong_correlations
@@ -55,6 +55,7 @@ class CalibConfig:
     # a wrong mount or wrong intrinsics gives tens of pixels. Above max_rms_px no result is written.
     warn_rms_px: float = 1.0
     max_rms_px: float = 3.0
+    source: str = "session"               # or "pose pairs": what a bad fit's message blames
 
 
 @dataclass
@@ -140,6 +141,8 @@ def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings:
                 warnings.append(f"station {st.id} ({rel}): frame skipped, {d.reason}")
             frames.append(d)
         d = merge_frames(target, frames, intr.K, intr.coeffs, cfg.detection)
+        if d.note:
+            warnings.append(f"station {st.id}: {d.note}")
         if not d.accepted:
             warnings.append(f"station {st.id} ({d.image}): skipped, {d.reason}")
         dets.append(d)
@@ -148,6 +151,8 @@ def detect_session(session: Session, target: Target, cfg: CalibConfig, warnings:
 
 def build_observations(session: Session, target: Target, dets: list[Detection], intr: StreamIntrinsics,
                        cfg: CalibConfig, warnings: list[str]) -> list[StationObservation]:
+    from ..datasets.phantom_check import check_image_size
+
     by_id = {s.id: s for s in session.stations}
     model = MODELS.get(session.info.robot)   # None for an arm ugrt has no model of: isotropic prior
     obs = []
@@ -167,11 +172,17 @@ def build_observations(session: Session, target: Target, dets: list[Detection], 
             o.flange_cov6 = flange_prior_cov(model, st.joints_rad, st.T_base_flange, cfg)
         if st.depth and (cfg.use_depth or cfg.graph.use_depth):
             try:
-                o.depth = depth_samples(session.load_depth_m(st.depth), cam, T_cb, P, cfg, session.info.depth_units_m)
-                if o.depth is None:
-                    warnings.append(f"station {st.id}: no valid depth on the board in {st.depth}")
+                depth_m = session.load_depth_m(st.depth)
             except FormatError as e:
                 warnings.append(f"station {st.id}: depth skipped, {e}")
+                obs.append(o)
+                continue
+            # like the colour images: another size means another stream, and every ray would be wrong
+            di = cam.color if cam.aligned else cam.depth
+            check_image_size(depth_m, session.path(st.depth), (di.width, di.height), session.root / "camera" / "intrinsics.json")
+            o.depth = depth_samples(depth_m, cam, T_cb, P, cfg, session.info.depth_units_m)
+            if o.depth is None:
+                warnings.append(f"station {st.id}: no valid depth on the board in {st.depth}")
         obs.append(o)
     return obs
 
@@ -202,6 +213,8 @@ def calibrate_session(session: Session, method: str = "graph", mount: str | None
     intrinsics = CameraIntrinsics(intr_res.intrinsics, session.intrinsics.depth, session.intrinsics.T_color_depth,
                                   session.intrinsics.aligned)
     run = solve_observations(obs, intrinsics, mount, method, cfg, warnings)
+    _check_depth_units(run.calibration, session)
+    _check_board_scale(run.calibration, session, cfg.graph.board_scale_sigma)
     run.detections = dets
     for row in run.calibration.per_station:
         d = next(x for x in dets if x.station_id == row["id"])
@@ -405,8 +418,45 @@ def solve_observations(obs: list[StationObservation], intrinsics: CameraIntrinsi
     return run
 
 
-_RMS_CAUSES = ("a wrong --mount (eye-in-hand vs eye-to-hand), wrong camera intrinsics, or a calib/board.json "
-               "that does not match the printed board (squares, square_m, marker_m, dictionary)")
+def _check_board_scale(cal: Calibration, session: Session, prior_sigma: float, max_sigmas: float = 5.0) -> None:
+    """Prints are off by a fraction of a percent: a board seen at a scale far beyond its prior is
+    another board than calib/board.json describes (a typo in square_m, a print scaled to the page),
+    and the graph would absorb it in the scale and blame the camera's intrinsics."""
+    scale = cal.extra.get("board_scale")
+    if scale is None or abs(scale - 1.0) <= max_sigmas * prior_sigma:
+        return
+    b = session.board
+    raise FormatError(session.root / "calib" / "board.json", "square_m",
+                      f"the images show the board at {scale:.4f} x the size board.json gives (squares of "
+                      f"{scale * b.square_m * 1e3:.2f} mm, board.json says {b.square_m * 1e3:.2f} mm; expected within "
+                      f"{max_sigmas * prior_sigma * 100:.2g} %): measure the printed squares and markers and correct "
+                      "square_m and marker_m")
+
+
+def _check_depth_units(cal: Calibration, session: Session) -> None:
+    """A fitted depth scale far from 1 is no camera's error: the depth images are in other units
+    than session.json says (a D435i's 0.1 mm or 1 mm), or are another camera's."""
+    lo, hi = DEPTH_SCALE_RANGE
+    if not lo <= cal.depth_scale <= hi:
+        raise FormatError(session.root / "session.json", "depth_units_m",
+                          f"the board's depth pixels read {1 / cal.depth_scale:.4g} x the distance its corners give, "
+                          f"so the depth images are not in units of {session.info.depth_units_m:g} m "
+                          f"(a depth scale within {lo}-{hi} was expected)")
+    olo, ohi = DEPTH_OFFSET_RANGE_M
+    if not olo <= cal.depth_offset_m <= ohi:
+        raise FormatError(session.root / "session.json", "depth_units_m",
+                          f"the board's depth pixels are {-cal.depth_offset_m * 1e3:.0f} mm off the distance its "
+                          f"corners give (an offset within {olo * 1e3:.0f}..{ohi * 1e3:.0f} mm was expected): check "
+                          "depth_units_m and that the depth images are this camera's")
+
+
+_RMS_CAUSES = {
+    "session": "a wrong --mount (eye-in-hand vs eye-to-hand), wrong camera intrinsics, or a calib/board.json "
+               "that does not match the printed board (squares, square_m, marker_m, dictionary)",
+    "pose pairs": "a wrong --mount (eye-in-hand vs eye-to-hand), quaternions in w-first order (the file's order is "
+                  "x, y, z, qx, qy, qz, qw), or poses inverted (T_flange_base for T_base_flange, T_board_cam for "
+                  "T_cam_board)",
+}
 
 
 def _check_rms(rms: float, method: str, mount: str, rows: list[MethodRow], cfg: CalibConfig, warnings: list[str]) -> None:
@@ -419,11 +469,11 @@ def _check_rms(rms: float, method: str, mount: str, rows: list[MethodRow], cfg: 
         others = "; ".join(f"{r.method} {r.rms_px:.2f} px" for r in rows if r.method != method and np.isfinite(r.rms_px))
         raise DegenerateError(f"calibration refused: the {method} solution ({mount}) leaves a reprojection RMS of "
                               f"{rms:.2f} px, above the {cfg.max_rms_px:g} px limit (a good calibration gives "
-                              f"0.05-0.5 px). Likely causes: {_RMS_CAUSES}"
+                              f"0.05-0.5 px). Likely causes: {_RMS_CAUSES[cfg.source]}"
                               + (f". Other methods on the same stations: {others}" if others else ""))
     if rms > cfg.warn_rms_px:
         warnings.append(f"reprojection RMS {rms:.2f} px is high (a good calibration gives 0.05-0.5 px): check for "
-                        + _RMS_CAUSES)
+                        + _RMS_CAUSES[cfg.source])
 
 
 def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand",
@@ -436,6 +486,7 @@ def calibrate_pose_pairs(pairs, method: str = "graph", mount: str = "eye-in-hand
     cfg.graph.estimate_board_scale = False   # a pose carries no separate scale information
     cfg.graph.refine_intrinsics = False
     cfg.intrinsics_refinement = "config"
+    cfg.source = "pose pairs"
     fx, fy, cx, cy = VIRTUAL_K
     virt = StreamIntrinsics(int(2 * cx), int(2 * cy), fx, fy, cx, cy)
     run = solve_observations(observations_from_pairs(pairs), CameraIntrinsics(virt, virt), mount, method, cfg)

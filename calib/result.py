@@ -12,6 +12,10 @@ from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, get
 from ..datasets.session import CameraIntrinsics, now_iso
 
 CALIBRATION_SCHEMA = "ugrt.calibration/1"
+# A D435i's depth is within a few % of true; beyond these the depth images are in other units
+# than session.json says, or are not the colour camera's depth.
+DEPTH_SCALE_RANGE = (0.8, 1.2)
+DEPTH_OFFSET_RANGE_M = (-0.05, 0.05)
 
 
 @dataclass
@@ -106,8 +110,9 @@ def read_calibration(path: Path | str) -> Calibration:
         T_flange_cam=T_fc, cov_T_flange_cam=_cov(d.get("cov_T_flange_cam"), path, "cov_T_flange_cam"),
         T_base_board=None if d.get("T_base_board") is None else as_pose(d["T_base_board"], path, "T_base_board"),
         intrinsics=CameraIntrinsics.from_json(get(d, "intrinsics", path), path),
-        depth_scale=as_float(depth.get("scale", 1.0), path, "depth.scale", lo=0.8, hi=1.2),
-        depth_offset_m=as_float(depth.get("offset_m", 0.0), path, "depth.offset_m", lo=-0.05, hi=0.05),
+        depth_scale=as_float(depth.get("scale", 1.0), path, "depth.scale", lo=DEPTH_SCALE_RANGE[0], hi=DEPTH_SCALE_RANGE[1]),
+        depth_offset_m=as_float(depth.get("offset_m", 0.0), path, "depth.offset_m", lo=DEPTH_OFFSET_RANGE_M[0],
+                                  hi=DEPTH_OFFSET_RANGE_M[1]),
         T_base_cam=T_bc, cov_T_base_cam=_cov(d.get("cov_T_base_cam"), path, "cov_T_base_cam"),
         rms_px=float(res.get("rms_px", float("nan")) if res.get("rms_px") is not None else float("nan")),
         per_station=list(res.get("per_station", [])), stations_used=list(d.get("stations_used", [])),

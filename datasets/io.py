@@ -7,6 +7,7 @@ interrupted run never leaves a partial result behind.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -158,8 +159,27 @@ def _to_jsonable(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def _finite_or_null(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_null(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite_or_null(obj.tolist())
+    if isinstance(obj, np.floating):
+        return _finite_or_null(float(obj))
+    return obj
+
+
 def dumps(obj: Any, indent: int | None = 2) -> str:
-    return json.dumps(obj, indent=indent, default=_to_jsonable)
+    """Strict JSON: NaN and infinities (an unmeasured figure) are written as null, since Python's
+    bare NaN tokens break JavaScript's, Go's and Rust's parsers."""
+    try:
+        return json.dumps(obj, indent=indent, default=_to_jsonable, allow_nan=False)
+    except ValueError:   # rare: walk the object once to replace them
+        return json.dumps(_finite_or_null(obj), indent=indent, default=_to_jsonable, allow_nan=False)
 
 
 def atomic_write_json(path: Path | str, obj: Any, indent: int | None = 2) -> Path:

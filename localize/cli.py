@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
+import threading
 
 # Before numpy and Open3D load: their OpenMP / BLAS threads only ever see tiny products here
 # (N x 3 @ 3 x 3, 6-column Gram matrices), and on the shared 2-core machine their spinning made
@@ -19,7 +21,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from rich.markup import escape
 
-from ..robot.errors import UgrtError
+from ..robot.errors import STOP_SIGNALS, StopSignal, UgrtError
 from .cli_app import app, err_console
 
 # Each module adds its commands to `app` on import; a missing one only hides its commands.
@@ -38,7 +40,23 @@ def _os_message(e: OSError) -> str:
     return f"{where}: {reason}" if where else reason
 
 
+def _on_stop_signal(signum, frame) -> None:
+    raise StopSignal(signum)
+
+
 def main() -> None:
+    # SIGTERM / SIGHUP take Ctrl-C's path: `finally` blocks remove half-written temporaries (the
+    # default action would kill the process mid-write and leave them), and a move stops the arm.
+    in_main = threading.current_thread() is threading.main_thread()   # only there can Python take signals
+    previous = {sig: signal.signal(sig, _on_stop_signal) for sig in STOP_SIGNALS} if in_main else {}
+    try:
+        _main()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _main() -> None:
     try:
         app()
     except (UgrtError, OSError) as e:
@@ -46,6 +64,9 @@ def main() -> None:
         # the message is plain text: "[qx, qy, qz, qw]" in it is not Rich markup
         err_console.print(f"[bold red]error:[/] {escape(text)}", highlight=False, soft_wrap=True)
         sys.exit(2)
+    except StopSignal as e:
+        err_console.print(f"[bold red]terminated[/] ({e.args[0]})")
+        sys.exit(128 + e.signum)
     except KeyboardInterrupt:
         err_console.print("[bold red]interrupted[/]")
         sys.exit(130)

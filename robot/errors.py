@@ -1,5 +1,9 @@
 """The error family the command line turns into a clear message and a non-zero exit."""
 
+import signal
+
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
 
 class UgrtError(Exception):
     """A refusal the user must act on: bad input, degenerate data, a failed gate."""
@@ -15,3 +19,12 @@ class NotConvergedError(UgrtError):
 
 class SafetyError(UgrtError):
     """A plan or motion failed a safety gate; nothing was (or will be) moved."""
+
+
+class StopSignal(KeyboardInterrupt):
+    """SIGTERM / SIGHUP: handled like Ctrl-C, so `finally` blocks run (temporary outputs removed,
+    drivers stop the arm on KeyboardInterrupt)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum

@@ -23,20 +23,11 @@ from typing import Callable
 import numpy as np
 
 from .arm import Arm, ArmError
-from .errors import SafetyError, UgrtError
+from .errors import STOP_SIGNALS, SafetyError, StopSignal, UgrtError
 from .kinematics import arm_model, fk
 from .plan import Plan
 from .safety import SafetyGates, check_plan
 
-STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
-
-
-class StopSignal(KeyboardInterrupt):
-    """SIGTERM / SIGHUP during a move: handled like Ctrl-C (drivers stop the arm on KeyboardInterrupt)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
 
 START_TOLERANCE_RAD = np.radians(1.0)
 

@@ -27,6 +27,7 @@ from ugrt.calib.result import read_calibration
 from ugrt.calib.synthetic import camera_poses_around, project, render_view, write_synthetic_session
 from ugrt.calib.targets import make_target
 from ugrt.calib.uncertainty import ellipsoid_mahalanobis2
+from ugrt.datasets.io import FormatError
 from ugrt.datasets.session import BoardSpec, read_session
 from ugrt.robot.errors import DegenerateError, UgrtError
 from ugrt.robot.transforms import T_to_quat_xyzw, inv_T, make_T, pose_error, rot_x, rot_z
@@ -238,6 +239,38 @@ def test_bad_images_skipped_with_warning_then_refused(eih_session, tmp_path):
         (root / "calib" / f"{i:03d}_color.png").unlink()
     with pytest.raises(DegenerateError, match="only 5 of 12 stations"):
         calibrate_session(read_session(root))
+
+
+@pytest.mark.parametrize("damage", ["depth_units", "depth_size", "square_m"])
+def test_session_that_contradicts_its_files_is_refused(eih_session, tmp_path, damage):
+    """What the graph could absorb silently is refused with the file and field to fix: depth in
+    other units than session.json says (scale 0.1), depth images of another size than the
+    intrinsics, and a board.json whose squares are 20 % off the print (scale 1.2, blamed on the
+    camera's intrinsics before)."""
+    import json
+    import shutil
+    src, _ = eih_session
+    root = tmp_path / "session"
+    shutil.copytree(src, root)
+    if damage == "depth_units":
+        info = json.loads((root / "session.json").read_text())
+        info["depth_units_m"] *= 10
+        (root / "session.json").write_text(json.dumps(info))
+        where = "session.json: field 'depth_units_m'"
+    elif damage == "depth_size":
+        for f in (root / "calib").glob("*_depth.png"):
+            d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(f), cv2.resize(d, (d.shape[1] // 2, d.shape[0] // 2), interpolation=cv2.INTER_NEAREST))
+        where = "_depth.png"
+    else:
+        board = json.loads((root / "calib" / "board.json").read_text())
+        board["square_m"] /= 1.2
+        board["marker_m"] /= 1.2
+        (root / "calib" / "board.json").write_text(json.dumps(board))
+        where = "board.json: field 'square_m'"
+    with pytest.raises(FormatError) as e:
+        calibrate_session(read_session(root), "graph")
+    assert where in str(e.value)
 
 
 # ---- detection and intrinsics ---------------------------------------------------------
@@ -615,6 +648,25 @@ def test_burst_keeps_every_corner_found_at_its_median():
     assert m.homography_rms_px < 0.05
     assert merge_frames(t, frames[:1] + frames[3:], KM, np.zeros(5)) is frames[0]   # one good frame: itself
     assert not merge_frames(t, frames[3:], KM, np.zeros(5)).accepted
+
+
+def test_burst_frame_of_another_view_is_left_out_or_refused():
+    """A frame taken while the arm moved (or of another station) fits a plane on its own, and a
+    merge with it would too (0.7 px, under the 1 px gate): it is left out when the other frames
+    agree, and the station is refused when no majority of frames does."""
+    from ugrt.calib.detection import Detection, merge_frames
+    t = make_target(BoardSpec())
+    uv = project(KM, make_T(rot_x(np.pi + 0.3), [-0.13, -0.08, 0.5]), t.corners_board)
+    uv_moved = project(KM, make_T(rot_x(np.pi + 0.31), [-0.128, -0.08, 0.5]), t.corners_board)
+    ids = np.arange(40)
+    good = [Detection(3, f"f{k}.png", ids, uv[ids] + 0.01 * k, accepted=True) for k in range(2)]
+    moved = Detection(3, "f9.png", ids, uv_moved[ids], accepted=True)
+    m = merge_frames(t, good + [moved], KM, np.zeros(5))
+    assert m.accepted and m.frames == 2 and "f9.png left out" in m.note
+    assert np.abs(m.corners_px - uv[ids]).max() < 0.02
+    two = merge_frames(t, good[:1] + [moved], KM, np.zeros(5))
+    assert not two.accepted and "frames disagree" in two.reason
+    assert merge_frames(t, good, KM, np.zeros(5)).note == ""
 
 
 # ---- stations that stand out ----------------------------------------------------------------

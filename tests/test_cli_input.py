@@ -105,6 +105,67 @@ def test_failed_write_leaves_no_temporary(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_sigterm_mid_write_leaves_no_temporary(tmp_path, monkeypatch):
+    """SIGTERM (a scheduler, systemd, `kill`) takes Ctrl-C's path through the entry point: the
+    outputs' temporaries are removed, the exit code says which signal, and the handler is the
+    caller's again afterwards. By default the process died mid-write and left them."""
+    import signal
+
+    from ugrt.datasets.io import atomic_write_all
+    from ugrt.localize import cli
+
+    def killed(p: Path) -> None:
+        p.write_text("half")
+        os.kill(os.getpid(), signal.SIGTERM)
+        p.write_text("never")
+
+    def app() -> None:
+        atomic_write_all([(tmp_path / "cal.json", lambda p: p.write_text("{}")), (tmp_path / "cal.yaml", killed)])
+
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(cli, "app", app)
+    with pytest.raises(SystemExit) as e:
+        cli.main()
+    assert e.value.code == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_json_outputs_are_strict_json(pairs_file, monkeypatch, capsys, tmp_path):
+    """An unmeasured figure (NaN) is written as null: bare NaN tokens break strict parsers
+    (JavaScript, Go, serde). A classical method's calibration.json has such figures."""
+    from ugrt.calib.result import read_calibration
+
+    def strict(text: str):
+        def refuse(token):
+            raise ValueError(f"not strict JSON: {token}")
+        return json.loads(text, parse_constant=refuse)
+
+    atomic_write_json(tmp_path / "x.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": np.array([np.nan, 2.0]),
+                                            "d": np.float64("nan"), "e": {"f": [[-np.inf]]}})
+    assert strict((tmp_path / "x.json").read_text()) == {"a": None, "b": [1.0, None], "c": [None, 2.0], "d": None,
+                                                         "e": {"f": [[None]]}}
+    code, out = _ugrt(monkeypatch, capsys, "calib", "solve", pairs_file, "--method", "tsai", "-o", tmp_path / "t.json")
+    assert code == 0, out
+    strict((tmp_path / "t.json").read_text())
+    assert read_calibration(tmp_path / "t.json").method == "tsai"
+
+
+def test_pose_pairs_that_fit_badly_are_blamed_on_the_pose_file(monkeypatch, capsys, tmp_path):
+    """Quaternions w-first, or a pose file holding the inverse transforms: the refusal names what
+    a pose file can get wrong, not the board.json and intrinsics such a file does not have."""
+    rows = []
+    for r in _pairs():
+        T = np.array(r["T_base_flange"])
+        rows.append({"T_base_flange": inv_T(T).tolist(), "T_cam_board": r["T_cam_board"]})
+    p = tmp_path / "inverted.json"
+    p.write_text(json.dumps({"mount": "eye-in-hand", "pairs": rows}))
+    code, out = _ugrt(monkeypatch, capsys, "calib", "solve", p, "-o", tmp_path / "cal.json")
+    _refused(code, out, "T_flange_base for T_base_flange")
+    assert "w-first" in out and "board.json" not in out
+    assert not (tmp_path / "cal.json").exists()
+
+
 def test_calib_solve_side_files_appear_together_and_keep_their_name(pairs_file, monkeypatch, capsys, tmp_path):
     code, out = _ugrt(monkeypatch, capsys, "calib", "solve", pairs_file, "-o", tmp_path / "cal.json")
     assert code == 0, out
