@@ -21,6 +21,7 @@ from ..robot.ik_numeric import solve_ik
 from ..robot.kinematics import RM65_6F, ArmModel, fk
 from ..robot.transforms import inv_T, make_T, rot_x, rot_z
 from .arm_noise import flange_prior_cov
+from .observability import ObservabilityConfig
 from .station_info import greedy_d_optimal, hand_eye_cov, hand_eye_logdet, station_information, weak_prior
 from .synthetic import camera_poses_around
 from .targets import Target
@@ -123,9 +124,20 @@ def plan_stations(target: Target, k_pinhole: np.ndarray, image_size: tuple[int, 
                                          flange_prior_cov(model, sol.q, F_q)))
     n = min(cfg.n_stations, len(cands))
     plan = Plan([], np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), np.full(3, np.nan), len(cands))
-    if n < 3:
-        plan.notes.append(f"only {len(cands)} reachable candidates with the board in view: move the board closer to the arm")
+    # the solve refuses fewer stations than this: a smaller plan could not be calibrated from
+    need = ObservabilityConfig.min_stations
+    more = ("try more candidate views (--candidates), another camera distance (--distance) or a board "
+            "position the arm reaches better (--board)")
+    if len(cands) < need:
+        plan.notes.append(f"only {len(cands)} of {cfg.n_candidates} candidate views are reachable with the board in view, "
+                          f"and a calibration needs at least {need} stations: {more}")
         return plan
+    if n < need:
+        plan.notes.append(f"{cfg.n_stations} stations asked for, and a calibration needs at least {need}: ask for more (--n)")
+        return plan
+    if n < cfg.n_stations:   # a usable plan, but not the one asked for: say so rather than hand back fewer
+        plan.notes.append(f"only {n} of the {cfg.n_stations} stations asked for: {len(cands)} of {cfg.n_candidates} "
+                          f"candidate views are reachable with the board in view; {more}")
     prior = weak_prior()
     chosen = greedy_d_optimal(infos, n, prior)
     info = prior + sum(infos[i] for i in chosen)

@@ -6,7 +6,7 @@ Accepted forms (each pose a 4x4 row-major nested list, or `[x, y, z, qx, qy, qz,
   CSV          a header and one row per station, either
                bf_x,bf_y,bf_z,bf_qx,bf_qy,bf_qz,bf_qw,cb_x,...,cb_qw       (14 columns) or
                bf_00..bf_33,cb_00..cb_33                                   (32 columns)
-               an optional leading `id` column.
+               an optional leading `id` column; UTF-8, with or without Excel's byte-order mark.
 For the graph each measured board pose becomes the image of a virtual 3 x 3 grid through a
 virtual pinhole, so the pose's depth is weighted less than its bearing, as an image would.
 """
@@ -14,6 +14,7 @@ virtual pinhole, so the pose's depth is weighted less than its bearing, as an im
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from ..datasets.io import FormatError, as_pose, read_json
 from ..datasets.session import MOUNTS
-from ..robot.transforms import quat_xyzw_to_T
+from ..robot.transforms import inv_T, quat_xyzw_to_T
 from .observations import StationObservation
 
 VIRTUAL_K = np.array([600.0, 600.0, 320.0, 240.0])   # [fx, fy, cx, cy]
@@ -49,14 +50,17 @@ def _pose(value, path: Path, field: str) -> np.ndarray:
         q = a[3:]
         if abs(np.linalg.norm(q) - 1.0) > 1e-3:
             raise FormatError(path, field, f"quaternion [qx, qy, qz, qw] must have unit norm, got {np.linalg.norm(q):.4f}")
-        return quat_xyzw_to_T(q / np.linalg.norm(q), a[:3])
+        # through as_pose for its translation check: millimetres must not pass here either
+        return as_pose(quat_xyzw_to_T(q / np.linalg.norm(q), a[:3]).tolist(), path, field)
     if a.ndim == 1:
         raise FormatError(path, field, f"{expected}, got {a.size} numbers")
     return as_pose(a.tolist(), path, field)
 
 
 def _station_id(value, path: Path, field: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+    # NaN and infinity first: int() of them raises (JSON NaN / Infinity, CSV nan / inf all parse)
+    if (isinstance(value, bool) or not isinstance(value, (int, float))
+            or (isinstance(value, float) and not math.isfinite(value)) or value != int(value)):
         raise FormatError(path, field, f"expected a whole number, got {value!r}")
     return int(value)
 
@@ -84,8 +88,8 @@ def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
     if suffix in (".yaml", ".yml"):
         import yaml
         try:
-            d = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as e:
+            d = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (yaml.YAMLError, UnicodeDecodeError) as e:   # a binary file is not YAML either
             raise FormatError(path, None, f"not valid YAML: {e}") from None
     elif suffix == ".json":
         d = read_json(path)
@@ -107,13 +111,17 @@ def read_pose_pairs(path: Path | str) -> tuple[list[PosePair], str | None]:
         if not isinstance(r, dict) or "T_base_flange" not in r or "T_cam_board" not in r:
             raise FormatError(path, f"pairs[{i}]", "expected an object with T_base_flange and T_cam_board")
         pairs.append(PosePair(_station_id(r.get("id", i), path, f"pairs[{i}].id"), _pose(r["T_base_flange"], path, f"pairs[{i}].T_base_flange"),
-                              _pose(r["T_cam_board"], path, f"pairs[{i}].T_cam_board")))
+                              _board_pose(r["T_cam_board"], path, f"pairs[{i}].T_cam_board")))
     return _check_pairs(pairs, path), mount
 
 
 def _read_csv(path: Path) -> list[PosePair]:
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    try:
+        # utf-8-sig: Excel's "CSV UTF-8" starts with a byte-order mark, which would glue onto "id"
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            rows = list(csv.reader(f))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise FormatError(path, None, f"not a valid CSV text file: {e}") from None
     if len(rows) < 2:
         raise FormatError(path, None, "expected a header line and one line per station")
     header = [h.strip() for h in rows[0]]
@@ -122,7 +130,10 @@ def _read_csv(path: Path) -> list[PosePair]:
     q7 = [f"{p}_{c}" for p in ("bf", "cb") for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
     m16 = [f"{p}_{i}{j}" for p in ("bf", "cb") for i in range(4) for j in range(4)]
     if cols not in (q7, m16):
-        raise FormatError(path, "header", f"expected columns {','.join(q7)} or bf_00..bf_33,cb_00..cb_33 (optional leading id)")
+        found = ",".join(header)
+        found = found if len(found) <= 200 else found[:200] + "..."   # a wrong file's first line can be long
+        raise FormatError(path, "header", f"expected columns {','.join(q7)} or bf_00..bf_33,cb_00..cb_33 "
+                                          f"(optional leading id), got {found!r}")
     pairs = []
     for n, r in enumerate(rows[1:], start=2):
         if not r or all(not c.strip() for c in r):
@@ -133,25 +144,56 @@ def _read_csv(path: Path) -> list[PosePair]:
             raise FormatError(path, f"line {n}", "expected numbers only") from None
         if vals.size != len(header):
             raise FormatError(path, f"line {n}", f"expected {len(header)} values, got {vals.size}")
-        sid = _station_id(vals[0], path, f"line {n} id") if has_id else n - 2
+        sid = _station_id(float(vals[0]), path, f"line {n} id") if has_id else n - 2   # float: a plain repr in the message
         v = vals[1:] if has_id else vals
         if len(cols) == 14:
-            A, B = _pose(v[:7], path, f"line {n} bf"), _pose(v[7:], path, f"line {n} cb")
+            A, B = _pose(v[:7], path, f"line {n} bf"), _board_pose(v[7:], path, f"line {n} cb")
         else:
-            A, B = _pose(v[:16].reshape(4, 4).tolist(), path, f"line {n} bf"), _pose(v[16:].reshape(4, 4).tolist(), path, f"line {n} cb")
+            A, B = _pose(v[:16].reshape(4, 4).tolist(), path, f"line {n} bf"), _board_pose(v[16:].reshape(4, 4).tolist(), path, f"line {n} cb")
         pairs.append(PosePair(sid, A, B))
     return pairs
 
 
-def observations_from_pairs(pairs: list[PosePair]) -> list[StationObservation]:
+def _virtual_grid() -> np.ndarray:
     g = np.linspace(-VIRTUAL_GRID_M / 2, VIRTUAL_GRID_M / 2, 3)
     gx, gy = np.meshgrid(g, g)
-    P = np.stack([gx.ravel(), gy.ravel(), np.zeros(9)], axis=1)
+    return np.stack([gx.ravel(), gy.ravel(), np.zeros(9)], axis=1)
+
+
+def _grid_in_cam(T_cam_board: np.ndarray) -> np.ndarray:
+    return _virtual_grid() @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]
+
+
+def _behind_camera(T_cam_board: np.ndarray) -> str | None:
+    """Why the virtual grid cannot be imaged through this pose, or None when it can."""
+    if np.all(_grid_in_cam(T_cam_board)[:, 2] > 0):
+        return None
+    why = "the board is behind the camera (z <= 0)"
+    if np.all(_grid_in_cam(inv_T(T_cam_board))[:, 2] > 0):
+        # the inverse is in front: the usual mix-up of a detector that reports camera-in-board
+        why += ("; its inverse puts the board in front: the file may hold T_board_cam where "
+                "T_cam_board (board in camera coordinates) is due")
+    return why
+
+
+def _board_pose(value, path: Path, field: str) -> np.ndarray:
+    """A T_cam_board, checked as it is read so that a bad one is named by file and field."""
+    T = _pose(value, path, field)
+    why = _behind_camera(T)
+    if why:
+        raise FormatError(path, field, why)
+    return T
+
+
+def observations_from_pairs(pairs: list[PosePair]) -> list[StationObservation]:
+    P = _virtual_grid()
     obs = []
     for p in pairs:
-        q = P @ p.T_cam_board[:3, :3].T + p.T_cam_board[:3, 3]
-        if np.any(q[:, 2] <= 0):
-            raise FormatError("pose pairs", f"station {p.id}.T_cam_board", "the board is behind the camera (z <= 0)")
+        # pairs read from a file were checked there, with its name; these came from code
+        why = _behind_camera(p.T_cam_board)
+        if why:
+            raise FormatError("pose pairs", f"station {p.id}.T_cam_board", why)
+        q = _grid_in_cam(p.T_cam_board)
         uv = q[:, :2] / q[:, 2:3] * VIRTUAL_K[:2] + VIRTUAL_K[2:]
         obs.append(StationObservation(p.id, p.T_base_flange, p.T_cam_board, np.arange(9), P, uv, 0.0))
     return obs

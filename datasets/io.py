@@ -204,8 +204,12 @@ def read_jsonl(path: Path | str) -> list[Any]:
     path = Path(path)
     if not path.is_file():
         raise FormatError(path, None, "file not found")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise FormatError(path, None, f"not valid JSON lines ({e})") from None
     rows = []
-    for i, line in enumerate(path.read_text().splitlines(), start=1):
+    for i, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
             continue
         try:

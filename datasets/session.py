@@ -8,6 +8,7 @@ pipeline can never reach the sibling `truth/` folder.
 from __future__ import annotations
 
 import datetime as _dt
+import difflib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,6 +108,12 @@ def _as_bool(value: Any, path: Path, field_name: str) -> bool:
     return value
 
 
+def aruco_dictionary_names() -> list[str]:
+    """cv2.aruco's predefined dictionaries: the DICT_* constants. Other attributes (the class
+    `Dictionary`, functions) pass `hasattr` but are no argument for getPredefinedDictionary."""
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int))
+
+
 @dataclass
 class BoardSpec:
     type: str = "charuco"  # "charuco" or "chessboard"
@@ -138,9 +145,14 @@ class BoardSpec:
         marker = as_float(d.get("marker_m", 0.7 * square), path, "marker_m", lo=1e-3, hi=0.5, hint=mm)
         if kind == "charuco" and marker >= square:
             raise FormatError(path, "marker_m", f"marker ({marker} m) must be smaller than the square ({square} m)")
-        dictionary = str(d.get("dictionary", "DICT_5X5_100"))
-        if kind == "charuco" and not hasattr(cv2.aruco, dictionary):
-            raise FormatError(path, "dictionary", f"unknown ArUco dictionary {dictionary!r}")
+        dictionary = d.get("dictionary", "DICT_5X5_100")
+        names = aruco_dictionary_names()
+        if kind == "charuco" and dictionary not in names:
+            close = difflib.get_close_matches(str(dictionary), names, 1)
+            raise FormatError(path, "dictionary", "expected the name of a predefined ArUco dictionary (cv2.aruco.DICT_*, "
+                                                  f"such as 'DICT_5X5_100' or 'DICT_APRILTAG_36h11'), got {dictionary!r}"
+                                                  + (f"; did you mean {close[0]!r}?" if close else ""))
+        dictionary = str(dictionary)
         if kind == "charuco":
             # a ChArUco board puts a marker in every other square: the dictionary must hold that many
             n_dict = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)).bytesList.shape[0]
@@ -288,6 +300,15 @@ def resolve_inside(root: Path, rel: str, source: Path, field_name: str) -> Path:
     return p
 
 
+def _image_path(value: Any, root: Path, source: Path, field_name: str) -> str:
+    """An image path of a jsonl row: a non-empty string that stays inside the session."""
+    if not isinstance(value, str) or not value:
+        got = "an empty string" if value == "" else repr(value)
+        raise FormatError(source, field_name, f"expected an image path (a string), got {got}")
+    resolve_inside(root, value, source, field_name)
+    return value
+
+
 # ---- images ----------------------------------------------------------------------------
 
 def read_color(path: Path) -> np.ndarray:
@@ -329,12 +350,20 @@ def write_depth_png(path: Path, depth_m: np.ndarray, depth_units_m: float) -> Pa
 
 # ---- reading ---------------------------------------------------------------------------
 
+def _jsonl_line(path: Path, index: int) -> int:
+    """The line number of the `index`-th row read_jsonl returned: it skips blank lines."""
+    return [n for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()][index]
+
+
 def _read_pose_list(rows: list[Any], path: Path, kind: str,
                     robot: str | None = None) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
     out, seen = [], set()
     for i, r in enumerate(rows):
         pre = f"{kind}[{i}]."
-        sid = int(as_float(get(r, "id", path, pre), path, pre + "id"))
+        v = as_float(get(r, "id", path, pre), path, pre + "id")   # refuses NaN, infinity, strings, booleans
+        if v != round(v):   # int() would truncate 3.7 to 3: another station's id, or a silent duplicate
+            raise FormatError(path, pre + "id", f"line {_jsonl_line(path, i)}: expected a whole number, got {v}")
+        sid = int(v)
         if sid in seen:
             raise FormatError(path, pre + "id", f"duplicate id {sid}")
         seen.add(sid)
@@ -380,8 +409,8 @@ def read_session(root: Path | str) -> Session:
             for c in colors:
                 resolve_inside(root, c, sp, f"stations[{sid}].color")
             depth = r.get("depth")
-            if depth:
-                resolve_inside(root, depth, sp, f"stations[{sid}].depth")
+            if depth is not None:   # optional; when given, a path like the colour's
+                _image_path(depth, root, sp, f"stations[{sid}].depth")
             s.stations.append(Station(sid, q, T, colors[0], depth, tuple(colors[1:])))
         if s.board is None:
             raise FormatError(bp, None, "calib/stations.jsonl is present but calib/board.json is missing")
@@ -395,9 +424,9 @@ def read_session(root: Path | str) -> Session:
             frames = []
             for k, f in enumerate(frames_raw):
                 pre = f"views[{vid}].frames[{k}]."
-                c, d = str(get(f, "color", vp, pre)), str(get(f, "depth", vp, pre))
-                resolve_inside(root, c, vp, pre + "color")
-                resolve_inside(root, d, vp, pre + "depth")
+                # no str(): it would turn 5 or a list into a file name that is then "not found"
+                c = _image_path(get(f, "color", vp, pre), root, vp, pre + "color")
+                d = _image_path(get(f, "depth", vp, pre), root, vp, pre + "depth")
                 frames.append(ScanFrame(c, d, as_float(f.get("t", 0.0), vp, pre + "t",
                                                         hint=" (seconds)")))
             s.views.append(ScanView(vid, q, T, frames))

@@ -24,9 +24,18 @@ def _station_ids(text: str) -> set[int]:
         raise FormatError("--exclude", None, f"expected station ids separated by commas, got {text!r}") from None
 
 
+def _output_file(out: Path) -> Path:
+    # `-o ""` (which Path reads as ".") or `-o /` names a folder: refused before any work, and
+    # before Path.with_suffix raises "has an empty name"
+    if out.name in ("", ".", ".."):
+        raise FormatError("--out", None, f"expected a file name, got {str(out)!r}")
+    return out
+
+
 def side_files(out: Path) -> tuple[Path, Path]:
     """The ROS YAML and the residual plot beside calibration.json: only the last suffix is
     replaced, so `-o cal.tsai.json` gives cal.tsai.yaml and does not overwrite cal.json's cal.yaml."""
+    _output_file(out)
     yaml_out, png_out = out.with_suffix(".yaml"), out.with_name(f"{out.with_suffix('').name}_residuals.png")
     if out in (yaml_out, png_out):
         raise FormatError("--out", None, f"expected a .json file name, got {str(out)!r} (its YAML and PNG go beside it)")
@@ -139,7 +148,9 @@ def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="
     except (ValueError, AssertionError):
         raise FormatError("--board", None, f"expected x,y,z in metres (finite numbers), got {board_xyz!r}") from None
     # bad ranges are refused here: the planner would return an empty plan (or a NaN pose) instead
-    count_option("--n", n, 1)
+    count_option("--n", n, 1)   # below the solve's minimum the planner says so, with what to change
+    count_option("--seed", seed, 0)   # numpy's generators take no negative seed
+    _output_file(out)
     if candidates < n:
         raise FormatError("--candidates", None, f"expected at least --n ({n}) candidate views, got {candidates}")
     number_option("--distance", distance, positive=True)
@@ -152,7 +163,15 @@ def plan(out: Path = typer.Option(Path("calib_plan.json"), "-o", "--out", help="
             c = s.intrinsics.color
             k, size = np.array([c.fx, c.fy, c.cx, c.cy]), (c.width, c.height)
     target = make_target(spec)
-    X = None if calibration is None else read_calibration(calibration).T_flange_cam
+    X = None
+    if calibration is not None:
+        cal = read_calibration(calibration)
+        if cal.mount != "eye-in-hand":
+            # its T_base_cam is no T_flange_cam: taking the default instead would plan for another camera
+            raise FormatError(calibration, "mount", f"an {cal.mount} calibration, but the planner plans eye-in-hand "
+                                                    "stations (the camera on the flange): give an eye-in-hand "
+                                                    "calibration.json, or leave --calibration out")
+        X = cal.T_flange_cam
     W = default_T_base_board(xyz, np.deg2rad(board_yaw_deg), target.size_m)
     with console.status("searching reachable views"):
         p = plan_stations(target, k, size, X, W, config=PlanConfig(n_stations=n, n_candidates=candidates,
