@@ -56,12 +56,15 @@ class JointConfig:
     sigma_m: float = 0.0007              # a-priori point-to-plane noise; re-estimated from residuals
     huber_k: float = 2.5                 # in sigmas, per row (Scalar reweighting)
     estimate_noise: bool = True
-    # The residuals' spread misses the errors every view shares and the fit partly absorbs: the
-    # hand-eye and the depth correction are unknowns here, the CT skin's own error (partial volume,
-    # the isosurface's bias where the skin curves) is not, and the floor stands for it. On the
-    # phantom's d435i profile the residuals spread 0.07-0.13 mm; with the floor at 0.02 mm, 84 % of
-    # targets lay inside their 95 % ellipsoids, at 0.2 mm 96 % (the hard profile: 100 % either way).
-    sigma_floor_m: float = 2e-4
+    # The residuals' spread holds the scan's noise and the CT skin's own error (partial volume,
+    # the isosurface's bias where the skin curves) together; the floor keeps a scan with almost no
+    # noise from claiming more than the CT skin's accuracy. Measured against the true surface, the
+    # phantom CT's skin (0.98 x 0.98 x 2.5 mm voxels, 10 HU noise) lies 0.023 mm RMS off (seeds 0
+    # and 1), and the d435i residuals spread 0.07-0.13 mm. A 0.2 mm floor, standing in for a larger
+    # CT skin error than that, made the covariances too wide: 100 % of targets inside their 95 %
+    # ellipsoids over the 10 bench sessions (mean d2 1.70 against chi2(3)'s 3); at 0.03 mm 94.5 %
+    # (2.84), and on the hard profile 99.5 % (2.61; 99.8 % before).
+    sigma_floor_m: float = 3e-5
     max_iterations: int = 50
     # Residuals of neighbouring points are correlated (CT surface, smoothed depth): one independent
     # patch per `patch_m` square (the factors' sigma is widened by sqrt(points / patches)).
