@@ -6,6 +6,7 @@ built from a given CT agree on what the tumour is.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from .io import FormatError, read_json
@@ -32,11 +33,18 @@ def read_label_names(path: Path) -> dict[int, str]:
     """`labels.json`: an object mapping label values (as strings) to names, e.g. {"1": "body"}."""
     raw = read_json(path)
     if not isinstance(raw, dict):
-        raise FormatError(path, None, "expected an object mapping label values to names")
-    try:
-        return {int(k): str(v) for k, v in raw.items()}
-    except ValueError:
-        raise FormatError(path, None, "keys must be integer label values") from None
+        raise FormatError(path, None, f'expected an object mapping label values to names (e.g. {{"1": "body"}}), '
+                                      f"got {'a list' if isinstance(raw, list) else type(raw).__name__}")
+    out = {}
+    for k, v in raw.items():
+        try:
+            value = int(k)
+        except ValueError:
+            raise FormatError(path, k, f'keys must be integer label values (e.g. {{"1": "body"}}), got {k!r}') from None
+        if not isinstance(v, str):
+            raise FormatError(path, k, f"expected the label's name (a string), got {json.dumps(v)}")
+        out[value] = v
+    return out
 
 
 def slicer_segments(img) -> list[dict[str, str]]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import FormatError, as_vector, atomic_write_json, get, read_json
+from .io import _JSON_TYPES, FormatError, as_vector, atomic_write_json, get, read_json
 
 POINT_LIST_TYPES = ("Fiducial",)   # Slicer's point list (the schema's only point type, Slicer 5 too)
 MARKUPS_SCHEMA = "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/Schema/markups-schema-v1.0.3.json#"
@@ -48,7 +48,12 @@ def read_markups(path: Path | str) -> list[Markup]:
         return _read_fcsv(path)
     doc = read_json(path)
     out: list[Markup] = []
-    for m_i, m in enumerate(get(doc, "markups", path)):
+    lists = get(doc, "markups", path)
+    if not isinstance(lists, list):
+        raise FormatError(path, "markups", f"expected a list of markups, got {_kind(lists)}")
+    for m_i, m in enumerate(lists):
+        if not isinstance(m, dict):
+            raise FormatError(path, f"markups[{m_i}]", f"expected a JSON object (a markup), got {_kind(m)}")
         system = str(m.get("coordinateSystem", "LPS")).upper()
         if system not in ("LPS", "RAS"):
             raise FormatError(path, f"markups[{m_i}].coordinateSystem", f"expected LPS or RAS, got {system!r}")
@@ -61,7 +66,14 @@ def read_markups(path: Path | str) -> list[Markup]:
             raise FormatError(path, f"markups[{m_i}].type",
                               f"expected a point list ({', '.join(POINT_LIST_TYPES)}), got {mtype!r}")
         flip = np.array([-1.0, -1.0, 1.0]) if system == "RAS" else np.ones(3)
-        for c_i, cp in enumerate(m.get("controlPoints", [])):
+        points = m.get("controlPoints", [])
+        if not isinstance(points, list):
+            raise FormatError(path, f"markups[{m_i}].controlPoints", f"expected a list of control points, got "
+                                                                     f"{_kind(points)}")
+        for c_i, cp in enumerate(points):
+            if not isinstance(cp, dict):
+                raise FormatError(path, f"markups[{m_i}].controlPoints[{c_i}]",
+                                  f"expected a JSON object (a control point), got {_kind(cp)}")
             if str(cp.get("positionStatus", "defined")) != "defined":
                 continue   # skipped or never placed: Slicer writes "position": "" (or a stale one)
             field = f"markups[{m_i}].controlPoints[{c_i}].position"
@@ -70,6 +82,14 @@ def read_markups(path: Path | str) -> list[Markup]:
     if not out:
         raise FormatError(path, "markups", "no control points")
     return out
+
+
+def _kind(value) -> str:
+    """A JSON value's kind, for "expected ..., got a number" messages."""
+    return "an object" if isinstance(value, dict) else _JSON_TYPES.get(type(value), type(value).__name__)
+
+
+FCSV_SYSTEMS = {"0": "RAS", "1": "LPS", "RAS": "RAS", "LPS": "LPS"}   # Slicer's codes; 2 is IJK (voxel indices)
 
 
 def _read_fcsv(path: Path) -> list[Markup]:
@@ -81,7 +101,10 @@ def _read_fcsv(path: Path) -> list[Markup]:
             body = line[1:].strip()
             if body.startswith("CoordinateSystem"):
                 value = body.split("=", 1)[1].strip().upper()
-                system = {"0": "RAS", "1": "LPS"}.get(value, value)
+                if value not in FCSV_SYSTEMS:
+                    raise FormatError(path, f"line {n}: CoordinateSystem",
+                                      f"expected RAS, LPS, 0 (RAS) or 1 (LPS), got {value!r}")
+                system = FCSV_SYSTEMS[value]
             elif body.startswith("columns"):
                 columns = [c.strip() for c in body.split("=", 1)[1].split(",")]
             continue
@@ -94,6 +117,8 @@ def _read_fcsv(path: Path) -> list[Markup]:
             p = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
         except (KeyError, ValueError):
             raise FormatError(path, f"line {n}", "expected numeric x, y, z columns") from None
+        if not np.all(np.isfinite(p)):
+            raise FormatError(path, f"line {n}", f"x, y, z contain NaN or infinity: {p.tolist()}")
         if system == "RAS":
             p = p * np.array([-1.0, -1.0, 1.0])
         out.append(Markup(row.get("label", f"F-{len(out) + 1}"), p / 1000.0, row.get("desc", "")))

@@ -60,9 +60,9 @@ def ct_extract(ct: Path = typer.Argument(..., help="CT volume (NIfTI, NRRD, MHA)
 
     names = None
     if labels is not None and (labels.parent / "labels.json").exists():
-        from ..datasets.io import read_json
+        from ..datasets.labels import read_label_names
 
-        names = {int(k): str(v) for k, v in read_json(labels.parent / "labels.json").items()}
+        names = read_label_names(labels.parent / "labels.json")   # the session reader's names: the same cache key
     # the same arguments as register_session's lookup, so a later localisation of this CT is a hit
     found = cached_ct_model(ct, labels, names, targets, use_cache=not no_ct_cache)
     model = found.model

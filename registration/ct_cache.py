@@ -1,9 +1,10 @@
 """Per-CT cache of the extracted CTModel: the planning CT is the same at every treatment fraction.
 
 Key: SHA-256 over the bytes of the CT volume (every file of a DICOM folder, sorted; with a detached
-.nhdr / .mhd header, the data files it names), the label map, the label names, the targets markups,
-the CTSurfaceConfig fields, the cache format version and the source of the extraction code and of
-the markups reader (an edited extractor must not be answered by an old surface).
+.nhdr / .mhd header, the data files it names; both halves of a .hdr/.img pair), the label map, the
+label names, the targets markups, the CTSurfaceConfig fields, the cache format version and the
+source of the extraction code and of the markups reader (an edited extractor must not be answered
+by an old surface).
 An entry is one uncompressed .npz written atomically; its embedded metadata repeats the key, so a
 truncated, foreign or stale file is never trusted: it is reported with a warning and rebuilt.
 The folder keeps the MAX_ENTRIES most recently used entries.
@@ -60,13 +61,26 @@ def _hash_file(h, path: Path) -> None:
             h.update(chunk)
 
 
-def _detached_data(p: Path) -> list[Path]:
-    """The voxel data files a detached NRRD / MetaImage header names (none when the voxels are in `p`).
+# Formats SimpleITK reads from two files found by name, header + voxels (either may be the one
+# given): Analyze / NIfTI pairs (ITK gzips either half), Stimulate. (Bruker 2dseq, MR only, reads
+# parameter files from its folders and is not a CT format.)
+_PAIRED = {".hdr": (".img", ".img.gz"), ".hdr.gz": (".img.gz", ".img"), ".img": (".hdr", ".hdr.gz"),
+           ".img.gz": (".hdr.gz", ".hdr"), ".spr": (".sdt",), ".sdt": (".spr",)}
 
-    NRRD says `data file:` (or `datafile:`), MetaImage `ElementDataFile =`; paths are relative to
-    the header. The LIST and printf-pattern forms name many files: every file beside the header.
+
+def _detached_data(p: Path) -> list[Path]:
+    """The other files the voxels of `p` are read from (none when they are all in `p`).
+
+    A detached NRRD says `data file:` (or `datafile:`), MetaImage `ElementDataFile =`; paths are
+    relative to the header. The LIST and printf-pattern forms name many files: every file beside
+    the header. A paired format's other half has the same stem (_PAIRED).
     """
     name = p.name.lower()
+    for suffix in _PAIRED:
+        if name.endswith(suffix):
+            stem = name[: -len(suffix)]
+            wanted = {stem + other for other in _PAIRED[suffix]}
+            return sorted(f for f in p.parent.iterdir() if f.name.lower() in wanted and f.is_file())
     if name.endswith((".nhdr", ".nrrd")):
         sep, keys = ":", ("data file", "datafile")
     elif name.endswith((".mhd", ".mha")):

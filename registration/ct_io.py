@@ -4,7 +4,7 @@ ITK reads NIfTI (RAS on disk) into LPS itself, and NRRD / MHA / DICOM are LPS al
 index-to-physical map serves every format: p_lps_mm = origin + D @ (spacing * ijk).
 3D Slicer `.seg.nrrd` files carry segment names and label values in `SegmentN_*` header keys and
 may stack overlapping segments as layers (a vector image); both are flattened into one label map,
-the smaller segment winning where two overlap.
+the smaller segment winning where two overlap (the tumour keeps its own voxels for its statistics).
 SimpleITK is imported by the readers and writers, not by this module: a localisation that the CT
 cache serves reads no volume and need not load it.
 """
@@ -33,6 +33,7 @@ class Volume:
     direction: np.ndarray     # 3x3, columns are the i, j, k axes in LPS
     path: Path | None = None
     names: dict[int, str] = field(default_factory=dict)  # label value -> name (label maps)
+    tumour_mask: np.ndarray | None = None  # [k, j, i] the tumour segment's own voxels (layered .seg.nrrd)
 
     @property
     def index_to_ct(self) -> np.ndarray:
@@ -71,12 +72,152 @@ def _read_image(path: Path) -> sitk.Image:
             files = reader.GetGDCMSeriesFileNames(str(path), series[0])
             if len(files) < 2:
                 raise FormatError(path, None, "DICOM series has fewer than 2 slices")
+            _check_slice_positions(path, files)
             reader.SetFileNames(files)
             return reader.Execute()
+        _check_nifti_length(path)
         return sitk.ReadImage(str(path))
     except RuntimeError as e:
-        msg = str(e).strip().splitlines()
-        raise FormatError(path, None, f"SimpleITK cannot read it ({msg[-1] if msg else 'unknown error'})") from None
+        raise FormatError(path, None, f"SimpleITK cannot read it ({_itk_reason(e)})") from None
+
+
+def _itk_reason(e: RuntimeError, max_chars: int = 400) -> str:
+    """What an ITK exception says, without its source location and object address.
+
+    ITK puts the reason on the line after "file.hxx:145:" and may continue it over several lines
+    (a direction matrix, NRRD's chain of "[nrrd] ..." causes): the last line alone can be "0 0 1".
+    """
+    import re
+
+    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+    if lines and lines[0].startswith("Exception thrown in SimpleITK") and len(lines) > 1:
+        lines = lines[1:]                                       # "... ImageFileReader_Execute: /path/x.hxx:145:"
+    if lines:   # "ITK ERROR: Image(0x5601...): ", "sitk::ERROR: "
+        lines[0] = re.sub(r"^(\w+::|ITK )?ERROR: (\w+\(0x[0-9a-fA-F]+\): )?", "", lines[0])
+    text = " ".join(lines)
+    if len(text) > max_chars and len(lines) > 3:   # NRRD's chain of causes: the first says what, the last two why
+        text = " ".join([lines[0], "...", *lines[-2:]])
+    return text or "unknown error"
+
+
+SLICE_STEP_TOL = 0.05   # share of the series' slice step two neighbouring slices may deviate from it
+
+
+def _check_slice_positions(folder: Path, files: list[str]) -> None:
+    """Refuse a DICOM series whose slices are not evenly spaced along the slice normal.
+
+    ITK builds one spacing for the whole volume (and only warns): a missing slice would put every
+    slice after the gap at the wrong place. Positions come from each file's ImagePositionPatient
+    (0020|0032) projected on the normal of its ImageOrientationPatient (0020|0037); a series that
+    has neither (no patient geometry) is left to ITK.
+    """
+    import SimpleITK as sitk
+
+    pos, normal = [], None
+    for f in files:
+        r = sitk.ImageFileReader()
+        r.SetFileName(f)
+        r.ReadImageInformation()
+        if not (r.HasMetaDataKey("0020|0032") and r.HasMetaDataKey("0020|0037")):
+            return
+        try:
+            if normal is None:
+                o = np.array(r.GetMetaData("0020|0037").split("\\"), float)
+                normal = np.cross(o[:3], o[3:6])
+            pos.append(np.array(r.GetMetaData("0020|0032").split("\\"), float)[:3])
+        except (ValueError, IndexError):
+            raise FormatError(Path(f), "ImagePositionPatient/ImageOrientationPatient",
+                              "expected 3 and 6 numbers separated by '\\'") from None
+    d = np.diff(np.array(pos) @ normal)
+    step = float(np.median(d))
+    bad = np.abs(d - step) > SLICE_STEP_TOL * abs(step)
+    if abs(step) < 1e-6 or bad.any():
+        i = int(np.argmax(np.abs(d - step)))
+        raise FormatError(folder, "ImagePositionPatient",
+                          f"DICOM slices are not evenly spaced along the slice normal: {Path(files[i]).name} -> "
+                          f"{Path(files[i + 1]).name} is {abs(d[i]):.2f} mm where the series steps {abs(step):.2f} mm "
+                          f"({int(bad.sum())} uneven gap(s) in {len(files)} slices: missing, duplicate or extra "
+                          "slices?)")
+
+
+def _nifti_sizes(header: bytes) -> tuple[int, int] | None:
+    """(vox_offset, voxel bytes) a NIfTI-1 / NIfTI-2 / Analyze header announces; None when it is not one."""
+    import struct
+
+    for end in "<>":
+        n = struct.unpack(end + "i", header[:4])[0] if len(header) >= 4 else 0
+        if n == 348 and len(header) >= 348:       # NIfTI-1 and Analyze 7.5
+            dim = struct.unpack(end + "8h", header[40:56])
+            bitpix = struct.unpack(end + "h", header[72:74])[0]
+            offset = struct.unpack(end + "f", header[108:112])[0]
+        elif n == 540 and len(header) >= 540:     # NIfTI-2
+            bitpix = struct.unpack(end + "h", header[14:16])[0]
+            dim = struct.unpack(end + "8q", header[16:80])
+            offset = struct.unpack(end + "q", header[168:176])[0]
+        else:
+            continue
+        if not 1 <= dim[0] <= 7 or min(dim[1:dim[0] + 1]) < 0 or bitpix <= 0 or not np.isfinite(offset):
+            return None   # let ITK say what is wrong with the header
+        return int(offset), (int(np.prod(dim[1:dim[0] + 1], dtype=np.int64)) * bitpix + 7) // 8
+    return None
+
+
+def _check_nifti_length(path: Path) -> None:
+    """Refuse a NIfTI (or Analyze .hdr/.img pair) whose voxel data stops before the header's size.
+
+    ITK reads a cut file without a word, the missing voxels as zeros (0 HU: water). For .nii the
+    file size tells; for a .gz its trailer, and when that disagrees, decompressing it (streaming)
+    to its end or to where its data breaks off.
+    """
+    import gzip
+    import zlib
+
+    name = path.name.lower()
+    if name.endswith((".nii", ".nii.gz")):
+        data = path
+    elif name.endswith((".hdr", ".hdr.gz")):
+        stem = path.name[: -len(".hdr.gz")] if name.endswith(".gz") else path.name[: -len(".hdr")]
+        found = [f for f in (path.parent / f"{stem}.img", path.parent / f"{stem}.img.gz") if f.is_file()]
+        if not found:
+            return    # ITK says the data file is missing
+        data = found[0]   # vox_offset counts into the .img (0 as a rule)
+    else:
+        return
+    gz = data.name.lower().endswith(".gz")
+    head = b""
+    try:
+        with (gzip.open(path, "rb") if name.endswith(".gz") else open(path, "rb")) as f:
+            while len(head) < 540 and (chunk := f.read1(540 - len(head))):
+                head += chunk
+    except (OSError, EOFError, zlib.error):
+        pass          # not gzip, or cut inside the header: judged on what there is
+    sizes = _nifti_sizes(head)
+    if sizes is None:
+        return        # not a NIfTI / Analyze header: ITK's own message names the file
+    offset, nbytes = sizes
+    expected = offset + nbytes
+    if gz:
+        # gzip's last 4 bytes give the stream's length mod 2^32: equal to the header's, the file is
+        # whole (a cut file ends in compressed data, which matches once in 4e9); else count.
+        with open(data, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            if f.tell() >= 18:   # the smallest gzip stream
+                f.seek(-4, os.SEEK_END)
+                if int.from_bytes(f.read(4), "little") == expected % 2 ** 32:
+                    return
+        found_bytes = 0
+        try:
+            with gzip.open(data, "rb") as f:
+                for chunk in iter(lambda: f.read1(1 << 20), b""):   # read1: a cut ends the last call only
+                    found_bytes += len(chunk)
+        except (OSError, EOFError, zlib.error):
+            pass      # the compressed stream breaks off here: what was read is what the file holds
+    else:
+        found_bytes = data.stat().st_size
+    if found_bytes < expected:
+        what = "decompressed bytes" if gz else "bytes"
+        raise FormatError(data, None, f"file truncated: expected {expected} {what} (header and voxels), found "
+                                      f"{found_bytes}: copy the file again")
 
 
 def _to_volume(img: sitk.Image, path: Path) -> Volume:
@@ -127,48 +268,49 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
 
     path = Path(path)
     img = _read_image(path)
+    _check_whole_numbers(img, path)
     segs = slicer_segments(img)
     ncomp = img.GetNumberOfComponentsPerPixel()
-    seg_names: dict[int, str] = {}
+    where = _segment_layers(path, segs, ncomp)
+    seg_names = {n: s.get("Name", s.get("ID", f"segment{n}")) for n, s in zip(where, segs)}
+    views = None
     if ncomp > 1:
         # Layered .seg.nrrd: each component is a layer; (layer, value) pairs map to segments.
         layers = [sitk.VectorIndexSelectionCast(img, c, sitk.sitkInt32) for c in range(ncomp)]
-        out = sitk.Image(layers[0].GetSize(), sitk.sitkInt32)
-        out.CopyInformation(layers[0])
-        arr = np.zeros(sitk.GetArrayViewFromImage(layers[0]).shape, np.int32)
         views = [sitk.GetArrayViewFromImage(la) for la in layers]
-        where = {}
-        for n, s in enumerate(segs, start=1):
-            where[n] = (int(s.get("Layer", 0)), int(s.get("LabelValue", 1)))
-            seg_names[n] = s.get("Name", s.get("ID", f"segment{n}"))
+        arr = np.zeros(views[0].shape, np.int32)
         # Layers exist because segments overlap (a tumour inside the body): where they do, the
         # smaller, more specific segment wins, so paint the largest first. (Masks are recomputed
         # rather than kept: a few dozen organs at full CT size would not fit in memory.)
-        size = {n: int(np.count_nonzero(views[la] == v)) for n, (la, v) in where.items()}
+        size = {n: int(np.count_nonzero(_in_segment(views, *w))) for n, w in where.items()}
         for n in sorted(where, key=lambda n: -size[n]):
-            la, v = where[n]
-            arr[views[la] == v] = n
-        img2 = sitk.GetImageFromArray(arr)
-        img2.CopyInformation(layers[0])
-        img = img2
+            arr[_in_segment(views, *where[n])] = n
+        img = sitk.GetImageFromArray(arr)
+        img.CopyInformation(layers[0])
     else:
         img = sitk.Cast(img, sitk.sitkInt32)
-        for s in segs:
-            seg_names[int(s.get("LabelValue", 1))] = s.get("Name", s.get("ID", ""))
+        if len(where) == 1 and where[1][1] is None:   # one segment, no label value (Slicer <= 4.10)
+            img = sitk.Cast(img != 0, sitk.sitkInt32)
+        seg_names = {where[n][1] or 1: name for n, name in seg_names.items()}   # single layer: values as stored
     all_names = {**seg_names, **(names or {})}
     vol = _to_volume(img, path)
     vol.names = all_names
+    tval = find_label(all_names, *TUMOUR_NAMES)
+    if views is not None and tval in where:
+        # the tumour's statistics come from its own voxels, also those a smaller overlapping segment won
+        vol.tumour_mask = np.array(_in_segment(views, *where[tval]))
+    del views
     check_tumour_not_cut(vol)   # on its own grid: a label map cropped through the tumour
     if reference is not None and not vol.same_grid(reference):
         _check_tumour_inside(vol, reference)
         _check_labels_cover(vol, reference)
-        ref = sitk.Image([int(x) for x in reference.array.shape[::-1]], sitk.sitkInt32)
-        ref.SetSpacing((reference.spacing_m * 1000.0).tolist())
-        ref.SetOrigin((reference.origin_m * 1000.0).tolist())
-        ref.SetDirection(reference.direction.ravel().tolist())
-        img = sitk.Resample(img, ref, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkInt32)
-        vol = _to_volume(img, path)
+        mask = vol.tumour_mask
+        vol = _to_volume(_resample_onto(img, reference), path)
         vol.names = all_names
+        if mask is not None:
+            m = sitk.GetImageFromArray(mask.astype(np.uint8))
+            m.CopyInformation(img)
+            vol.tumour_mask = sitk.GetArrayFromImage(_resample_onto(m, reference)) > 0
     vol.array = vol.array.astype(np.int32)
     lo = int(vol.array.min())
     if lo < 0:   # a label map holds 0 and label values; HU go down to -1000
@@ -179,12 +321,85 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
     return vol
 
 
-def _tumour_voxels(labels: Volume) -> tuple[int | None, np.ndarray]:
-    """The tumour's label value (by name) and its voxels' (k, j, i) indices."""
+def _resample_onto(img: sitk.Image, reference: Volume) -> sitk.Image:
+    """`img` on the reference's grid, nearest neighbour (label values stay label values), 0 outside."""
+    import SimpleITK as sitk
+
+    ref = sitk.Image([int(x) for x in reference.array.shape[::-1]], img.GetPixelID())
+    ref.SetSpacing((reference.spacing_m * 1000.0).tolist())
+    ref.SetOrigin((reference.origin_m * 1000.0).tolist())
+    ref.SetDirection(reference.direction.ravel().tolist())
+    return sitk.Resample(img, ref, sitk.Transform(), sitk.sitkNearestNeighbor, 0, img.GetPixelID())
+
+
+def _check_whole_numbers(img: sitk.Image, path: Path) -> None:
+    """Refuse a label map stored as floats with values between the integers: the int cast would
+    truncate them (0.6 -> background, 1.9999 -> 1, another label) without a word."""
+    import SimpleITK as sitk
+
+    a = sitk.GetArrayViewFromImage(img)
+    if not np.issubdtype(a.dtype, np.floating):
+        return
+    bad = ~np.isfinite(a) | (a != np.round(a))
+    if bad.any():
+        example = float(a[bad].flat[0])
+        raise FormatError(path, None, f"not a label map: {int(bad.sum())} voxels hold non-integer values (e.g. "
+                                      f"{example:g}); label values are whole numbers (a probability map or a mask "
+                                      "resampled with interpolation? threshold or resample it nearest-neighbour)")
+
+
+def _in_segment(views: list[np.ndarray], layer: int, value: int | None) -> np.ndarray:
+    return views[layer] != 0 if value is None else views[layer] == value
+
+
+def _segment_layers(path: Path, segs: list[dict[str, str]], ncomp: int) -> dict[int, tuple[int, int | None]]:
+    """Where each .seg.nrrd segment lies: segment number (from 1) -> (layer, label value); a value
+    of None means every nonzero voxel of the layer.
+
+    Slicer >= 4.11 writes SegmentN_Layer and SegmentN_LabelValue. Slicer <= 4.10 wrote neither: one
+    segment per layer (component), its voxels nonzero.
+    """
+    if ncomp > 1 and not segs:
+        raise FormatError(path, None, f"expected a scalar label map or a 3D Slicer .seg.nrrd, got {ncomp} components "
+                                      "per voxel without Slicer's SegmentN_* keys")
+    out: dict[int, tuple[int, int | None]] = {}
+    for i, s in enumerate(segs):
+        if "Layer" in s:
+            layer = _header_int(path, f"Segment{i}_Layer", s["Layer"], 0, ncomp - 1,
+                                f"a layer index 0..{ncomp - 1} (the file has {ncomp} layer(s))")
+        elif ncomp == 1 or len(segs) == ncomp:
+            layer = 0 if ncomp == 1 else i
+        else:
+            raise FormatError(path, f"Segment{i}_Layer", f"missing, and the {len(segs)} segments do not have one "
+                                                         f"layer each ({ncomp} layer(s)): cannot tell where it lies")
+        value = (_header_int(path, f"Segment{i}_LabelValue", s["LabelValue"], 1, None, "a positive integer label value")
+                 if "LabelValue" in s else None)
+        out[i + 1] = (layer, value)
+    for n, (layer, value) in out.items():
+        sharing = sum(la == layer for la, _ in out.values())
+        if value is None and sharing > 1:
+            raise FormatError(path, f"Segment{n - 1}_LabelValue", f"missing, and layer {layer} holds {sharing} "
+                                                                  "segments: cannot tell them apart")
+    return out
+
+
+def _header_int(path: Path, key: str, text: str, lo: int, hi: int | None, expected: str) -> int:
+    try:
+        v = int(text.strip())
+    except ValueError:
+        raise FormatError(path, key, f"expected {expected}, got {text!r}") from None
+    if v < lo or (hi is not None and v > hi):
+        raise FormatError(path, key, f"expected {expected}, got {v}")
+    return v
+
+
+def tumour_voxels(labels: Volume) -> tuple[int | None, np.ndarray]:
+    """The tumour's label value (by name) and its voxels' (k, j, i) indices (its own voxels, also
+    where a layered .seg.nrrd's flattening gave them to an overlapping segment)."""
     val = find_label(labels.names, *TUMOUR_NAMES)
     if val is None:
         return None, np.zeros((0, 3), int)
-    return val, np.argwhere(labels.array == val)
+    return val, np.argwhere(labels.tumour_mask if labels.tumour_mask is not None else labels.array == val)
 
 
 def _cut_message(labels: Volume, val: int, detail: str) -> FormatError:
@@ -197,7 +412,7 @@ def check_tumour_not_cut(labels: Volume) -> None:
     """Refuse a tumour label that touches the volume's boundary: the tumour goes on beyond it, so
     its centroid and extent would be wrong. The body (or an organ) cut by the scan range is normal
     and not checked."""
-    val, kji = _tumour_voxels(labels)
+    val, kji = tumour_voxels(labels)
     if len(kji) == 0:
         return
     edge = np.count_nonzero(np.any((kji == 0) | (kji == np.array(labels.array.shape) - 1), axis=1))
@@ -209,7 +424,7 @@ def check_tumour_not_cut(labels: Volume) -> None:
 def _check_tumour_inside(labels: Volume, reference: Volume) -> None:
     """Refuse a tumour label that reaches outside the CT's grid: resampling would drop those voxels
     and move the centroid."""
-    val, kji = _tumour_voxels(labels)
+    val, kji = tumour_voxels(labels)
     if len(kji) == 0:
         return
     ijk = reference.ct_to_ijk(labels.ijk_to_ct(kji[:, ::-1].astype(float)))

@@ -5,6 +5,7 @@ AP row out from the body's centre that is wider than the body: _drop_couch_rows)
 component; holes filled slice by slice (air in bowel or lungs is inside the body). The surface is
 the marching-cubes iso-surface of the HU volume at the air/tissue midpoint inside the dilated mask,
 which keeps partial-volume sub-voxel accuracy; with a label map only, of the lightly smoothed mask.
+A body too small or flat to be one is refused, and so is a label map whose body is not the CT's.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from scipy import ndimage
 from ..datasets.io import FormatError
 from ..datasets.labels import BODY_NAMES, TUMOUR_NAMES, find_label
 from ..robot.errors import DegenerateError
-from .ct_io import Volume, check_tumour_not_cut, read_labels, read_volume
+from .ct_io import Volume, check_tumour_not_cut, read_labels, read_volume, tumour_voxels
 
 ANTERIOR_CT = np.array([0.0, -1.0, 0.0])  # LPS: anterior is -y
 
@@ -125,10 +126,16 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     else:
         raise ValueError("need a CT or a label map")
     ref = ct if ct is not None else labels
+    from_labels = labels is not None and (ct is None or body_val is not None)
     if not raw.any():
-        raise DegenerateError(f"{ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT in HU?")
-    _check_not_whole_volume(raw, ct, labels, from_labels=labels is not None and (ct is None or body_val is not None),
-                            cfg=cfg)
+        if from_labels:   # read_labels refuses an empty map: the named body label is what is missing
+            held = [int(v) for v in np.unique(labels.array) if v > 0]
+            raise FormatError(labels.path if labels.path is not None else "label map", "labels",
+                              f"the body label {body_val} ({labels.names[body_val]!r}) has no voxels; the label map "
+                              f"holds the values {held[:12]}: do the label names (labels.json) belong to this map?")
+        raise DegenerateError(f"no body found in CT {ref.path}: no voxel above {cfg.hu_threshold} HU: is this CT "
+                              "in HU?")
+    _check_not_whole_volume(raw, ct, labels, from_labels=from_labels, cfg=cfg)
     raw = _drop_couch_rows(raw, ref, cfg.couch_margin_mm)
     if cfg.opening_mm > 0:
         r_vox = np.maximum(np.round(cfg.opening_mm / 1000.0 / ref.spacing_m[::-1]).astype(int), 0)
@@ -140,13 +147,48 @@ def body_mask(ct: Volume | None, labels: Volume | None, cfg: CTSurfaceConfig) ->
     box = _mask_box(raw, margin=1)
     lab, n = ndimage.label(raw[box])
     if n == 0:
-        raise DegenerateError(f"{ref.path}: no body component found")
+        raise DegenerateError(f"no body found in CT {ref.path}: no body component found")
     sizes = np.bincount(lab.ravel())[1:]
     main = lab == (1 + int(np.argmax(sizes)))
     del lab
+    _check_plausible_body(main, ref, labels if from_labels else None, cfg)
     out = np.zeros(raw.shape, bool)
     out[box] = fill_holes_in_slices(main, ref)
     return out
+
+
+# A body is litres (the phantom's: 18.8 L; even 10 cm of a child's forearm is over 100 cm^3): the
+# floor is far below any body and far above speckle or a few bright voxels (noise, a marker), which
+# were "solved" into a surface of a few vertices or none.
+BODY_MIN_M3 = 20e-6           # 20 cm^3
+# A body lying on the couch is at most about 2:1 (lateral : AP) and decimetres deep; a couch top
+# or a board alone is centimetres deep and several times wider than that.
+BODY_MIN_DEPTH_MM = 20.0
+BODY_MAX_FLATNESS = 4.0
+
+
+def _check_plausible_body(main: np.ndarray, ref: Volume, labels: Volume | None, cfg: CTSurfaceConfig) -> None:
+    """Refuse a largest component that cannot be a body: too small, or a flat slab (the couch alone)."""
+    volume_m3 = float(np.count_nonzero(main) * np.prod(ref.spacing_m))
+    extent_mm = []
+    for lps in (0, 1):   # lateral (x), AP (y): the index axis closest to each, numpy order k, j, i
+        ijk = int(np.argmax(np.abs(ref.direction[lps, :])))
+        hit = np.flatnonzero(main.any(axis=tuple(a for a in range(3) if a != 2 - ijk)))
+        extent_mm.append((hit[-1] - hit[0] + 1) * ref.spacing_m[ijk] * 1000.0)
+    width, depth = extent_mm
+    if volume_m3 >= BODY_MIN_M3 and depth >= BODY_MIN_DEPTH_MM and width <= BODY_MAX_FLATNESS * depth:
+        return
+    if labels is not None:
+        where = f"label map {labels.path if labels.path is not None else ''}".strip()
+        what = "the largest connected region of the body label"
+    else:
+        where, what = f"CT {ref.path}", f"the largest connected region above {cfg.hu_threshold:g} HU"
+    if volume_m3 < BODY_MIN_M3:
+        why = f"is {volume_m3 * 1e6:.2g} cm^3 (a body is litres; at least {BODY_MIN_M3 * 1e6:.0f} cm^3 is expected)"
+    else:
+        why = (f"is a flat slab {width:.0f} mm wide and {depth:.0f} mm deep (anterior-posterior): a couch top or "
+               "a board, not a body")
+    raise DegenerateError(f"no body found in {where}: {what} {why}")
 
 
 BODY_FILL_MAX = 0.90   # share of the grid a body may fill: an ellipse fills pi/4 of its bounding box
@@ -172,6 +214,58 @@ def _check_not_whole_volume(raw: np.ndarray, ct: Volume | None, labels: Volume |
             f"values are near {lo:.0f}" if lo > cfg.hu_threshold else "is the file truncated or not in HU (air at -1000)?")
     raise DegenerateError(f"{ct.path}: the body mask fills the whole volume ({100 * share:.0f} % of the voxels "
                           f"are above {cfg.hu_threshold:g} HU): {hint}")
+
+
+# The label map's body and the CT's own (HU) body, through the same pipeline, must have the same
+# skin. Measured: the share of skin voxels farther than the tolerance from the other's skin (the
+# larger of both ways). The tolerance is 3 mm, or 1.2 voxels where voxels are larger: a voxel on
+# the boundary that the label and the HU threshold classify differently is one voxel off (at a
+# cap, one slice). Matching pairs give 0.00 %: the phantom's own (seed 3, 1 x 1 x 2.5 mm), it with
+# its axes flipped or permuted in both files, labels on a 2x coarser grid, the test torsos at 2 to
+# 8 mm voxels (3.2 % with a fixed 3 mm at 4 mm slices: the caps). Damaged pairs (the reviewer's):
+# array mirrored with the direction lost 11.5 %, origin +8 mm along z 5.6 %, along x 56 %, cropped
+# 5 mm into the skin 9.7 %. The limit sits between them.
+LABEL_SKIN_TOL_MM = 3.0
+LABEL_SKIN_TOL_VOXELS = 1.2
+LABEL_SKIN_MISMATCH_MAX = 0.03
+
+
+def check_labels_match_ct(ct: Volume, labels: Volume, mask: np.ndarray, cfg: CTSurfaceConfig) -> None:
+    """Refuse a label map whose body is not the CT's body: drawn on another CT, its origin, direction
+    (a mirrored axis) or extent not the CT's. Resampling onto the CT's grid cannot see that, and
+    the tumour, which nothing else checks, would be as far off as the body."""
+    from scipy.spatial import cKDTree
+
+    hu = body_mask(ct, None, cfg)
+    box = _mask_box(mask | hu, margin=1)
+    a, b = _skin_points(mask[box], ct, box), _skin_points(hu[box], ct, box)
+    tol = max(LABEL_SKIN_TOL_MM / 1000.0, LABEL_SKIN_TOL_VOXELS * float(ct.spacing_m.max()))
+    share = max(float(np.mean(cKDTree(b).query(a)[0] > tol)), float(np.mean(cKDTree(a).query(b)[0] > tol)))
+    if share <= LABEL_SKIN_MISMATCH_MAX:
+        return
+    shift_mm = (a.mean(axis=0) - b.mean(axis=0)) * 1000.0
+    where = labels.path if labels.path is not None else "label map"
+    raise FormatError(where, None, f"the label map's body does not match the CT's ({ct.path}): {100 * share:.0f} % of "
+                                   f"the skin lies more than {tol * 1000:.1f} mm from the skin of the CT's voxels "
+                                   f"above {cfg.hu_threshold:g} HU (centres {np.round(shift_mm, 1).tolist()} mm "
+                                   "apart, LPS): was it drawn on another CT, or do its origin, direction (a mirrored "
+                                   "axis) or extent differ from the CT's?")
+
+
+def _skin_points(mask: np.ndarray, ref: Volume, box: tuple[slice, ...]) -> np.ndarray:
+    """CT coordinates (m) of the mask's voxels on its skin: those with background beside them in
+    their own slice (not the caps where the scan range cuts the body, which both masks share)."""
+    ax = 2 - int(np.argmax(np.abs(ref.direction[2, :])))   # numpy axis closest to LPS z (slices)
+    core = mask.copy()   # voxels whose four in-plane neighbours are in the mask (beyond the array: as itself)
+    for a in range(3):
+        if a != ax:
+            head = tuple(slice(1, None) if b == a else slice(None) for b in range(3))
+            tail = tuple(slice(None, -1) if b == a else slice(None) for b in range(3))
+            core[head] &= mask[tail]
+            core[tail] &= mask[head]
+    skin = mask & ~core
+    kji = np.argwhere(skin) + np.array([b.start for b in box])
+    return ref.ijk_to_ct(kji[:, ::-1].astype(float))
 
 
 def fill_holes_in_slices(mask: np.ndarray, ref: Volume) -> np.ndarray:
@@ -345,10 +439,9 @@ def tumour_stats(labels: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 
     A tumour label touching the volume's boundary is refused: it is truncated by the scan range.
     """
-    val = find_label(labels.names, *TUMOUR_NAMES)
+    val, kji = tumour_voxels(labels)
     if val is None:
         return None
-    kji = np.argwhere(labels.array == val)
     if len(kji) == 0:
         where = labels.path if labels.path is not None else "label map"   # an in-memory volume has no file
         raise FormatError(where, "labels", f"tumour label {val} ({labels.names[val]!r}) has no voxel")
@@ -474,6 +567,8 @@ def extract_ct_model(volume: Path | str | None, labels: Path | str | None = None
         raise ValueError("extract_ct_model needs a CT volume or a label map")
     notes = label_name_warnings(lab) if lab is not None else []
     mask = body_mask(ct, lab, cfg)
+    if ct is not None and lab is not None and find_label(lab.names, *BODY_NAMES) is not None:
+        check_labels_match_ct(ct, lab, mask, cfg)
     verts, faces, vnormals = surface_mesh(ct, lab, mask, cfg)
     pts, nrm = _sample(verts, vnormals, cfg.sample_m)
     ref = ct if ct is not None else lab
@@ -505,13 +600,17 @@ def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
     """`surface.ply` (mesh with normals) and `ct_model.json` (tumour, targets) into out_dir."""
     from ._o3d import o3d
 
-    from ..datasets.io import atomic_write_json, atomic_write_with
+    from ..datasets.io import atomic_write_all, dumps
 
     out = Path(out_dir)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices_ct),
                                      o3d.utility.Vector3iVector(model.triangles.astype(np.int32)))
     mesh.compute_vertex_normals()
-    ply = atomic_write_with(out / "surface.ply", lambda p: o3d.io.write_triangle_mesh(str(p), mesh, write_ascii=False))
+
+    def write_ply(p: Path) -> None:
+        if not o3d.io.write_triangle_mesh(str(p), mesh, write_ascii=False):   # open3d returns False, not raises
+            raise OSError(5, "open3d could not write the mesh", str(p))
+
     doc = {"schema": "ugrt.ct_model/1", "frame": "ct (LPS, m)", "source": model.source,
            "n_surface_points": int(len(model.points_ct)), "body_volume_m3": model.body_volume_m3,
            "tumor": None if model.tumour_centroid_ct is None else {
@@ -521,5 +620,8 @@ def write_ct_model(out_dir: Path | str, model: CTModel) -> tuple[Path, Path]:
            "targets": [{"name": t.name, "ct_m": t.ct_m, "normal_ct": t.normal_ct, "source": t.source}
                        for t in model.targets],
            "warnings": list(model.warnings)}
-    js = atomic_write_json(out / "ct_model.json", doc)
+    # the surface and its model belong together: both are written, or neither (not a new surface
+    # beside an old ct_model.json)
+    ply, js = atomic_write_all([(out / "surface.ply", write_ply),
+                                (out / "ct_model.json", lambda p: p.write_bytes((dumps(doc) + "\n").encode()))])
     return ply, js
