@@ -300,7 +300,11 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
         # the tumour's statistics come from its own voxels, also those a smaller overlapping segment won
         vol.tumour_mask = np.array(_in_segment(views, *where[tval]))
     del views
-    check_tumour_not_cut(vol)   # on its own grid: a label map cropped through the tumour
+    # On its own grid: a label map cropped through the tumour. Not when the grid is the labels'
+    # bounding box (Slicer 4.11 saves segmentations cropped so): there a tumour alone touches every
+    # edge without being cut, and the CT's grid (the scan range) is what can cut it.
+    if reference is None or not cropped_to_labels(vol):
+        check_tumour_not_cut(vol)
     if reference is not None and not vol.same_grid(reference):
         _check_tumour_inside(vol, reference)
         _check_labels_cover(vol, reference)
@@ -406,6 +410,17 @@ def _cut_message(labels: Volume, val: int, detail: str) -> FormatError:
     where = labels.path if labels.path is not None else "label map"   # an in-memory volume has no file
     return FormatError(where, "labels", f"tumour label {val} ({labels.names[val]!r}) extends beyond the CT's "
                                         f"scan range: {detail}")
+
+
+def cropped_to_labels(vol: Volume) -> bool:
+    """Whether the grid is the labelled voxels' bounding box: each of its six faces holds a label."""
+    inside = vol.array > 0
+    for axis in range(3):
+        first = np.take(inside, 0, axis=axis)
+        last = np.take(inside, -1, axis=axis)
+        if not (first.any() and last.any()):
+            return False
+    return True
 
 
 def check_tumour_not_cut(labels: Volume) -> None:

@@ -323,3 +323,22 @@ def test_itk_error_keeps_its_reason(tmp_path):
     with pytest.raises(FormatError, match=r"ct.nrrd: SimpleITK cannot read it \(Bad direction, determinant is 0"):
         read_volume(p)
 
+
+
+def test_tumour_only_segmentation_cropped_to_its_extent_is_read(tmp_path):
+    """Slicer 4.11 saves a segmentation cropped to its segments' bounding box: a tumour alone then
+    touches every edge of its grid without being cut, and is read (on the CT's grid) where the
+    full-grid map puts it. (A map that also holds the body, cropped through the tumour, is still
+    refused: test_ct_io's crop.nrrd. A tumour-only map cropped through it cannot be told apart.)"""
+    hu, lab = _torso()
+    ct = _vol(hu)
+    tumour = lab == 2
+    k, j, i = (np.flatnonzero(tumour.any(axis=a)) for a in ((1, 2), (0, 2), (0, 1)))
+    box = (slice(k[0], k[-1] + 1), slice(j[0], j[-1] + 1), slice(i[0], i[-1] + 1))
+    origin = np.array([i[0], j[0], k[0]]) * np.array(SP_MM)
+    write_volume(tmp_path / "tumour.nrrd", _vol(np.where(tumour[box], 2, 0).astype(np.int16), origin_mm=origin))
+    full = tumour_stats(read_labels(_labels_dir(tmp_path, "full", lab), {1: "body", 2: "tumour"}, reference=ct))
+    cropped = tumour_stats(read_labels(tmp_path / "tumour.nrrd", {2: "tumour"}, reference=ct))
+    np.testing.assert_allclose(cropped[0], full[0], atol=1e-9)
+    with pytest.raises(FormatError, match="tumour.nrrd.*beyond the CT's scan range"):   # no CT: nothing says it is whole
+        read_labels(tmp_path / "tumour.nrrd", {2: "tumour"})
