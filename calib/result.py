@@ -35,6 +35,12 @@ class Calibration:
     stations_used: list[int] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
     created: str = field(default_factory=now_iso)
+    path: Path | None = field(default=None, compare=False)   # the calibration.json it was read from (for messages)
+
+    @property
+    def source(self) -> str:
+        """How messages name this calibration: its file, or what it is when it was solved in memory."""
+        return str(self.path) if self.path is not None else "the calibration (solved in this run)"
 
     def to_json(self) -> dict:
         d: dict[str, Any] = {"schema": CALIBRATION_SCHEMA, "mount": self.mount, "method": self.method}
@@ -87,6 +93,75 @@ def _cov(value: Any, path: Path, field_name: str) -> np.ndarray | None:
     return C
 
 
+def _object(value: Any, path: Path, field_name: str, what: str) -> dict:
+    """An optional JSON object field: {} when absent or null, refused when it is anything else."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise FormatError(path, field_name, f"expected an object {what}, got {value!r}")
+    return value
+
+
+def _optional_float(value: Any, path: Path, field_name: str, **bounds) -> float | None:
+    return None if value is None else as_float(value, path, field_name, **bounds)
+
+
+def _whole(value: Any, path: Path, field_name: str) -> int:
+    v = as_float(value, path, field_name)
+    if v != round(v):
+        raise FormatError(path, field_name, f"expected a whole number, got {v}")
+    return int(v)
+
+
+def _matrix(value: Any, path: Path, field_name: str, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        A = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):   # a string, null entries, rows of different lengths
+        raise FormatError(path, field_name, f"expected a {shape[0]}x{shape[1]} nested list of numbers, "
+                                            f"got {value!r}") from None
+    if A.shape != shape or not np.all(np.isfinite(A)):
+        raise FormatError(path, field_name, f"expected a finite {shape[0]}x{shape[1]} matrix, got "
+                                            f"{'shape ' + str(A.shape) if A.shape != shape else 'NaN or infinity'}")
+    return A
+
+
+def _cov2(value: Any, path: Path, field_name: str) -> list | None:
+    """The depth correction's 2x2 covariance: symmetric and positive semi-definite (a depth fit
+    may leave one direction unmeasured: zero variance is taken, a negative one is nonsense)."""
+    if value is None:
+        return None
+    C = _matrix(value, path, field_name, (2, 2))
+    scale = max(float(np.abs(C).max()), 1e-300)
+    if not np.allclose(C, C.T, rtol=0, atol=1e-9 * scale):
+        raise FormatError(path, field_name, "covariance is not symmetric")
+    w = np.linalg.eigvalsh((C + C.T) / 2)
+    if w.min() < -1e-9 * scale:
+        raise FormatError(path, field_name, f"expected a positive semi-definite covariance, got eigenvalues "
+                                            f"{w.min():.3g} and {w.max():.3g}")
+    return C.tolist()
+
+
+def _check_extra(d: dict, path: Path) -> None:
+    """The optional fields registration and localisation use, checked once here so they can trust
+    the types: a string where a number is due otherwise fails deep in the pipeline with a traceback."""
+    noise = _object(d.get("noise"), path, "noise", "{corner_sigma_px, depth_sigma_scale, flange_sigma_scale}")
+    for k in ("corner_sigma_px", "depth_sigma_scale", "flange_sigma_scale"):   # 0: not measured (ideal data)
+        _optional_float(noise.get(k), path, f"noise.{k}", lo=0.0)
+    sig = _object(d.get("depth_sigma"), path, "depth_sigma", "{scale, offset_m}")
+    for k in ("scale", "offset_m"):
+        _optional_float(sig.get(k), path, f"depth_sigma.{k}", lo=0.0)
+    for k in ("depth_cov", "depth_cov_given_hand_eye"):
+        _cov2(d.get(k), path, k)
+    if d.get("depth_sensitivity_hand_eye") is not None:
+        _matrix(d["depth_sensitivity_hand_eye"], path, "depth_sensitivity_hand_eye", (2, 6))
+    refined = d.get("intrinsics_refined")
+    if refined is not None and not isinstance(refined, bool):   # bool("false") is True
+        raise FormatError(path, "intrinsics_refined", f"expected true or false, got {refined!r}")
+    source = d.get("intrinsics_source")
+    if source is not None and not isinstance(source, str):
+        raise FormatError(path, "intrinsics_source", f"expected a string, got {source!r}")
+
+
 def read_calibration(path: Path | str) -> Calibration:
     path = Path(path)
     d = read_json(path)
@@ -101,8 +176,17 @@ def read_calibration(path: Path | str) -> Calibration:
         T_bc = as_pose(get(d, "T_base_cam", path), path, "T_base_cam")
     else:
         raise FormatError(path, "mount", f"expected 'eye-in-hand' or 'eye-to-hand', got {mount!r}")
-    depth = d.get("depth", {}) or {}
-    res = d.get("residuals", {}) or {}
+    depth = _object(d.get("depth"), path, "depth", "{scale, offset_m}")
+    res = _object(d.get("residuals"), path, "residuals", "{rms_px, per_station}")
+    rms = _optional_float(res.get("rms_px"), path, "residuals.rms_px", lo=0.0)   # null: not measured
+    per_station = [] if res.get("per_station") is None else res["per_station"]
+    if not isinstance(per_station, list) or not all(isinstance(r, dict) for r in per_station):
+        raise FormatError(path, "residuals.per_station", f"expected a list of objects (one a station), got {per_station!r}")
+    used = [] if d.get("stations_used") is None else d["stations_used"]
+    if not isinstance(used, list):
+        raise FormatError(path, "stations_used", f"expected a list of station ids, got {used!r}")
+    used = [_whole(v, path, f"stations_used[{i}]") for i, v in enumerate(used)]
+    _check_extra(d, path)
     known = {"schema", "mount", "method", "T_flange_cam", "cov_T_flange_cam", "T_base_cam", "cov_T_base_cam",
              "T_base_board", "intrinsics", "depth", "residuals", "stations_used", "created", "ugrt_version"}
     return Calibration(
@@ -114,7 +198,7 @@ def read_calibration(path: Path | str) -> Calibration:
         depth_offset_m=as_float(depth.get("offset_m", 0.0), path, "depth.offset_m", lo=DEPTH_OFFSET_RANGE_M[0],
                                   hi=DEPTH_OFFSET_RANGE_M[1]),
         T_base_cam=T_bc, cov_T_base_cam=_cov(d.get("cov_T_base_cam"), path, "cov_T_base_cam"),
-        rms_px=float(res.get("rms_px", float("nan")) if res.get("rms_px") is not None else float("nan")),
-        per_station=list(res.get("per_station", [])), stations_used=list(d.get("stations_used", [])),
-        extra={k: v for k, v in d.items() if k not in known}, created=str(d.get("created", "")),
+        rms_px=float("nan") if rms is None else rms,
+        per_station=list(per_station), stations_used=used,
+        extra={k: v for k, v in d.items() if k not in known}, created=str(d.get("created", "")), path=path,
     )

@@ -35,7 +35,8 @@ def check_image_size(img: np.ndarray, path: Path, size: tuple[int, int], intrins
                                       f"{size[0]}x{size[1]}")
 
 
-def _check_image(path: Path, size: tuple[int, int], depth: bool, intrinsics_path: Path | str = "intrinsics") -> None:
+def _check_image(path: Path, size: tuple[int, int], depth: bool, intrinsics_path: Path | str = "intrinsics") -> bool:
+    """Refuse an unreadable image or one of the wrong kind or size; for depth, whether it holds any data."""
     if not path.is_file():
         raise FormatError(path, None, "image file not found")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -44,6 +45,7 @@ def _check_image(path: Path, size: tuple[int, int], depth: bool, intrinsics_path
     if depth and (img.ndim != 2 or img.dtype != np.uint16):
         raise FormatError(path, None, "expected a single-channel 16-bit PNG depth image")
     check_image_size(img, path, size, intrinsics_path)
+    return bool(np.any(img)) if depth else True
 
 
 def check_fk(robot: str, joints, T, source: Path, field: str, tol_m: float = FK_TOLERANCE_M,
@@ -72,23 +74,33 @@ def check_session(root: Path | str) -> dict[str, object]:
         summary["color"] = f"{c.width}x{c.height} fx {c.fx:.1f}"
     sp = root / "calib" / "stations.jsonl"
     ip = root / "camera" / "intrinsics.json"
+    empty: list[str] = []   # depth images that are all 0 (no data): a camera that delivered nothing
     for st in s.stations:
         for c_rel in st.colors:
             _check_image(s.path(c_rel), size, False, ip)
-        if st.depth:
-            _check_image(s.path(st.depth), dsize, True, ip)
+        if st.depth and not _check_image(s.path(st.depth), dsize, True, ip):
+            empty.append(st.depth)
         check_fk(s.info.robot, st.joints_rad, st.T_base_flange, sp, f"stations[{st.id}].T_base_flange")
     summary["stations"] = len(s.stations)
     vp = root / "scan" / "views.jsonl"
     n_frames = 0
     for v in s.views:
+        has_depth = False
         for f in v.frames:
             _check_image(s.path(f.color), size, False, ip)
-            _check_image(s.path(f.depth), dsize, True, ip)
+            if _check_image(s.path(f.depth), dsize, True, ip):
+                has_depth = True
+            else:
+                empty.append(f.depth)
             n_frames += 1
+        if not has_depth:   # the registration could make no cloud of this view
+            raise FormatError(s.path(v.frames[0].depth), None, f"every depth image of scan view {v.id} is all zeros "
+                              "(no depth data): the camera delivered no depth, or the images were written wrongly")
         check_fk(s.info.robot, v.joints_rad, v.T_base_flange, vp, f"views[{v.id}].T_base_flange")
     summary["views"] = len(s.views)
     summary["frames"] = n_frames
+    if empty:   # a dropped frame of a burst is survivable (fusion takes the others), but say so
+        summary["empty depth images"] = f"{len(empty)}: " + ", ".join(empty[:5]) + (" ..." if len(empty) > 5 else "")
     if s.ct is not None:
         from .phantom_ct import read_volume
 

@@ -20,7 +20,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from ..datasets.io import FormatError, atomic_write_jsonl, read_json, read_jsonl
+from ..datasets.io import FormatError, as_vector, atomic_write_jsonl, read_json, read_jsonl
 from ..datasets.session import (BoardSpec, CameraIntrinsics, SessionInfo, append_jsonl, now_iso, write_board,
                                 write_intrinsics, write_png, write_session_info)
 from ..robot.arm import Arm, ArmState
@@ -31,6 +31,7 @@ from .realsense import RealSenseCamera, RGBDFrame
 
 STATIONS_REL = "calib/stations.jsonl"
 VIEWS_REL = "scan/views.jsonl"
+DEFAULT_ROBOT = "RM65-6F"   # the arm a new session records when the caller names none
 
 
 class CaptureError(UgrtError):
@@ -65,7 +66,7 @@ class SessionWriter:
         self.root, self.info, self.intrinsics = root, info, intrinsics
 
     @classmethod
-    def open(cls, session_dir: Path | str, camera: RealSenseCamera, robot: str = "RM65-6F",
+    def open(cls, session_dir: Path | str, camera: RealSenseCamera, robot: str = DEFAULT_ROBOT,
              mount: str = "eye-in-hand", notes: str = "") -> "SessionWriter":
         root = Path(session_dir)
         intr = camera.intrinsics
@@ -343,23 +344,28 @@ def read_joint_plan(path: Path | str) -> np.ndarray:
     path = Path(path)
     if path.suffix == ".jsonl":
         rows = read_jsonl(path)
+        # read_jsonl skips blank lines: name the line a user sees in an editor
+        lines = [n for n, ln in enumerate(path.read_text().splitlines(), start=1) if ln.strip()]
+        where = [f"line {n}" for n in lines]
     else:
         raw = read_json(path)
         rows = raw.get("stations", raw.get("views")) if isinstance(raw, dict) else raw
         if not isinstance(rows, list):
             raise FormatError(path, None, "expected a list of joint configurations")
+        where = [f"[{i}]" for i in range(len(rows))]
     out = []
-    for i, r in enumerate(rows):
+    for r, at in zip(rows, where):
+        # as_vector refuses strings, nulls and NaN naming the field (np.asarray would raise bare)
         if isinstance(r, dict) and r.get("joints_rad") is not None:
-            q = np.asarray(r["joints_rad"], float)
+            name, q = f"{at}.joints_rad", as_vector(r["joints_rad"], path, f"{at}.joints_rad")
         elif isinstance(r, dict) and r.get("joints_deg") is not None:
-            q = np.radians(np.asarray(r["joints_deg"], float))
+            name, q = f"{at}.joints_deg", np.radians(as_vector(r["joints_deg"], path, f"{at}.joints_deg"))
         elif isinstance(r, list):
-            q = np.asarray(r, float)
+            name, q = at, as_vector(r, path, at)
         else:
-            raise FormatError(path, f"[{i}]", "expected joints_rad or joints_deg (6 values)")
+            raise FormatError(path, at, "expected joints_rad or joints_deg (6 values)")
         if q.shape != (6,):
-            raise FormatError(path, f"[{i}]", f"expected 6 joint values, got {q.size}")
+            raise FormatError(path, name, f"expected 6 joint values, got {q.size}")
         out.append(q)
     if not out:
         raise FormatError(path, None, "no joint configurations")

@@ -85,13 +85,19 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             raise VisualizationUnavailable(f"--rrd: {INSTALL_HINT}")
     from ..robot.collision import head_reach_m, load_collision_model
     arm_geometry = None if collision is None else load_collision_model(collision)   # a bad file fails first
+    if output.is_dir():   # refused now, not when the plan is written after the whole run
+        raise IsADirectoryError(21, "is a directory (-o names the plan file to write)", str(output))
     cal = read_calibration(calibration)
     s = read_session(session)
+    if targets is not None:
+        from ..datasets.markups import read_markups
+        read_markups(targets)   # a missing or malformed file fails first
+    from ..registration.rgbd import calibration_intrinsics, prefetch_fused_views
+    intrinsics = calibration_intrinsics(cal, s)   # another camera's calibration is refused before any work
     decoder = _fusion_pool()
     try:
-        if cal.intrinsics or s.intrinsics:
-            from ..registration.rgbd import prefetch_fused_views
-            prefetch_fused_views(s, cal.intrinsics or s.intrinsics, decoder)
+        if intrinsics is not None:
+            prefetch_fused_views(s, intrinsics, decoder)
         from ..robot.plan import write_plan
         from ..robot.planner import PlannerConfig
         from ..robot.safety import SafetyGates
@@ -156,11 +162,12 @@ def evaluate(session: Path = typer.Argument(..., help="synthetic session folder"
     from ..datasets.io import atomic_write_json
     from ..datasets.session import read_session
     from ..datasets.truth import read_truth
-    from .evaluate import EvalConfig, evaluate_session
+    from .evaluate import EvalConfig, check_truth_of_session, evaluate_session
     from .report import markdown_tables, plot_errors, write_report
 
     s = read_session(session)
     tr = read_truth(truth)
+    check_truth_of_session(s, tr)   # before the calibration solve, not after the evaluation
     with _stages("evaluating") as stage:
         if calibration is not None:
             cal = read_calibration(calibration)

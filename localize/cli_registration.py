@@ -30,6 +30,8 @@ def register(session: Path = typer.Argument(..., help="session folder with scan/
 
     if head is not None and head not in HEADS:
         raise typer.BadParameter(f"--head must be one of {sorted(HEADS)}")
+    if output.is_dir():   # refused now, not when the record is written after the whole run
+        raise IsADirectoryError(21, "is a directory (-o names the registration.json to write)", str(output))
     cal = read_calibration(calibration)
     s = read_session(session)
     cfg = RegistrationConfig(raise_on_failure=False, use_joint=not no_joint,

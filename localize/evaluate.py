@@ -21,7 +21,7 @@ from ..datasets.session import Session
 from ..datasets.truth import Truth
 from ..datasets.io import FormatError
 from ..robot.errors import UgrtError
-from ..robot.transforms import apply_T
+from ..robot.transforms import apply_T, pose_error
 from .metrics import PAPER, ErrorStats, angle_deg, error_stats
 from .pipeline import LocalizeConfig, Localization, localize_session
 from .uncertainty import inside95, propagate_point, radius95
@@ -90,6 +90,7 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
     truth_file = truth.path if truth.path is not None else "truth.json"
     if not truth.targets:
         raise FormatError(truth_file, "targets", "empty list: no true skin target to evaluate against")
+    check_truth_of_session(session, truth)
     truth_by_name = {t.name: t for t in truth.targets}
     if full is None:
         full = localize_session(session, calibration, lc, graph=graph)
@@ -155,6 +156,39 @@ def evaluate_session(session: Session, truth: Truth, calibration: Calibration, c
                       np.array(tumour_cov).reshape(-1, 3, 3)) if tumour_pred else error_stats(
         np.zeros((1, 3)) * np.nan, np.zeros((1, 3)))
     return Evaluation(repeat, random, tum, rows, random_rows, subsets, warnings)
+
+
+def check_truth_of_session(session: Session, truth: Truth) -> None:
+    """Refuse the truth of another session: its errors would be reported as this one's results.
+
+    A session reports the flange poses of noisy joint readings; its truth holds the poses the arm
+    really took. They agree to the encoder noise (0.2-0.6 mm, 0.02-0.12 deg on the hard profile);
+    another session's stations and views lie centimetres and degrees away, or differ in number.
+    The bound is read_session's own joints-vs-pose tolerance, widened for a noisier truth.
+    """
+    from ..datasets.phantom_check import READ_FK_TOLERANCE_M, READ_FK_TOLERANCE_RAD
+
+    truth_file = truth.path if truth.path is not None else "truth.json"
+    sigma = float((truth.noise or {}).get("encoder_sigma_rad") or 0.0)
+    # ten sigmas of six joints' noise, the translation through a 0.7 m lever (the RM65's reach is 0.61 m)
+    tol_rad = max(READ_FK_TOLERANCE_RAD, 10 * np.sqrt(6) * sigma)
+    tol_m = max(READ_FK_TOLERANCE_M, 10 * np.sqrt(6) * sigma * 0.7)
+    for kind, true_poses, items, rel in (("views", truth.views_T_base_flange, session.views, "scan/views.jsonl"),
+                                         ("stations", truth.stations_T_base_flange, session.stations,
+                                          "calib/stations.jsonl")):
+        if not true_poses and not items:
+            continue
+        src = session.root / rel
+        if len(true_poses) != len(items):
+            raise FormatError(truth_file, f"{kind}_T_base_flange", f"holds {len(true_poses)} {kind}, but {src} has "
+                              f"{len(items)}: this truth is not of the session {session.root}")
+        for i, (T_true, item) in enumerate(zip(true_poses, items)):
+            dr, dt = pose_error(T_true, item.T_base_flange)
+            if dt > tol_m or dr > tol_rad:
+                raise FormatError(truth_file, f"{kind}_T_base_flange[{i}]",
+                                  f"{dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from what {src} reports for "
+                                  f"{kind[:-1]} {item.id}, far beyond the encoder noise (up to {tol_m * 1e3:.1f} mm / "
+                                  f"{np.degrees(tol_rad):.2f} deg): this truth is not of the session {session.root}")
 
 
 def unmatched_targets(truth_by_name: dict, loc: Localization, truth_file) -> list[str]:

@@ -97,7 +97,8 @@ def copy_graph(cg):
     return out
 
 
-def ct_targets(ct: CTModel, markups_path: Path | str | None, warnings: list[str] | None = None) -> list[CTTarget]:
+def ct_targets(ct: CTModel, markups_path: Path | str | None, warnings: list[str] | None = None,
+               markups: list | None = None) -> list[CTTarget]:
     """Skin targets: the given markups (else the CT's own), and always the skin above the tumour.
 
     The probe's clinical target is the skin above the tumour (anterior, as the patient lies
@@ -105,7 +106,8 @@ def ct_targets(ct: CTModel, markups_path: Path | str | None, warnings: list[str]
     (a few mm) or refused (far off): the probe would be planned to touch air.
     """
     if markups_path is not None:
-        out = [CTTarget(m.name, m.lps_m, None, "markups") for m in read_markups(markups_path)]
+        marks = markups if markups is not None else read_markups(markups_path)   # `markups`: read already
+        out = [CTTarget(m.name, m.lps_m, None, "markups") for m in marks]
         for t in out:
             check_on_skin(t.name, skin_distance(ct, t.ct_m), markups_path, [] if warnings is None else warnings)
     else:
@@ -125,6 +127,8 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     """Localise; `graph` is the calibration's CalibrationGraph for a joint calibration session."""
     cfg = config or LocalizeConfig()
     t0 = time.perf_counter()
+    # a missing or malformed markups file is refused before the registration, not after it
+    markups = read_markups(targets_path) if targets_path is not None else None
     s = subset_views(session, cfg.view_ids)
     graph = copy_graph(graph)   # the scan's surface factors must not leak into the caller's calibration graph
     reg = register_session(s, calibration, cfg.registration, progress=progress, ct_model=ct_model, graph=graph)
@@ -153,7 +157,7 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
         warnings.append("the CT has no tumour label: the plan has no tumour (tumor: null), only skin targets")
 
     targets = []
-    cts = ct_targets(reg.ct_model, targets_path, warnings)
+    cts = ct_targets(reg.ct_model, targets_path, warnings, markups)
     if not cts:
         raise DegenerateError("no skin targets: give --targets MARKUPS, or a CT with a tumour label")
     R_bc = reg.T_base_ct[:3, :3]

@@ -23,9 +23,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..datasets.io import (DIR_MODE, FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_jsonl,
-                           get, read_jsonl)
-from ..datasets.session import CameraIntrinsics, Session, read_session
+from ..datasets.io import DIR_MODE, FormatError, as_float, atomic_write_bytes, atomic_write_jsonl, read_json, read_jsonl
+from ..datasets.session import CameraIntrinsics, Session, SessionInfo, read_session
 from .realsense import (CameraConfig, CameraError, EndOfRecording, RGBDFrame, RealSenseCamera, T_to_extrinsics,
                         _rs, check_recording_path, rs_intrinsics)
 
@@ -170,19 +169,28 @@ class PoseLine:
                 "T_base_flange": self.T_base_flange.tolist(), "frames": self.frames}
 
 
-def read_poses(path: Path | str) -> list[PoseLine]:
+def read_poses(path: Path | str, robot: str | None = None) -> list[PoseLine]:
+    """The sidecar, checked as read_session checks scan/views.jsonl (whole, unique ids; radians;
+    with `robot`, joints that give the reported pose through the arm's forward kinematics and lie
+    within its joint limits), so that an import refuses it before writing anything."""
+    from ..datasets.session import _read_pose_list
+    from ..robot.kinematics import MODELS
+
     path = Path(path)
     rows = read_jsonl(path)
     if not rows:
         raise FormatError(path, None, "no poses: expected one line a view")
+    model = MODELS.get(robot) if robot else None
     out = []
-    for i, r in enumerate(rows):
-        pre = f"line {i + 1}."
-        q = r.get("joints_rad") if isinstance(r, dict) else None
-        out.append(PoseLine(id=int(as_float(get(r, "id", path, pre), path, pre + "id")),
-                            joints_rad=None if q is None else as_vector(q, path, pre + "joints_rad", 6),
-                            T_base_flange=as_pose(get(r, "T_base_flange", path, pre), path, pre + "T_base_flange"),
-                            frames=int(as_float(r.get("frames", 0), path, pre + "frames", lo=0))))
+    for i, (vid, q, T, r) in enumerate(_read_pose_list(rows, path, "views", robot)):
+        pre = f"views[{i}]."   # as read_session names the lines of scan/views.jsonl
+        if q is not None and model is not None and not model.within_limits(q):
+            raise FormatError(path, pre + "joints_rad", f"{np.degrees(q).round(2).tolist()} deg is outside the "
+                              f"{model.name} joint limits: not a pose this arm can report")
+        n = as_float(r.get("frames", 0), path, pre + "frames", lo=0)
+        if n != round(n):   # int() would truncate 2.5 frames to 2 and shift every later view's burst
+            raise FormatError(path, pre + "frames", f"expected a whole number of frames, got {n}")
+        out.append(PoseLine(id=vid, joints_rad=q, T_base_flange=T, frames=int(n)))
     return out
 
 
@@ -237,7 +245,9 @@ def _all_or_nothing(session_dir: Path) -> Iterator[Path]:
         return
     files = {p for p in session_dir.rglob("*") if p.is_file()}
     dirs = {p for p in session_dir.rglob("*") if p.is_dir()}
-    saved = {p: p.read_bytes() for p in files if p.suffix in (".json", ".jsonl")}
+    # what an import may overwrite: the JSON files, and frames a session without views.jsonl may hold
+    scan = session_dir / "scan"
+    saved = {p: p.read_bytes() for p in files if p.suffix in (".json", ".jsonl") or scan in p.parents}
     try:
         yield session_dir
     except BaseException:
@@ -265,20 +275,23 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
     The arm poses come from `poses` (default: the recording's sidecar NAME.poses.jsonl). Each
     pose line takes its `frames` count of consecutive frames, or `frames_per_view` when given.
     """
-    from .capture import SessionWriter  # capture owns the on-disk layout of captured data
+    from .capture import DEFAULT_ROBOT, SessionWriter  # capture owns the on-disk layout of captured data
 
     path = check_recording_path(Path(path))
     poses_file = Path(poses) if poses else poses_path_for(path)
     if not poses_file.is_file():
         raise FormatError(poses_file, None, "pose file not found: a recording holds no arm poses; pass --poses "
                           "FILE (one JSON line a view: id, joints_rad, T_base_flange, frames)")
-    lines = read_poses(poses_file)
+    session_dir = Path(session_dir)
+    info_path = session_dir / "session.json"
+    # the arm the poses are checked against: the existing session's, or the one a new session records
+    robot = SessionInfo.from_json(read_json(info_path), info_path).robot if info_path.is_file() else DEFAULT_ROBOT
+    lines = read_poses(poses_file, robot)   # refused whole before anything is written
     counts = [frames_per_view or pl.frames for pl in lines]
     if any(n < 1 for n in counts):
         raise FormatError(poses_file, "frames", "every view needs a frame count >= 1 (or pass --frames-per-view)")
-    session_dir = Path(session_dir)
     with _all_or_nothing(session_dir) as root, RealSenseCamera(recording=path, config=CameraConfig(timeout_s=2.0)) as cam:
-        writer = SessionWriter.open(root, cam, notes=f"imported from {path.name}")
+        writer = SessionWriter.open(root, cam, robot=robot, notes=f"imported from {path.name}")
         done = writer.existing_scan_ids()
         if done:
             raise CameraError(f"{session_dir} already holds scan views {sorted(done)}: import into a new session folder")
@@ -298,4 +311,5 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
             frames_left = True
         except EndOfRecording:
             frames_left = False
+        read_session(root)   # what the import wrote reads back whole, or it is undone with the rest
     return ImportResult(read_session(session_dir), frames_left)

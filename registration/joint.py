@@ -153,12 +153,20 @@ class DepthPrior:
 
     @classmethod
     def from_calibration(cls, calibration) -> "DepthPrior | None":
+        # read_calibration checked both: a 2 x 6 matrix and a finite symmetric PSD 2 x 2 covariance
         J = calibration.extra.get("depth_sensitivity_hand_eye")
         C = calibration.extra.get("depth_cov_given_hand_eye")
         if J is None or C is None or calibration.T_flange_cam is None:
             return None   # an older calibration file, or no depth fit: the depth stays fixed
+        C = np.asarray(C, float)
+        if not np.any(C):
+            return None   # a depth fit without uncertainty: fixed, as it would be without the prior
+        # A semi-definite covariance (one direction unmeasured: zero variance) makes GTSAM's noise
+        # model infinite; 1 ppm of scale and 1 um of offset are far below any depth fit's error.
+        if np.linalg.eigvalsh(C).min() <= 1e-9 * np.abs(C).max():
+            C = C + np.diag([1e-6 ** 2, 1e-6 ** 2])
         return cls(np.array([calibration.depth_scale, calibration.depth_offset_m], float), np.asarray(J, float),
-                   np.asarray(C, float), np.asarray(calibration.T_flange_cam, float))
+                   C, np.asarray(calibration.T_flange_cam, float))
 
     def factor(self, key_depth: int = K.DEPTH, key_hand_eye: int = K.T_FLANGE_CAM) -> gtsam.CustomFactor:
         Y0i = gtsam.Pose3(self.T_flange_cam).inverse()

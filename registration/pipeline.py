@@ -9,9 +9,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 from concurrent.futures import BrokenExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -19,8 +21,9 @@ from scipy.spatial import cKDTree
 
 from ..calib.result import Calibration
 from ..calib.station_check import worst_failing
-from ..datasets.session import Session
-from ..robot.errors import DegenerateError, NotConvergedError
+from ..datasets.io import FormatError
+from ..datasets.session import CameraIntrinsics, Session
+from ..robot.errors import DegenerateError, NotConvergedError, UgrtError
 from ..robot.transforms import inv_T, pose_error
 from .alignment import AlignConfig, align_ct_to_scan, align_multistart, overlap_fraction, prepare_ct, score, setup_start
 from .ct_cache import cached_ct_model
@@ -28,8 +31,8 @@ from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
 from .result import RegistrationRecord
-from .rgbd import (DEFAULT_FUSION, DEFAULT_PIXEL_STRIDE, Cloud, FusedDepth, depth_grid, depth_to_cloud,
-                   fuse_depth_files, fused_view_key)
+from .rgbd import (DEFAULT_FUSION, DEFAULT_PIXEL_STRIDE, Cloud, DepthRangeError, FusedDepth, calibration_intrinsics,
+                   depth_grid, depth_to_cloud, fuse_depth_files, fused_view_key)
 from .stitching import StitchConfig, StitchResult, merge, stitch
 
 Progress = Callable[[str], None]
@@ -150,10 +153,60 @@ class _Timer:
         return self.t
 
 
-def _T_cam_grid(calibration: Calibration, session: Session) -> np.ndarray:
+def _T_cam_grid(intr_all: CameraIntrinsics) -> np.ndarray:
     """The depth camera frame from the pixel grid the depth image lives on (the colour grid when aligned)."""
-    intr_all = calibration.intrinsics or session.intrinsics
     return inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+
+
+def _view_files(session: Session, v) -> str:
+    """A view's depth files for a message: the first, and how many more the burst holds."""
+    first = session.path(v.frames[0].depth)
+    return f"{first}" + (f" and {len(v.frames) - 1} more of its burst" if len(v.frames) > 1 else "")
+
+
+def _in_view(session: Session, v, e: UgrtError) -> UgrtError:
+    """The same error, saying which view (and files) it came from."""
+    if isinstance(e, FormatError):   # it names its file already
+        return FormatError(e.path, e.field, f"scan view {v.id}: {e.message}")
+    hint = ""
+    if isinstance(e, DepthRangeError):
+        hint = (f"; are the depth images in units of {session.info.depth_units_m:g} m, as depth_units_m in "
+                f"{session.root / 'session.json'} says?")
+    return type(e)(f"scan view {v.id} ({_view_files(session, v)}): {e}{hint}")
+
+
+def check_duplicate_views(session: Session) -> list[str]:
+    """Views that are one another's copies would count as independent evidence and shrink the
+    covariance: identical depth files (the same file listed twice, or the same bytes) are refused;
+    the same reported arm pose with other images is warned about (the arm may not have moved)."""
+    by_size: dict[int, list[tuple[int, Path]]] = {}
+    for v in session.views:
+        for f in v.frames:
+            p = session.path(f.depth)
+            if p.is_file():   # else the reader names it
+                by_size.setdefault(p.stat().st_size, []).append((v.id, p))
+    # Only files of equal size can be equal: hashing every depth image would cost the command
+    # line a tenth of a second, and compressed PNGs of different views practically never collide.
+    for group in by_size.values():
+        if len({vid for vid, _ in group}) < 2:
+            continue
+        seen: dict[str, tuple[int, Path]] = {}
+        for vid, p in group:
+            other = seen.setdefault(hashlib.blake2b(p.read_bytes(), digest_size=16).hexdigest(), (vid, p))
+            if other[0] != vid:
+                raise DegenerateError(f"scan views {other[0]} and {vid} hold identical depth images ({other[1]} and "
+                                      f"{p}): a copied view would count twice and shrink the covariance; "
+                                      f"remove one from {session.root / 'scan' / 'views.jsonl'}")
+    warnings = []
+    for i, a in enumerate(session.views):
+        for b in session.views[i + 1:]:
+            same_joints = (a.joints_rad is None) == (b.joints_rad is None) and (
+                a.joints_rad is None or np.array_equal(a.joints_rad, b.joints_rad))
+            if same_joints and np.array_equal(a.T_base_flange, b.T_base_flange):
+                warnings.append(f"scan views {a.id} and {b.id} report the identical arm pose but hold different "
+                                "images: if the arm did not move between them they are one view's burst counted "
+                                "twice, and the covariance is too small")
+    return warnings
 
 
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
@@ -166,8 +219,9 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
     if not session.views:
         raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
     # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
-    intr = depth_grid(calibration.intrinsics or session.intrinsics)
-    T_depth_grid = _T_cam_grid(calibration, session)
+    intr_all = calibration_intrinsics(calibration, session)
+    intr = depth_grid(intr_all)
+    T_depth_grid = _T_cam_grid(intr_all)
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
 
     def fused(v) -> tuple[FusedDepth, np.ndarray | None]:
@@ -181,9 +235,9 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
                 f = None
             if f is None:
                 f = fuse_depth_files([session.path(fr.depth) for fr in v.frames], session.info.depth_units_m,
-                                     cfg.fusion, k, intr.fx * k)
-        except DegenerateError as e:
-            raise DegenerateError(f"scan view {v.id}: {e}") from None
+                                     cfg.fusion, k, intr.fx * k, (intr.width, intr.height))
+        except (DegenerateError, FormatError) as e:
+            raise _in_view(session, v, e) from None
         return f, color
 
     pending = [pool.submit(fused, v) for v in session.views] if pool is not None else None
@@ -199,8 +253,11 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
         d = f.depth_m
         if cfg.gaussian_sigma_px > 0:
             d = gaussian_depth(d, cfg.gaussian_sigma_px)
-        c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,
-                           stride=k, sampled=True)
+        try:
+            c = depth_to_cloud(d, intr, color, calibration.depth_scale, calibration.depth_offset_m, cfg.z_range_m,
+                               stride=k, sampled=True, image_size=f.image_size)
+        except DegenerateError as e:
+            raise _in_view(session, v, e) from None
         if not np.allclose(T_depth_grid, np.eye(4)):
             c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
         out.append(c)
@@ -260,13 +317,18 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     """Register the session's planning CT to its RGBD scan; `graph` may be a joint CalibrationGraph."""
     cfg = config or RegistrationConfig()
     timer = _Timer(progress)
-    if calibration.T_flange_cam is None:
-        raise DegenerateError("registration needs an eye-in-hand calibration (T_flange_cam)")
+    check_calibration_mount(calibration, session)
     if session.ct is None:
         raise DegenerateError(f"{session.root}: the session has no ct/ folder")
+    intrinsics = calibration_intrinsics(calibration, session)   # refused before any work, not after the CT surface
     Y0 = calibration.T_flange_cam
     up = np.asarray(cfg.up_base, float)
-    warnings: list[str] = []
+    warnings: list[str] = check_duplicate_views(session)
+    if calibration.cov_T_flange_cam is None and graph is None and cfg.use_joint:
+        sr, st = cfg.joint.default_cov_T_flange_cam
+        warnings.append(f"{calibration.source} has no cov_T_flange_cam: the joint solve assumes a hand-eye "
+                        f"uncertainty of {np.degrees(sr):.2g} deg / {st * 1e3:.2g} mm (1 sigma), so every covariance "
+                        "of this result rests on that guess, not on a measured calibration")
 
     pool = ThreadPoolExecutor(max_workers=cfg.threads, thread_name_prefix="ugrt-reg") if cfg.threads > 1 else None
     try:
@@ -348,7 +410,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     joint = None
     if cfg.use_joint and al.converged:
         timer.stage("joint")
-        dm = DepthModel(calibration.depth_scale, calibration.depth_offset_m, _T_cam_grid(calibration, session))
+        dm = DepthModel(calibration.depth_scale, calibration.depth_offset_m, _T_cam_grid(intrinsics))
         views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v), dm)
                  for c, v in zip(clouds, session.views)]
         flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
@@ -389,6 +451,17 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res
+
+
+def check_calibration_mount(calibration: Calibration, session: Session) -> None:
+    """The calibration must be of this set-up (its mount) and eye-in-hand, the only one registration solves."""
+    sj = session.root / "session.json"
+    if calibration.mount != session.info.mount:
+        raise FormatError(calibration.source, "mount", f"{calibration.mount!r}, but {sj} says "
+                          f"{session.info.mount!r}: the calibration is of another set-up")
+    if calibration.T_flange_cam is None:
+        raise DegenerateError(f"{calibration.source}: registration needs an eye-in-hand calibration (T_flange_cam); "
+                              f"this one is {calibration.mount} (T_base_cam), as {sj} is")
 
 
 def _view_arm_rows(checks, n_views: int) -> list[dict]:

@@ -7,12 +7,19 @@ dropouts, so `fuse_burst(method="weighted")` is the default and "best" stays as 
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..datasets.session import CameraIntrinsics, Session, StreamIntrinsics, read_depth_png
+from ..datasets.io import FormatError
 from ..robot.errors import DegenerateError
+
+if TYPE_CHECKING:
+    from ..calib.result import Calibration
 
 FUSION_METHODS = ("weighted", "median", "best")
 DEFAULT_FUSION = "weighted"
@@ -42,6 +49,12 @@ class FusedDepth:
     sigma_m: np.ndarray       # H x W per-pixel std of the fused value (0 where no data)
     n_valid: np.ndarray       # H x W number of frames that contributed
     frame_index: int | None = None  # for "best": which frame was kept
+    image_size: tuple[int, int] | None = None   # (width, height) of the images it was fused from, at full size
+
+
+class DepthRangeError(DegenerateError):
+    """Depth exists but none of it lies in the working range: most often depth units that are
+    not what the session says, which the caller can point at."""
 
 
 def d435_sigma_z(z_m: np.ndarray, fx_px: float, baseline_m: float = 0.050, subpixel: float = 0.08) -> np.ndarray:
@@ -147,20 +160,29 @@ def pixel_rays(intr: StreamIntrinsics, stride: int = 1) -> np.ndarray:
 
 def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.ndarray | None = None,
                    depth_scale: float = 1.0, depth_offset_m: float = 0.0, z_range_m: tuple[float, float] = (0.15, 2.0),
-                   sigma_m: np.ndarray | None = None, stride: int = 1, sampled: bool = False) -> Cloud:
+                   sigma_m: np.ndarray | None = None, stride: int = 1, sampled: bool = False,
+                   image_size: tuple[int, int] | None = None) -> Cloud:
     """Back-project a depth image (metres) through pinhole intrinsics into the camera frame.
 
     The calibrated depth model `z_true = scale * z + offset` is applied first; lens distortion is
     inverted (aligned depth lives on the distorted colour grid); `stride` sub-samples pixels.
-    `sampled`: the images are already sub-sampled (`depth[::stride, ::stride]`).
+    `sampled`: the images are already sub-sampled (`depth[::stride, ::stride]`); `image_size`
+    (width, height) is then their size before sampling, when known: sampling alone cannot tell
+    847x479 from 848x480.
     """
     d = check_depth(depth_m)
+    if image_size is not None and tuple(image_size) != (intr.width, intr.height):
+        raise DegenerateError(f"depth image is {image_size[0]}x{image_size[1]} but the intrinsics say "
+                              f"{intr.width}x{intr.height}")
     full = (intr.height, intr.width)
     want = (-(-full[0] // stride), -(-full[1] // stride)) if sampled else full
     if d.shape != want:
-        every = f" sampled every {stride} pixels" if sampled and stride > 1 else ""
+        if sampled and stride > 1:   # the array is the sample, not the image: say both
+            raise DegenerateError(f"depth image sampled every {stride} pixels is {d.shape[1]}x{d.shape[0]} "
+                                  f"(an image of about {d.shape[1] * stride}x{d.shape[0] * stride}), but the "
+                                  f"intrinsics say {intr.width}x{intr.height} (sampled: {want[1]}x{want[0]})")
         raise DegenerateError(f"depth image is {d.shape[1]}x{d.shape[0]} but the intrinsics say "
-                              f"{intr.width}x{intr.height}{every} ({want[1]}x{want[0]})")
+                              f"{intr.width}x{intr.height}")
 
     def pick(img):
         a = np.asarray(img)
@@ -171,7 +193,9 @@ def depth_to_cloud(depth_m: np.ndarray, intr: StreamIntrinsics, color_bgr: np.nd
     z = np.where(valid, depth_scale * z + depth_offset_m, 0.0)
     valid &= (z >= z_range_m[0]) & (z <= z_range_m[1])
     if not valid.any():
-        raise DegenerateError(f"no depth inside the working range {z_range_m[0]}-{z_range_m[1]} m")
+        z_all = depth_scale * d[d > 0] + depth_offset_m
+        raise DepthRangeError(f"no depth inside the working range {z_range_m[0]}-{z_range_m[1]} m (the image's "
+                              f"depth spans {z_all.min():.4g}-{z_all.max():.4g} m)")
     rays = pixel_rays(intr, stride)
     zz = z[valid]
     pts = np.column_stack([rays[..., 0][valid] * zz, rays[..., 1][valid] * zz, zz]).astype(np.float64)
@@ -189,16 +213,106 @@ def depth_grid(intrinsics: CameraIntrinsics) -> StreamIntrinsics:
     return intrinsics.color if intrinsics.aligned else intrinsics.depth
 
 
-def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int, fx_px: float) -> FusedDepth:
-    """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too)."""
-    depths = [read_depth_png(p, depth_units_m, stride) for p in paths]
-    sizes = {d.shape for d in depths}
-    if len(sizes) > 1:   # name the files, at their full size (the stride divides it)
-        odd = [f"{p} ({d.shape[1] * stride}x{d.shape[0] * stride})" for p, d in zip(paths, depths)
-               if d.shape != depths[0].shape]
-        raise DegenerateError(f"burst frames differ in size: {paths[0]} is {depths[0].shape[1] * stride}x"
-                              f"{depths[0].shape[0] * stride}, but " + ", ".join(odd))
-    return fuse_burst(depths, method, fx_px=fx_px)
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def full_image_size(path, depth_units_m: float = 1.0) -> tuple[int, int]:
+    """(width, height) of an image at full size: a PNG's IHDR says it without decoding; any other
+    format the depth reader takes is decoded once."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        return int(w), int(h)
+    d = read_depth_png(Path(path), depth_units_m)
+    return d.shape[1], d.shape[0]
+
+
+def fuse_depth_files(paths: list, depth_units_m: float, method: str, stride: int, fx_px: float,
+                     size: tuple[int, int] | None = None) -> FusedDepth:
+    """A burst's depth PNGs fused on every `stride`-th pixel (plain arguments: runs in a process pool too).
+
+    `size` (width, height): the intrinsics' depth grid, which each file must match at full size
+    (sampling every 2nd pixel, 847x479 and 848x480 give the same array).
+    """
+    depths = [read_depth_png(p, depth_units_m, stride) for p in paths]   # names a missing or damaged file
+    sizes = [full_image_size(p, depth_units_m) for p in paths]
+    if len(set(sizes)) > 1:   # name the files
+        odd = [f"{p} ({w}x{h})" for p, (w, h) in zip(paths, sizes) if (w, h) != sizes[0]]
+        raise DegenerateError(f"burst frames differ in size: {paths[0]} is {sizes[0][0]}x{sizes[0][1]}, but "
+                              + ", ".join(odd))
+    if size is not None and sizes[0] != tuple(size):
+        raise FormatError(paths[0], None, f"depth image is {sizes[0][0]}x{sizes[0][1]}, the camera intrinsics "
+                                          f"(camera/intrinsics.json) say {size[0]}x{size[1]}")
+    fused = fuse_burst(depths, method, fx_px=fx_px)
+    fused.image_size = sizes[0]
+    return fused
+
+
+# How far the calibration's intrinsics may lie from the session's camera/intrinsics.json when the
+# calibration estimated them (refined in its graph, or calibrated from the board images). A D435i's
+# factory intrinsics are good to a fraction of a percent: the refinement moves fx/fy by 0.4 % on the
+# phantom's hard profile and the principal point by a pixel or two. 2 % in focal length (a 10 mm
+# shift at 0.5 m across the image) and 3 % of the image width in principal point leave room for a
+# poor factory calibration, yet refuse another camera's or another resolution's file, whose
+# hand-eye and depth fit belong to other pixels.
+REFINED_FOCAL_REL = 0.02
+REFINED_CENTRE_REL_WIDTH = 0.03
+# Not estimated: the calibration copied the session's intrinsics, so only JSON's float round trip may differ.
+SAME_REL = 1e-9
+
+
+def calibration_intrinsics(calibration: "Calibration", session: Session) -> CameraIntrinsics:
+    """The intrinsics the scan is back-projected with: the calibration's (its graph may have refined
+    them), once they are shown to be this session's camera; refused naming both files otherwise."""
+    ip = session.root / "camera" / "intrinsics.json"
+    cal = calibration.intrinsics
+    source = str(calibration.extra.get("intrinsics_source") or "")
+    if cal is None or source.startswith("none"):   # pose pairs: a virtual pinhole, no camera's intrinsics
+        return session.intrinsics
+    sess = session.intrinsics
+    if sess is None:
+        return cal
+    estimated = bool(calibration.extra.get("intrinsics_refined")) or source == "calibrated"
+
+    def refuse(field: str, got, want, why: str) -> None:
+        raise FormatError(calibration.source, f"intrinsics.{field}", f"{got}, but {ip} says {want}: {why}")
+
+    for name in ("color", "depth"):
+        c, s = getattr(cal, name), getattr(sess, name)
+        if (c.width, c.height) != (s.width, s.height):
+            refuse(f"{name}.width/height", f"{c.width}x{c.height}", f"{s.width}x{s.height}",
+                   "the calibration is of another camera stream or resolution")
+    if cal.aligned != sess.aligned:
+        refuse("aligned", cal.aligned, sess.aligned, "depth registered to colour in one and not the other")
+    dt = float(np.linalg.norm(cal.T_color_depth[:3, 3] - sess.T_color_depth[:3, 3]))
+    cos = (np.trace(cal.T_color_depth[:3, :3].T @ sess.T_color_depth[:3, :3]) - 1) / 2
+    dr = float(np.arccos(np.clip(cos, -1.0, 1.0)))
+    if dt > 1e-6 or dr > 1e-6:
+        raise FormatError(calibration.source, "intrinsics.T_color_depth", f"differs from {ip}'s by {dt * 1e3:.3f} mm / "
+                          f"{np.degrees(dr):.3f} deg: the stream extrinsics of another camera")
+    for name in ("color", "depth"):
+        c, s = getattr(cal, name), getattr(sess, name)
+        refined = estimated and (name == "color" or cal.aligned)   # the depth grid is the colour grid when aligned
+        for k in ("fx", "fy", "cx", "cy"):
+            a, b = getattr(c, k), getattr(s, k)
+            if refined:
+                off = abs(a / b - 1) if k in ("fx", "fy") else abs(a - b) / s.width
+                limit = REFINED_FOCAL_REL if k in ("fx", "fy") else REFINED_CENTRE_REL_WIDTH
+                if off > limit:
+                    refuse(f"{name}.{k}", f"{a:.3f}", f"{b:.3f}",
+                           f"{off:.1%} apart, more than a refinement of the camera's intrinsics moves them "
+                           f"({limit:.0%}{'' if k in ('fx', 'fy') else ' of the width'}): another camera's calibration?")
+            elif not np.isclose(a, b, rtol=SAME_REL, atol=1e-9):
+                refuse(f"{name}.{k}", f"{a:.6g}", f"{b:.6g}", "the calibration did not estimate its intrinsics, so "
+                       "they must be the session's: it was made with another camera (or intrinsics.json was changed)")
+        if source != "calibrated":   # the graph's refinement leaves the distortion as the camera gave it
+            n = max(len(c.coeffs), len(s.coeffs))   # 4 or 5 coefficients: trailing zeros are the same lens
+            a, b = (np.pad(np.asarray(v, float), (0, n - len(v))) for v in (c.coeffs, s.coeffs))
+            if not np.allclose(a, b, rtol=SAME_REL, atol=1e-12):
+                refuse(f"{name}.coeffs", [float(v) for v in c.coeffs], [float(v) for v in s.coeffs],
+                       "another camera's distortion")
+    return cal
 
 
 def fused_view_key(view_id, method: str, stride: int) -> tuple:
@@ -212,8 +326,10 @@ def prefetch_fused_views(session: Session, intrinsics: CameraIntrinsics, executo
     A command starts this before it imports the pipeline, so the scan is fused on the second core
     meanwhile. A registration with other settings misses the key and fuses afresh.
     """
-    fx_px = depth_grid(intrinsics).fx * stride
+    grid = depth_grid(intrinsics)
+    fx_px = grid.fx * stride
     for v in session.views:
         paths = [session.path(f.depth) for f in v.frames]
         session.prefetch(fused_view_key(v.id, method, stride),
-                         executor.submit(fuse_depth_files, paths, session.info.depth_units_m, method, stride, fx_px))
+                         executor.submit(fuse_depth_files, paths, session.info.depth_units_m, method, stride, fx_px,
+                                         (grid.width, grid.height)))
