@@ -171,6 +171,9 @@ def run_case(case: Case, n_repeat: int, save=lambda partial: None, n_repeat_pape
     res["paper_hand_eye"] = best
     cal_paper = solve_observations(run.observations, run.calibration.intrinsics, run.calibration.mount, best,
                                    CalibConfig()).calibration
+    # its intrinsics are the graph's (refined where the factory ones are off: the same data for
+    # both pipelines); said so, or the registration takes them for another camera's
+    cal_paper.extra["intrinsics_refined"] = bool(run.calibration.extra.get("intrinsics_refined"))
     # The planning CT is prepared days before treatment (`ugrt ct extract` fills the per-CT cache):
     # its extraction is timed apart, and each pipeline's localisation then finds it in the cache.
     t = time.perf_counter()
