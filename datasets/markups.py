@@ -78,7 +78,9 @@ def read_markups(path: Path | str) -> list[Markup]:
                 continue   # skipped or never placed: Slicer writes "position": "" (or a stale one)
             field = f"markups[{m_i}].controlPoints[{c_i}].position"
             pos = as_vector(get(cp, "position", path, f"markups[{m_i}].controlPoints[{c_i}]."), path, field, 3)
-            out.append(Markup(str(cp.get("label", f"P{c_i + 1}")), pos * flip / 1000.0, str(cp.get("description", ""))))
+            label = cp.get("label")   # absent or null: Slicer's own default name
+            out.append(Markup(str(label) if label not in (None, "") else f"P{c_i + 1}", pos * flip / 1000.0,
+                              str(cp.get("description") or "")))
     if not out:
         raise FormatError(path, "markups", "no control points")
     return out

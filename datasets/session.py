@@ -355,7 +355,7 @@ def _jsonl_line(path: Path, index: int) -> int:
     return [n for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()][index]
 
 
-def _read_pose_list(rows: list[Any], path: Path, kind: str,
+def read_pose_list(rows: list[Any], path: Path, kind: str,
                     robot: str | None = None) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
     out, seen = [], set()
     for i, r in enumerate(rows):
@@ -400,7 +400,7 @@ def read_session(root: Path | str) -> Session:
         s.board = BoardSpec.from_json(read_json(bp), bp)
     sp = root / "calib" / "stations.jsonl"
     if sp.exists():
-        for sid, q, T, r in _read_pose_list(read_jsonl(sp), sp, "stations", info.robot):
+        for sid, q, T, r in read_pose_list(read_jsonl(sp), sp, "stations", info.robot):
             colors = get(r, "color", sp, f"stations[{sid}].")
             if isinstance(colors, str):
                 colors = [colors]
@@ -417,7 +417,7 @@ def read_session(root: Path | str) -> Session:
 
     vp = root / "scan" / "views.jsonl"
     if vp.exists():
-        for vid, q, T, r in _read_pose_list(read_jsonl(vp), vp, "views", info.robot):
+        for vid, q, T, r in read_pose_list(read_jsonl(vp), vp, "views", info.robot):
             frames_raw = get(r, "frames", vp, f"views[{vid}].")
             if not isinstance(frames_raw, list) or not frames_raw:
                 raise FormatError(vp, f"views[{vid}].frames", "expected a non-empty list of frames")

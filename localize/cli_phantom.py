@@ -66,4 +66,7 @@ def check(session: Path = typer.Argument(..., help="a session folder (real or sy
     for k, v in summary.items():
         t.add_row(k, str(v))
     console.print(t)
-    console.print("[bold green]ok[/]")
+    if "empty depth images" in summary:   # usable (a burst's other frames fill in), but not clean
+        console.print("[bold yellow]ok, with empty depth images[/] (see above)")
+    else:
+        console.print("[bold green]ok[/]")

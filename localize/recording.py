@@ -173,7 +173,7 @@ def read_poses(path: Path | str, robot: str | None = None) -> list[PoseLine]:
     """The sidecar, checked as read_session checks scan/views.jsonl (whole, unique ids; radians;
     with `robot`, joints that give the reported pose through the arm's forward kinematics and lie
     within its joint limits), so that an import refuses it before writing anything."""
-    from ..datasets.session import _read_pose_list
+    from ..datasets.session import read_pose_list
     from ..robot.kinematics import MODELS
 
     path = Path(path)
@@ -182,7 +182,7 @@ def read_poses(path: Path | str, robot: str | None = None) -> list[PoseLine]:
         raise FormatError(path, None, "no poses: expected one line a view")
     model = MODELS.get(robot) if robot else None
     out = []
-    for i, (vid, q, T, r) in enumerate(_read_pose_list(rows, path, "views", robot)):
+    for i, (vid, q, T, r) in enumerate(read_pose_list(rows, path, "views", robot)):
         pre = f"views[{i}]."   # as read_session names the lines of scan/views.jsonl
         if q is not None and model is not None and not model.within_limits(q):
             raise FormatError(path, pre + "joints_rad", f"{np.degrees(q).round(2).tolist()} deg is outside the "

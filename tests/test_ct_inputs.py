@@ -261,6 +261,14 @@ def test_malformed_mrk_json_is_refused(tmp_path, markups, field, expected):
         read_markups(_mrk(tmp_path, markups))
 
 
+def test_mrk_json_control_point_without_a_label_gets_slicers_default_name(tmp_path):
+    pts = [{"label": None, "position": [1.0, 2.0, 3.0]}, {"label": "", "position": [4.0, 5.0, 6.0]},
+           {"position": [7.0, 8.0, 9.0]}, {"label": "R1-1", "description": None, "position": [0.0, 0.0, 0.0]}]
+    got = read_markups(_mrk(tmp_path, _fiducials(pts)))
+    assert [m.name for m in got] == ["P1", "P2", "P3", "R1-1"]   # "None" before
+    assert got[3].description == ""
+
+
 def test_fcsv_nan_coordinate_is_refused(tmp_path):
     p = tmp_path / "t.fcsv"
     p.write_text("# CoordinateSystem = LPS\n1,nan,20,50,0,0,0,1,1,1,0,top,,\n")

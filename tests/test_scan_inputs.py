@@ -423,3 +423,15 @@ def test_cli_register_refuses_an_output_folder_before_the_run(tmp_path, monkeypa
     code, out, err = run_ugrt(monkeypatch, capsys, "register", tmp_path / "none", "-c", tmp_path / "none.json",
                               "-o", tmp_path / "out")
     assert code == 2 and "is a directory" in err and "Traceback" not in err
+
+
+def test_phantom_check_says_when_some_depth_images_are_empty(tmp_path, monkeypatch, capsys):
+    """A burst with a frame of no depth is usable (fusion takes the others), but not a plain "ok"."""
+    import ugrt.datasets.phantom_check as pc
+    from cli_runner import run_ugrt
+    monkeypatch.setattr(pc, "check_session", lambda root: {"views": 1, "empty depth images": "1: scan/000/depth_01.png"})
+    code, out, _ = run_ugrt(monkeypatch, capsys, "phantom", "check", tmp_path)
+    assert code == 0 and "ok, with empty depth images" in out
+    monkeypatch.setattr(pc, "check_session", lambda root: {"views": 1})
+    code, out, _ = run_ugrt(monkeypatch, capsys, "phantom", "check", tmp_path)
+    assert code == 0 and "ok" in out and "empty" not in out
