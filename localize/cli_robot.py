@@ -91,10 +91,9 @@ def move_cmd(
 
     Every motion's clearance is measured again against the scene before anything moves."""
     from ..robot.collision import head_reach_m
-    from ..robot.drivers import connect_arm
+    from ..robot.drivers import check_uri, connect_arm
     from ..robot.motion import execute_plan
     from ..robot.errors import SafetyError
-    from ..robot.realman import RealmanAddress
     from ..robot.safety import SafetyGates, check_plan
     from ..robot.scene import load_scene
     from ..robot.plan_inputs import planned_collision, recorded_scene
@@ -102,10 +101,9 @@ def move_cmd(
     def out(line: str) -> None:
         console.print(line, markup=False, highlight=False)
 
+    check_uri(robot)    # a bad or unknown URI fails before anything else, in a dry run too
     number_option("--dwell-s", dwell_s, nonnegative=True)
     plan = _read_plan(plan_file)
-    if robot.startswith("realman://"):
-        RealmanAddress.parse(robot)    # a bad URI fails before anything else
     arm_geometry = planned_collision(plan, plan_file, collision)    # its probe head sets the approach gate
     gates = SafetyGates(allow_refused_targets=skip_refused,
                         probe_head_reach_m=head_reach_m(arm_geometry, plan.T_flange_probe))
@@ -130,8 +128,13 @@ def sim_arm_cmd(
     time_scale: float = typer.Option(1.0, help="< 1 runs motions faster than the real arm"),
 ) -> None:
     """A Realman-protocol RM65-6F controller simulator; Ctrl-C to stop."""
+    from ..datasets.io import FormatError
     from ..robot.simulator import ArmSimulator
 
+    # checked here: socket.bind would raise OverflowError (a traceback) for a port past 65535
+    if not 0 <= port <= 65535:
+        raise FormatError("--port", None, f"expected 0-65535 (0: any free port), got {port}")
+    number_option("--time-scale", time_scale, positive=True)
     sim = ArmSimulator(host=host, port=port, time_scale=time_scale).start()
     console.print(f"RM65-6F simulator listening on {sim.uri} (Ctrl-C to stop)")
     try:

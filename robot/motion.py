@@ -136,19 +136,16 @@ def _perform(plan: Plan, arm: Arm | None, steps: list[MotionStep], out: Callable
             elif s.kind == "movel":
                 arm.move_linear(s.T_base_probe, s.speed_frac, block=True)
             else:
-                time.sleep(s.dwell_s)
+                _dwell(arm, s.dwell_s)
     except StopSignal as e:
-        _stop(arm)
-        raise ArmError(f"interrupted ({e.args[0]}) during {current}; the arm was stopped") from None
+        raise ArmError(f"interrupted ({e.args[0]}) during {current}; {_stop(arm)}") from None
     except KeyboardInterrupt:
-        _stop(arm)
-        raise ArmError(f"interrupted (Ctrl-C) during {current}; the arm was stopped") from None
+        raise ArmError(f"interrupted (Ctrl-C) during {current}; {_stop(arm)}") from None
     except UgrtError as e:
-        _stop(arm)
+        _stop(arm)   # the driver's own message says whether its stop was confirmed
         raise ArmError(f"{current} failed: {e}") from None
     except Exception as e:       # anything unexpected: still stop first
-        _stop(arm)
-        raise ArmError(f"{current} failed unexpectedly ({type(e).__name__}: {e}); the arm was stopped") from None
+        raise ArmError(f"{current} failed unexpectedly ({type(e).__name__}: {e}); {_stop(arm)}") from None
     finally:
         _restore_signals(previous)
     out(f"done: {n} motions")
@@ -189,8 +186,26 @@ def _restore_signals(previous: dict) -> None:
             pass
 
 
-def _stop(arm: Arm) -> None:
+def _dwell(arm: Arm, seconds: float, poll_s: float = 0.1) -> None:
+    """Hold the probe at contact, watching the controller: an error raised while the probe rests
+    on the skin must stop the arm now, not at the next move."""
+    end = time.monotonic() + seconds
+    while True:
+        bad = [c for c in (arm.state().error_codes or []) if c != 0]
+        if bad:
+            raise ArmError(f"the controller reports error code(s) {_codes(bad)} during the dwell")
+        left = end - time.monotonic()
+        if left <= 0:
+            return
+        time.sleep(min(poll_s, left))
+
+
+def _stop(arm: Arm) -> str:
+    """Stop the arm; what to tell the user: that it stopped, or that nobody confirmed it did."""
     try:
         arm.stop()
     except Exception:
-        pass
+        return "THE STOP WAS NOT CONFIRMED: use the emergency stop"
+    if getattr(arm, "last_stop_ok", True) is False:   # drivers that know say so
+        return "THE STOP WAS NOT CONFIRMED: use the emergency stop"
+    return "the arm was stopped"

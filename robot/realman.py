@@ -4,14 +4,17 @@ Moves are sent non-blocking and followed here by polling the controller: a block
 sits in C where Ctrl-C cannot reach it, while a Python loop can stop the arm on any error,
 timeout or interrupt. A motion counts as done only when the controller is idle AND the arm is
 at the commanded target; anything else stops the arm and raises `ArmError`. A non-zero
-controller error code (`arm_state.err`) before a move or during one is a driver error too.
+controller error code (`arm_state.err`) before a move or during one is a driver error too, and
+so is a state no arm can be in (joints far past the limits, an infinite or absurd pose).
 
-The driver connects only to the address in the URI (`realman://HOST:PORT`) and checks that the
+The driver connects only to the address in the URI (`realman://A.B.C.D:PORT`, IPv4: what the
+SDK takes, so the SDK and `raw_stop` reach the same controller) and checks that the
 controller's DH table matches the kinematic model the plan was computed with.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import re
 import socket
@@ -35,7 +38,16 @@ RETURN_CODES = {
     -6: "the controller reported another device arrived",
 }
 
-_URI = re.compile(r"^realman://(?P<host>[A-Za-z0-9.\-]+|\[[0-9a-fA-F:]+\]):(?P<port>\d{1,5})/?$")
+_URI = re.compile(r"^realman://(?P<host>[^/:\[\]]+|\[[^\]]*\]):(?P<port>\d{1,5})/?$")
+# The SDK connects only to a dotted-quad IPv4 address (its C `inet_addr` also takes "127.1" or
+# "0x7f000001", which Python's raw_stop would have to resolve again): so exactly four decimal octets.
+_IPV4 = re.compile(r"^\d{1,3}(\.\d{1,3}){3}$")
+
+# A state the controller reports must be one the arm can be in; joints a few degrees past our limits
+# (encoder noise at a stop, a controller configured a little wider) are allowed, garbage is not.
+STATE_JOINT_MARGIN_RAD = np.radians(5.0)
+STATE_MAX_REACH_M = 2.0        # the RM65 reaches 0.61 m; a tool adds centimetres, not metres
+RAW_STOP_MAX_LINE = 64 * 1024  # raw_stop drops a longer unterminated message instead of buffering it
 _sdk_lock = threading.Lock()   # the SDK's global init is not thread-safe
 _sdk_ready = False
 
@@ -53,7 +65,16 @@ class RealmanAddress:
         port = int(m["port"])
         if not 0 < port < 65536:
             raise ArmError(f"robot URI {uri!r}: port {port} out of range 1-65535")
-        return cls(m["host"].strip("[]"), port)
+        host = m["host"]
+        try:
+            ok = bool(_IPV4.match(host)) and bool(ipaddress.IPv4Address(host))
+        except ValueError:        # an octet over 255
+            ok = False
+        if not ok:
+            kind = "an IPv6 address" if host.startswith("[") or ":" in host else f"host {host!r}"
+            raise ArmError(f"robot URI {uri!r}: got {kind}; the Realman SDK connects to an IPv4 address only "
+                           "(realman://A.B.C.D:PORT, e.g. realman://192.168.1.18:8080)")
+        return cls(host, port)
 
 
 def _sdk():
@@ -126,8 +147,13 @@ class RealmanArm:
             self._check_model()
             ret, tool = sdk_arm.rm_get_current_tool_frame()
             if ret == 0:
+                T_tool = pose6_to_T(tool["pose"])
+                # every reported pose is corrected by this frame: a garbage one would corrupt them all
+                if not (np.all(np.isfinite(T_tool)) and np.linalg.norm(T_tool[:3, 3]) <= STATE_MAX_REACH_M):
+                    raise ArmError(f"controller {address.host}:{address.port}: its active tool frame "
+                                   f"{tool.get('pose')!r} is not a plausible tool")
                 self._tool_name = str(tool.get("name", "Arm_Tip"))
-                self._T_flange_tool = pose6_to_T(tool["pose"])
+                self._T_flange_tool = T_tool
         except BaseException:
             self.close()
             raise
@@ -144,7 +170,9 @@ class RealmanArm:
         a = np.asarray(dh["a"][: self.model.dof], dtype=float)
         ours_d = np.array([r.d_m for r in self.model.dh])
         ours_a = np.array([r.a_prev_m for r in self.model.dh])
-        if not (np.allclose(d, ours_d, atol=1e-4) and np.allclose(a, ours_a, atol=1e-4)):
+        # a short table must be a refusal, not a numpy broadcast error
+        if not (d.shape == ours_d.shape and a.shape == ours_a.shape
+                and np.allclose(d, ours_d, atol=1e-4) and np.allclose(a, ours_a, atol=1e-4)):
             raise ArmError(f"controller {self.address.host}:{self.address.port}: its DH table (d={d.tolist()}, "
                            f"a={a.tolist()}) is not the {self.model.name} model ugrt plans with")
 
@@ -168,7 +196,8 @@ class RealmanArm:
         """Stop the arm, then build the error to raise."""
         self.stop()
         why = RETURN_CODES.get(ret, f"SDK return code {ret}") if ret is not None else ""
-        msg = f"{what} ({self.address.host}:{self.address.port}): " + "; ".join(x for x in (why, detail) if x)
+        reason = "; ".join(x for x in (why, detail) if x)
+        msg = f"{what} ({self.address.host}:{self.address.port})" + (f": {reason}" if reason else "")
         stop = "arm stopped" if self.last_stop_ok else "STOP COMMAND NOT CONFIRMED - use the emergency stop"
         return ArmError(f"{msg} ({stop})")
 
@@ -176,10 +205,23 @@ class RealmanArm:
         ret, st = self._arm.rm_get_current_arm_state()
         if ret != 0:
             raise self._fail("reading the arm state", ret)
-        q = np.radians(np.asarray(st["joint"][: self.model.dof], dtype=float))
-        T_base_tool = pose6_to_T(st["pose"])
+        try:
+            q = np.radians(np.asarray(st["joint"][: self.model.dof], dtype=float))
+            T_base_tool = pose6_to_T(st["pose"])
+            raw_errs = st.get("err", {}).get("err", [])
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise self._fail("reading the arm state", -3, detail=f"{type(e).__name__}: {e}") from None
+        # The SDK parses any number: a joint of 1e6 deg, inf or a pose 1e9 m away would otherwise pass
+        # as the arm's position, and arrival checks, time estimates and deadlines would use it.
+        if (q.shape != (self.model.dof,) or not np.all(np.isfinite(q))
+                or not self.model.within_limits(q, margin_rad=-STATE_JOINT_MARGIN_RAD)):
+            raise self._fail("reading the arm state", detail=f"the controller reported impossible joint "
+                             f"angles {st['joint']!r} deg (far outside the {self.model.name} joint range)")
+        if not (np.all(np.isfinite(T_base_tool)) and np.linalg.norm(T_base_tool[:3, 3]) <= STATE_MAX_REACH_M):
+            raise self._fail("reading the arm state", detail=f"the controller reported an impossible tool "
+                             f"pose {st['pose']!r}")
         errs = []
-        for e in st.get("err", {}).get("err", []):
+        for e in raw_errs:
             try:
                 errs.append(int(str(e), 0))
             except ValueError:
@@ -264,6 +306,10 @@ class RealmanArm:
         except KeyboardInterrupt:
             self.stop()
             raise
+        except ArmError:
+            raise                  # raised by _fail: the arm was already stopped
+        except Exception as e:     # a bug or an SDK surprise while the arm moves: stop it first
+            raise self._fail(f"{what}: following the motion", detail=f"unexpected {type(e).__name__}: {e}") from None
 
     def set_tool(self, name: str, T_flange_tool: np.ndarray, payload_kg: float = 0.0) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_]{1,10}", name):
@@ -307,14 +353,24 @@ def raw_stop(address: RealmanAddress, timeout_s: float = 1.0) -> bool:
                 chunk = s.recv(4096)
                 if not chunk:
                     return False
-                buf += chunk
-                for line in buf.split(b"\r\n"):
+                *lines, buf = (buf + chunk).split(b"\r\n")
+                if len(buf) > RAW_STOP_MAX_LINE:   # a flood, not a reply: do not keep it in memory
+                    buf = b""
+                for line in lines:
                     try:
                         msg = json.loads(line)
-                    except ValueError:
+                    except (ValueError, RecursionError):   # malformed, or nested too deep
                         continue
                     if isinstance(msg, dict) and msg.get("command") == "set_arm_stop":
-                        return bool(msg.get("arm_stop"))
+                        # only a real `true` confirms the stop ("false" is a truthy string)
+                        return msg.get("arm_stop") is True
+                if buf:   # a reply may lack its CRLF: try the tail as a whole message too
+                    try:
+                        msg = json.loads(buf)
+                    except (ValueError, RecursionError):
+                        continue
+                    if isinstance(msg, dict) and msg.get("command") == "set_arm_stop":
+                        return msg.get("arm_stop") is True
     except OSError:
         return False
     return False

@@ -5,7 +5,8 @@ It speaks the controller's JSON protocol (one compact object + CRLF a message; j
 state queries, `movej` / `movel` / `movej_p` with the completion push, tool frames and
 `set_arm_stop`. The arm moves with our kinematics: joint speed limits, trapezoidal timing,
 refusal of out-of-limit or unreachable targets. `SimFaults` injects what goes wrong on real
-hardware: a dropped connection, slow replies, refused or unanswered commands, a stop mid-move.
+hardware: a dropped connection, slow replies, refused or unanswered commands, a stop mid-move,
+and any raw bytes in place of a reply (malformed JSON, half a message, a flood, another reply).
 
 Binds only to the address it is given (default 127.0.0.1) and never connects anywhere.
 """
@@ -48,6 +49,8 @@ class SimFaults:
     - error_codes / error_after_s: the state's `arm_state.err` reports these codes (instead of
       [0]); always, or from `error_after_s` after the first move starts on (the motion itself
       goes on: the driver must stop it)
+    - raw_reply: command name -> bytes sent instead of its reply, as they are (add the CRLF
+      yourself); the command itself is not carried out (a stop answered this way does not stop)
     """
 
     drop_on: set[str] = field(default_factory=set)
@@ -58,6 +61,7 @@ class SimFaults:
     stop_after_s: float | None = None
     error_codes: list[int] = field(default_factory=list)
     error_after_s: float | None = None
+    raw_reply: dict[str, bytes] = field(default_factory=dict)
 
 
 @dataclass
@@ -85,6 +89,9 @@ def _trapezoid(tau: float, ramp: float = MAX_ACC_FRACTION) -> float:
         r = 1.0 - tau
         return 1.0 - 0.5 * vmax / ramp * r * r
     return 0.5 * vmax * ramp + vmax * (tau - ramp)
+
+
+MAX_REQUEST_BYTES = 1 << 20   # a client's unparsed input beyond this is a flood: drop the client
 
 
 class _Connection:
@@ -126,6 +133,9 @@ class ArmSimulator:
         self._port = port
         self.model = model
         self.time_scale = float(time_scale)
+        if not (np.isfinite(self.time_scale) and self.time_scale > 0):
+            # 0 or negative finishes every move at once, NaN never: neither is an arm
+            raise ValueError(f"time_scale must be a finite positive number, got {time_scale}")
         self.faults = faults or SimFaults()
         self._q = np.array(q0_rad if q0_rad is not None else DEFAULT_HOME_RAD, dtype=float)
         self._traj: _Trajectory | None = None
@@ -154,9 +164,13 @@ class ArmSimulator:
 
     def start(self) -> "ArmSimulator":
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        srv.bind((self.host, self._port))
-        srv.listen(4)
+        try:
+            srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            srv.bind((self.host, self._port))
+            srv.listen(4)
+        except BaseException:   # port in use, an address not ours: no half-open socket left behind
+            srv.close()
+            raise
         srv.settimeout(0.1)
         self._server = srv
         self._running.set()
@@ -370,12 +384,20 @@ class ArmSimulator:
                         break
                     try:
                         msg, end = decoder.raw_decode(text, pos)
-                    except json.JSONDecodeError:
-                        break
+                    except (json.JSONDecodeError, RecursionError):
+                        # Unparsable up to a CRLF: that message is garbage, skip it, or every later
+                        # command on this connection would wait behind it. No CRLF yet: wait for more.
+                        crlf = text.find("\r\n", pos)
+                        if crlf < 0:
+                            break
+                        pos = crlf + 2
+                        continue
                     pos = end
                     if isinstance(msg, dict):
                         self._handle(conn, msg)
                 buf = text[pos:].encode()
+                if len(buf) > MAX_REQUEST_BYTES:
+                    break
         finally:
             conn.close()
             with self._lock:
@@ -394,6 +416,14 @@ class ArmSimulator:
         if f.delay_s > 0 and (not f.delay_on or name in f.delay_on):
             time.sleep(f.delay_s)
         if name in f.silent:
+            return
+        if name in f.raw_reply:
+            with conn.lock:
+                if conn.open:
+                    try:
+                        conn.sock.sendall(f.raw_reply[name])
+                    except OSError:
+                        conn.open = False
             return
         reply = self._reply(conn, name, msg, refused=name in f.refuse)
         if reply is not None:
