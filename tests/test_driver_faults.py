@@ -19,8 +19,8 @@ from ugrt.robot.arm import ArmError  # noqa: E402
 from ugrt.robot.drivers import check_uri, connect_arm  # noqa: E402
 from ugrt.robot.realman import RealmanAddress, RealmanArm, raw_stop  # noqa: E402
 from ugrt.robot.simulator import ArmSimulator  # noqa: E402
+from test_sim_realman import sim  # noqa: E402,F401  (the simulator fixture, shared)
 
-TIME_SCALE = 0.25
 STATE, TRAJ = "get_current_arm_state", "get_arm_current_trajectory"
 
 
@@ -31,12 +31,6 @@ def _state_reply(sim, joints=None, pose=None) -> bytes:
     if pose is not None:
         d["arm_state"]["pose"] = pose
     return (json.dumps(d, separators=(",", ":")) + "\r\n").encode()
-
-
-@pytest.fixture
-def sim():
-    with ArmSimulator(host="127.0.0.1", port=0, time_scale=TIME_SCALE) as s:
-        yield s
 
 
 @pytest.fixture
