@@ -362,7 +362,7 @@ def raw_stop(address: RealmanAddress, timeout_s: float = 1.0) -> bool:
                     except (ValueError, RecursionError):   # malformed, or nested too deep
                         continue
                     if isinstance(msg, dict) and msg.get("command") == "set_arm_stop":
-                        # only a real `true` confirms the stop ("false" is a truthy string)
+                        # only a real `true` confirms the stop (the string "false" would pass a plain if)
                         return msg.get("arm_stop") is True
                 if buf:   # a reply may lack its CRLF: try the tail as a whole message too
                     try:
