@@ -311,5 +311,5 @@ def import_recording(path: Path | str, session_dir: Path | str, poses: Path | st
             frames_left = True
         except EndOfRecording:
             frames_left = False
-        read_session(root)   # what the import wrote reads back whole, or it is undone with the rest
-    return ImportResult(read_session(session_dir), frames_left)
+        session = read_session(root)   # what the import wrote reads back whole, or it is undone with the rest
+    return ImportResult(session, frames_left)
