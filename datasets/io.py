@@ -200,6 +200,12 @@ def read_json(path: Path | str) -> Any:
         raise FormatError(path, None, f"not valid JSON ({e})") from None
 
 
+def jsonl_line_numbers(path: Path | str) -> list[int]:
+    """The file line of each row read_jsonl returns (it skips blank lines): for messages that name
+    the line a user sees in an editor. Only called when there is something to report, or on a small file."""
+    return [n for n, line in enumerate(Path(path).read_text().splitlines(), start=1) if line.strip()]
+
+
 def read_jsonl(path: Path | str) -> list[Any]:
     path = Path(path)
     if not path.is_file():

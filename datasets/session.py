@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from .io import (FormatError, as_float, as_pose, as_vector, atomic_write_bytes, atomic_write_json,
-                 atomic_write_jsonl, get, read_json, read_jsonl)
+                 atomic_write_jsonl, get, jsonl_line_numbers, read_json, read_jsonl)
 from .labels import read_label_names
 from .png16 import decode_gray16
 
@@ -350,11 +350,6 @@ def write_depth_png(path: Path, depth_m: np.ndarray, depth_units_m: float) -> Pa
 
 # ---- reading ---------------------------------------------------------------------------
 
-def _jsonl_line(path: Path, index: int) -> int:
-    """The line number of the `index`-th row read_jsonl returned: it skips blank lines."""
-    return [n for n, line in enumerate(path.read_text().splitlines(), start=1) if line.strip()][index]
-
-
 def read_pose_list(rows: list[Any], path: Path, kind: str,
                     robot: str | None = None) -> list[tuple[int, np.ndarray | None, np.ndarray, dict]]:
     out, seen = [], set()
@@ -362,7 +357,7 @@ def read_pose_list(rows: list[Any], path: Path, kind: str,
         pre = f"{kind}[{i}]."
         v = as_float(get(r, "id", path, pre), path, pre + "id")   # refuses NaN, infinity, strings, booleans
         if v != round(v):   # int() would truncate 3.7 to 3: another station's id, or a silent duplicate
-            raise FormatError(path, pre + "id", f"line {_jsonl_line(path, i)}: expected a whole number, got {v}")
+            raise FormatError(path, pre + "id", f"line {jsonl_line_numbers(path)[i]}: expected a whole number, got {v}")
         sid = int(v)
         if sid in seen:
             raise FormatError(path, pre + "id", f"duplicate id {sid}")

@@ -20,7 +20,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from ..datasets.io import FormatError, as_vector, atomic_write_jsonl, read_json, read_jsonl
+from ..datasets.io import FormatError, as_vector, atomic_write_jsonl, jsonl_line_numbers, read_json, read_jsonl
 from ..datasets.session import (BoardSpec, CameraIntrinsics, SessionInfo, append_jsonl, now_iso, write_board,
                                 write_intrinsics, write_png, write_session_info)
 from ..robot.arm import Arm, ArmState
@@ -344,9 +344,7 @@ def read_joint_plan(path: Path | str) -> np.ndarray:
     path = Path(path)
     if path.suffix == ".jsonl":
         rows = read_jsonl(path)
-        # read_jsonl skips blank lines: name the line a user sees in an editor
-        lines = [n for n, ln in enumerate(path.read_text().splitlines(), start=1) if ln.strip()]
-        where = [f"line {n}" for n in lines]
+        where = [f"line {n}" for n in jsonl_line_numbers(path)]   # as a user sees them in an editor
     else:
         raw = read_json(path)
         rows = raw.get("stations", raw.get("views")) if isinstance(raw, dict) else raw
