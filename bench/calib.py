@@ -9,6 +9,11 @@ run, and whether it names the station when one reading is made wrong (joint 6 re
 The graph estimates the board's print scale; where the phantom's board is exactly as specified
 (`d435i`), `graph_certified` is the graph again with board.json saying so (print_scale_sigma),
 the fact OpenCV's methods assume. The targets are judged on `graph`.
+The OpenCV methods above get ugrt's detections (saddle-fitted corners, markers searched again), the
+strongest baseline OpenCV's solvers can have. The same sessions are also run through OpenCV's own
+detector (`cvdet_*`: CharucoDetector's cornerSubPix corners as they are, no marker search; the
+bursts merged and the intrinsics taken as for ugrt), the pipeline a user of OpenCV would run, with
+the graph on those corners too (what the solver alone gains at OpenCV's corner noise).
 
   .venv/bin/python bench/calib.py            full: 20 seeds x {d435i, hard}, coverage over >= 50 runs
   .venv/bin/python bench/calib.py --quick    a smoke run (or UGRT_BENCH_QUICK=1)
@@ -39,6 +44,8 @@ CACHE = DEFAULT_CACHE
 RESULTS = Path(__file__).resolve().parent / "results" / "calib.json"
 CHI2_6_95 = 12.5916
 METHODS = ("graph", "graph_certified") + CLASSICAL_METHODS
+CV_PREFIX = "cvdet_"   # the same methods on OpenCV's own corners
+CV_METHODS = tuple(CV_PREFIX + m for m in ("graph",) + CLASSICAL_METHODS)
 CERTIFIED_SIGMA = 1e-4   # board.json print_scale_sigma of a certified target (what OpenCV's methods assume: exact)
 BAD_READING_DEG, BAD_STATION = 0.1, 7
 
@@ -109,12 +116,11 @@ def run_case(case: Case) -> dict:
     row = {"profile": case.profile, "seed": case.seed, "n_stations": case.n_stations,
            "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"], "solve_cpu_s": run.timing_s["solve_cpu"],
            "detect_s": run.timing_s["detect"], "total_s": total, "methods": {}}
-    for m in run.methods:
-        if m.T_hand_eye is None:
-            row["methods"][m.method] = {"rot_deg": None, "trans_mm": None, "error": m.error}
-            continue
-        dr, dt = pose_error(m.T_hand_eye, case.T_flange_cam)
-        row["methods"][m.method] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": m.rms_px}
+    _score_methods(row, run, case, "")
+    # OpenCV's detector as it comes: the corners a user of OpenCV's pipeline would hand its solvers
+    cv = CalibConfig()
+    cv = replace(cv, detection=replace(cv.detection, saddle_fit=False, refine_markers=False))
+    _score_methods(row, calibrate_session(s, "all", "eye-in-hand", cv), case, CV_PREFIX)
     if case.board_print_scale == 1.0:
         # the board is exactly as specified, so a certificate saying so is true: the graph told what
         # OpenCV's methods take for granted (never on `hard`, whose print is 0.3 % large)
@@ -151,6 +157,15 @@ def run_case(case: Case) -> dict:
     return row
 
 
+def _score_methods(row: dict, run, case: Case, prefix: str) -> None:
+    for m in run.methods:
+        if m.T_hand_eye is None:
+            row["methods"][prefix + m.method] = {"rot_deg": None, "trans_mm": None, "error": m.error}
+            continue
+        dr, dt = pose_error(m.T_hand_eye, case.T_flange_cam)
+        row["methods"][prefix + m.method] = {"rot_deg": float(np.rad2deg(dr)), "trans_mm": float(dt * 1e3), "rms_px": m.rms_px}
+
+
 def _arm_alarms(cal) -> list[int]:
     """Every station over its arm test's limit (the warning names the worst, and lists the others)."""
     return [r["id"] for r in cal.per_station if "arm_test" in r and r["arm_test"]["statistic"] > r["arm_test"]["limit"]]
@@ -181,15 +196,20 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
     for p in sorted({r["profile"] for r in rows}):
         pr = [r for r in rows if r["profile"] == p]
         table = {}
-        for m in METHODS:
+        for m in METHODS + CV_METHODS:
             rot, rot90, n = _med(rows, p, m, "rot_deg")
             tr, tr90, _ = _med(rows, p, m, "trans_mm")
             table[m] = {"median_rot_deg": rot, "p90_rot_deg": rot90, "median_trans_mm": tr, "p90_trans_mm": tr90, "n": n}
         best_cv = min((table[m]["median_trans_mm"], m) for m in CLASSICAL_METHODS if table[m]["n"])
+        best_pipe = min(((table[CV_PREFIX + m]["median_trans_mm"], CV_PREFIX + m) for m in CLASSICAL_METHODS
+                         if table[CV_PREFIX + m]["n"]), default=(float("nan"), ""))
         out["profiles"][p] = {
             "runs": len(pr), "methods": table, "best_opencv": best_cv[1],
             "graph_over_best_opencv_trans": table["graph"]["median_trans_mm"] / best_cv[0],
             "graph_certified_over_best_opencv_trans": table["graph_certified"]["median_trans_mm"] / best_cv[0],
+            "best_opencv_pipeline": best_pipe[1],
+            "graph_over_best_opencv_pipeline_trans": table["graph"]["median_trans_mm"] / best_pipe[0],
+            "cvdet_graph_over_best_opencv_pipeline_trans": table[CV_PREFIX + "graph"]["median_trans_mm"] / best_pipe[0],
             "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
             "crb_trans_rms_mm_median": float(np.median([r["crb_trans_rms_mm"] for r in pr])),
             "crb_rot_rms_deg_median": float(np.median([r["crb_rot_rms_deg"] for r in pr])),
@@ -226,6 +246,9 @@ def print_tables(summary: dict) -> None:
                 continue
             print(f"{m:<16} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
         print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
+        print(f"on OpenCV's own corners (cvdet_*): ugrt's graph / best OpenCV pipeline ({s['best_opencv_pipeline']}) "
+              f"{s['graph_over_best_opencv_pipeline_trans']:.3f}; the graph on those corners / it "
+              f"{s['cvdet_graph_over_best_opencv_pipeline_trans']:.3f}")
         if s["methods"]["graph_certified"]["n"]:
             print(f"graph_certified: board.json declares print_scale_sigma {CERTIFIED_SIGMA:g} (the board is as specified, "
                   f"as OpenCV assumes): / best OpenCV {s['graph_certified_over_best_opencv_trans']:.3f}")

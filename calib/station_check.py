@@ -14,7 +14,9 @@ divided by a variance factor taken from the median station, not from all, so the
 hide itself. A station is flagged when w exceeds chi2's (1 - alpha / G) quantile: with alpha 1 %,
 a set that fits the model raises a false alarm once in a hundred calibrations. bench/calib.py:
 joint 6 of one station read 0.1 deg off is named in 20 of 20 d435i runs (20 x that arm's noise)
-and 10 of 20 hard ones (5 x), and none of the 40 clean runs raised an alarm.
+and 11 of 20 hard ones (5 x); no clean d435i run raised an alarm, 2 of 20 clean hard ones did
+(more than alpha: the hard profile's blurred corners err together within a view, which the
+per-corner image noise does not model).
 
 The scan views of a treatment session are tested the same way in the joint graph
 (registration/joint.py), each reading against the surface its view saw. Their priors carry the
