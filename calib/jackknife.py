@@ -176,7 +176,7 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
     H_all = H_shared + sum(Hs)
     try:
         loo = np.linalg.inv(H_all[None] - np.array(Hs))   # each station's leave-out inverse
-        D = np.einsum("cij,cj->ci", loo, np.array(gs))
+        D = -np.einsum("cij,cj->ci", loo, np.array(gs))   # GTSAM linearises to A dx = b with b = -error
         cov_all = np.linalg.inv(H_all)
     except np.linalg.LinAlgError:
         return None   # some station alone observes an unknown: no jackknife to be had

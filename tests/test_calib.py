@@ -563,6 +563,10 @@ def test_linearised_jackknife_matches_solves_without_each_station():
     jack_true = 9 / 10 * D.T @ D
     sd_true, sd_lin = np.sqrt(np.diag(jack_true)), np.sqrt(np.diag(jk.cov_jackknife[:6, :6]))
     assert np.allclose(sd_lin, sd_true, rtol=0.05), (sd_lin, sd_true)
+    # and each station's shift points where the re-solve went (a sign error keeps the covariance)
+    shifts = np.array([jk.shifts[c][:6] for c in range(10)])
+    cos = np.sum(shifts * moves, axis=1) / np.linalg.norm(shifts, axis=1) / np.linalg.norm(moves, axis=1)
+    assert cos.min() > 0.95, cos
 
 
 def test_jackknife_null_matches_its_spread_when_the_model_holds():
