@@ -329,38 +329,42 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
     slots: dict[int, int] = {}
     sol = None
     e0 = None
-    n_total = 0
     for rnd in range(cfg.rounds):
-        n_total, per_view = 0, []
+        # correspondences at the current estimate, then the noise their residuals show, then the
+        # factors at that noise: the last round's factors (and so the marginals) carry the sigma reported
+        matches: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
         res_all = []
-        for vi, v in enumerate(views):
+        for vi in range(len(views)):
             p = points(vi)
             A = inv_T(X) @ G[vi] @ Y
             d, idx = tree.query(p @ A[:3, :3].T + A[:3, 3], distance_upper_bound=cfg.max_distance_m)
             ok = np.isfinite(d)
             if ok.sum() < 10:
-                fac = None
-            else:
-                q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
-                res_all.append(surface_residual(X, Y, G[vi], p[ok], q, n))
-                fac = surface_factor(v.T_base_flange, samples[vi][ok], q, n, sigma * widen, cfg.huber_k,
-                                     key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None,
-                                     depth=rays[vi].select(ok) if use_depth else None)
-                n_total += int(ok.sum())
-            if fac is None:
+                matches.append(None)
+                continue
+            q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
+            matches.append((ok, q, n))
+            res_all.append(surface_residual(X, Y, G[vi], p[ok], q, n))
+        n_total = sum(int(m[0].sum()) for m in matches if m is not None)
+        if n_total < 30:
+            raise DegenerateError(f"only {n_total} scan points lie within {cfg.max_distance_m * 1e3:.0f} mm of the CT "
+                                  "skin: the coarse registration did not bring the surfaces together")
+        if cfg.estimate_noise:
+            r = np.concatenate(res_all)
+            sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), cfg.sigma_floor_m)
+        for vi, (v, m) in enumerate(zip(views, matches)):
+            if m is None:
                 if vi in slots:  # a view that lost its correspondences: neutralise its old factor
                     cg.graph.remove(slots.pop(vi))
                 continue
+            ok, q, n = m
+            fac = surface_factor(v.T_base_flange, samples[vi][ok], q, n, sigma * widen, cfg.huber_k,
+                                 key_flange=K.T_BASE_FLANGE_VIEW(vi) if cfg.refine_flange else None,
+                                 depth=rays[vi].select(ok) if use_depth else None)
             if vi in slots:
                 cg.graph.replace(slots[vi], fac)
             else:
                 slots[vi] = cg.add_factor(fac)
-        if n_total < 30:
-            raise DegenerateError(f"only {n_total} scan points lie within {cfg.max_distance_m * 1e3:.0f} mm of the CT "
-                                  "skin: the coarse registration did not bring the surfaces together")
-        if cfg.estimate_noise and res_all:
-            r = np.concatenate(res_all)
-            sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), cfg.sigma_floor_m)
         sol = cg.optimize(cfg.max_iterations)
         if e0 is None:
             e0 = sol.error_initial

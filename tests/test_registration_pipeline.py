@@ -74,6 +74,20 @@ def test_joint_graph_beats_surface_icp_alone(world, result):
     assert _tre_mm(result.T_base_ct, T_bct, tum) <= _tre_mm(result.T_base_ct_icp, T_bct, tum) + 0.05
 
 
+def test_the_covariance_is_the_one_its_reported_surface_sigma_gives(world):
+    """The joint graph re-estimates the surface noise each round; the marginals must come from
+    factors at the sigma it reports, not at an earlier round's."""
+    s, _ = world
+    # one round, from an a-priori sigma far off what the residuals at the ICP answer show
+    one = RegistrationConfig(joint=dataclasses.replace(RegistrationConfig().joint, rounds=1, sigma_m=0.005))
+    first = register_session(s, world_calibration(), one)
+    assert first.joint.sigma_m < 0.5 * one.joint.sigma_m
+    fixed = dataclasses.replace(one, joint=dataclasses.replace(one.joint, estimate_noise=False, sigma_m=first.joint.sigma_m))
+    again = register_session(s, world_calibration(), fixed)
+    sd, sd_again = np.sqrt(np.diag(first.cov_T_base_ct)), np.sqrt(np.diag(again.cov_T_base_ct))
+    assert np.allclose(sd, sd_again, rtol=0.02), (sd, sd_again)
+
+
 def _factor_case(rng):
     """Poses X = T_base_ct, Y = T_flange_cam, F = T_base_flange and 20 camera points, CT points, normals."""
     X = make_T(rot_z(0.3) @ rot_x(-1.2), [0.4, 0.1, 0.05])
