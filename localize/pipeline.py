@@ -143,7 +143,7 @@ def localize_session(session: Session, calibration: Calibration, config: Localiz
     warnings = list(reg.warnings)
 
     cov_T_base_ct = reg.cov_T_base_ct
-    if reg.joint is None or not reg.joint.depth_in_graph:   # else the joint marginal holds it already
+    if not reg.cov_includes_depth:   # else the registration's covariance holds it already
         cov_T_base_ct = cov_T_base_ct + _depth_term(calibration, reg, T_base_cam)
 
     tumor = None
@@ -186,7 +186,8 @@ def _depth_term(calibration: Calibration, reg: RegistrationResult, T_base_cams: 
 
     The share that came from the hand-eye's own error is left out: the depth was fitted to agree
     with that hand-eye, so in a scan the two errors cancel, and the hand-eye's covariance is in
-    the joint graph already. Older calibration files have only the two sigmas (no correlation).
+    the registration's already (the joint graph's marginal, or registration/held.py's).
+    Older calibration files have only the two sigmas (no correlation).
     """
     cov = calibration.extra.get("depth_cov_given_hand_eye")
     if cov is None:

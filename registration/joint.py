@@ -261,6 +261,48 @@ def _sample_view(points_cam: np.ndarray, voxel_m: float, n_max: int, rng: np.ran
     return p
 
 
+def patch_widening(samples: list[np.ndarray], cfg: JointConfig) -> float:
+    """How much the surface factors' sigma is widened: residuals of neighbouring points are
+    correlated (CT surface, smoothed depth), so the factors count one independent patch per
+    `patch_m` square. Inside the graph, not on the marginal afterwards, so the surface does not
+    outweigh the hand-eye and flange priors."""
+    extent = np.ptp(np.vstack(samples), axis=0)
+    n_patches = max(1.0, float(np.prod(np.sort(extent)[1:]) / cfg.patch_m ** 2) * max(1, len(samples)) / 2)
+    return float(np.sqrt(max(1.0, sum(len(p) for p in samples) / n_patches)))
+
+
+Match = tuple[np.ndarray, np.ndarray, np.ndarray]   # (kept samples, their CT points, CT normals)
+
+
+def match_views(points_cam: list[np.ndarray], X: np.ndarray, Y: np.ndarray, G: list[np.ndarray],
+                ct_points: np.ndarray, ct_normals: np.ndarray, tree: cKDTree,
+                cfg: JointConfig) -> tuple[list[Match | None], np.ndarray]:
+    """Each view's nearest CT surface points at the estimate (None: under 10 within the gate), and
+    the point-to-plane residuals of all of them."""
+    matches: list[Match | None] = []
+    res = []
+    for p, Gv in zip(points_cam, G):
+        A = inv_T(X) @ Gv @ Y
+        d, idx = tree.query(p @ A[:3, :3].T + A[:3, 3], distance_upper_bound=cfg.max_distance_m)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            matches.append(None)
+            continue
+        q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
+        matches.append((ok, q, n))
+        res.append(surface_residual(X, Y, Gv, p[ok], q, n))
+    n_total = sum(int(m[0].sum()) for m in matches if m is not None)
+    if n_total < 30:
+        raise DegenerateError(f"only {n_total} scan points lie within {cfg.max_distance_m * 1e3:.0f} mm of the CT "
+                              "skin: the coarse registration did not bring the surfaces together")
+    return matches, np.concatenate(res)
+
+
+def residual_sigma(res: np.ndarray, cfg: JointConfig) -> float:
+    """The surface noise the residuals show (their MAD), never below the CT skin's own accuracy."""
+    return max(1.4826 * float(np.median(np.abs(res - np.median(res)))), cfg.sigma_floor_m)
+
+
 def treatment_graph(T_flange_cam: np.ndarray, cov_T_flange_cam: np.ndarray | None, cfg: JointConfig) -> CalibrationGraph:
     """The graph of a treatment session: the calibrated hand-eye as a prior, nothing else yet."""
     cg = CalibrationGraph()
@@ -320,38 +362,16 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
                 cg.add_pose_prior(k, G[vi], cov_f)
                 view_priors[vi] = (G[vi], cov_f)
     sigma = cfg.sigma_m
-    # Residuals of neighbouring points are correlated (CT surface, smoothed depth): the factors
-    # count one independent patch per `patch_m` square, by widening their sigma. Inside the graph,
-    # not on the marginal afterwards, so the surface does not outweigh the hand-eye and flange priors.
-    extent = np.ptp(np.vstack(samples), axis=0)
-    n_patches = max(1.0, float(np.prod(np.sort(extent)[1:]) / cfg.patch_m ** 2) * max(1, len(views)) / 2)
-    widen = np.sqrt(max(1.0, sum(len(p) for p in samples) / n_patches))
+    widen = patch_widening(samples, cfg)
     slots: dict[int, int] = {}
     sol = None
     e0 = None
     for rnd in range(cfg.rounds):
         # correspondences at the current estimate, then the noise their residuals show, then the
         # factors at that noise: the last round's factors (and so the marginals) carry the sigma reported
-        matches: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = []
-        res_all = []
-        for vi in range(len(views)):
-            p = points(vi)
-            A = inv_T(X) @ G[vi] @ Y
-            d, idx = tree.query(p @ A[:3, :3].T + A[:3, 3], distance_upper_bound=cfg.max_distance_m)
-            ok = np.isfinite(d)
-            if ok.sum() < 10:
-                matches.append(None)
-                continue
-            q, n = ct_points[idx[ok]], ct_normals[idx[ok]]
-            matches.append((ok, q, n))
-            res_all.append(surface_residual(X, Y, G[vi], p[ok], q, n))
-        n_total = sum(int(m[0].sum()) for m in matches if m is not None)
-        if n_total < 30:
-            raise DegenerateError(f"only {n_total} scan points lie within {cfg.max_distance_m * 1e3:.0f} mm of the CT "
-                                  "skin: the coarse registration did not bring the surfaces together")
+        matches, res = match_views([points(vi) for vi in range(len(views))], X, Y, G, ct_points, ct_normals, tree, cfg)
         if cfg.estimate_noise:
-            r = np.concatenate(res_all)
-            sigma = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), cfg.sigma_floor_m)
+            sigma = residual_sigma(res, cfg)
         for vi, (v, m) in enumerate(zip(views, matches)):
             if m is None:
                 if vi in slots:  # a view that lost its correspondences: neutralise its old factor

@@ -30,6 +30,7 @@ from .ct_cache import cached_ct_model
 from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
 from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
+from .held import held_covariance
 from .result import RegistrationRecord
 from .rgbd import (DEFAULT_FUSION, DEFAULT_PIXEL_STRIDE, Cloud, DepthRangeError, FusedDepth, calibration_intrinsics,
                    depth_grid, depth_to_cloud, fuse_depth_files, fused_view_key)
@@ -108,6 +109,7 @@ class RegistrationResult:
     joint: JointSolution | None = None
     cpu_s: dict[str, float] = field(default_factory=dict)
     target_normals: list[TargetNormal] = field(default_factory=list)
+    cov_includes_depth: bool = False   # the depth correction's error is in cov_T_base_ct already
 
     def to_record(self) -> RegistrationRecord:
         extra = {"n_body_points": int(len(self.body_cloud_base)), "cpu_s": self.cpu_s,
@@ -407,13 +409,14 @@ def register_session(session: Session, calibration: Calibration, config: Registr
 
     T_bc, Y, cov_Y = al.T_base_ct, Y0, calibration.cov_T_flange_cam
     cov_bc = np.full((6, 6), np.nan)
+    cov_has_depth = False
     joint = None
+    dm = DepthModel(calibration.depth_scale, calibration.depth_offset_m, _T_cam_grid(intrinsics))
+    views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v), dm)
+             for c, v in zip(clouds, session.views)]
+    flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
     if cfg.use_joint and al.converged:
         timer.stage("joint")
-        dm = DepthModel(calibration.depth_scale, calibration.depth_offset_m, _T_cam_grid(intrinsics))
-        views = [ViewPoints(c.points, v.T_base_flange, _view_flange_cov(session, v), dm)
-                 for c, v in zip(clouds, session.views)]
-        flange_scale = float((calibration.extra.get("noise") or {}).get("flange_sigma_scale") or 1.0)
         joint = solve_joint(views, ct.points_ct, ct.normals_ct, al.T_base_ct, Y0, calibration.cov_T_flange_cam,
                             cfg.joint, graph=graph, flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align),
                             depth_prior=DepthPrior.from_calibration(calibration))
@@ -427,8 +430,14 @@ def register_session(session: Session, calibration: Calibration, config: Registr
         if dt * 1e3 > cfg.max_joint_vs_icp_mm:
             warnings.append(f"joint solution moved {dt * 1e3:.1f} mm / {np.degrees(dr):.2f} deg from the ICP answer")
         T_bc, Y, cov_bc, cov_Y = joint.T_base_ct, joint.T_flange_cam, joint.cov_T_base_ct, joint.cov_T_flange_cam
-    elif not cfg.use_joint:
-        cov_bc = _icp_covariance(body.points, ct, T_bc, cfg.align.inlier_m)
+        cov_has_depth = joint.depth_in_graph
+    elif not cfg.use_joint and al.converged:
+        # the calibration and the readings held, as the paper's pipeline does: their errors pass into T_base_ct
+        held = held_covariance(views, ct.points_ct, ct.normals_ct, T_bc, Y0, calibration.cov_T_flange_cam, cfg.joint,
+                               flange_sigma_scale=flange_scale, ct_tree=prepare_ct(ct, cfg.align),
+                               depth_prior=DepthPrior.from_calibration(calibration),
+                               carried_by=_carried_by(st, T_fk))
+        cov_bc, cov_has_depth = held.cov_T_base_ct, held.depth_included
 
     timer.stage("score")
     # Final quality on the cloud the final answer implies (FK views with the refined hand-eye).
@@ -447,7 +456,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     timing.update({f"align_{k}": v for k, v in timing_align.items()})
     res = RegistrationResult(T_bc, cov_bc, Y, cov_Y, fitness, rmse, overlap, converged, timing, final_cloud.points,
                              ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint,
-                             dict(timer.cpu), tn)
+                             dict(timer.cpu), tn, cov_has_depth)
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res
@@ -462,6 +471,18 @@ def check_calibration_mount(calibration: Calibration, session: Session) -> None:
     if calibration.T_flange_cam is None:
         raise DegenerateError(f"{calibration.source}: registration needs an eye-in-hand calibration (T_flange_cam); "
                               f"this one is {calibration.mount} (T_base_cam), as {sj} is")
+
+
+def _carried_by(st: StitchResult, T_base_cam_fk: list[np.ndarray]) -> list[tuple[int, np.ndarray]]:
+    """Which view's reading places each view, and the view's camera in that view's camera frame:
+    the stitching's anchor places every view it aligned; a view it left at its FK pose (a
+    correction refused) stands on its own reading."""
+    a = st.anchor
+    out = []
+    for v, (T, T_fk) in enumerate(zip(st.T_base_cam, T_base_cam_fk)):
+        aligned = a is not None and (v == a or not np.array_equal(T, T_fk))
+        out.append((a, inv_T(st.T_base_cam[a]) @ T) if aligned else (v, np.eye(4)))
+    return out
 
 
 def _view_arm_rows(checks, n_views: int) -> list[dict]:
@@ -518,21 +539,3 @@ def _starts(body_base: np.ndarray, ct: CTModel, cfg: RegistrationConfig) -> list
     a = V[:, -1]
     b = np.cross(up, a)
     return [setup_start(body_base, ct, h, up) for h in (a, b, -a, -b)]
-
-
-def _icp_covariance(body_base: np.ndarray, ct: CTModel, T_base_ct: np.ndarray, dist_m: float) -> np.ndarray:
-    """Surface-only covariance (point-to-plane information), for the non-joint (paper) pipeline."""
-    T_ct_base = inv_T(T_base_ct)
-    p = body_base @ T_ct_base[:3, :3].T + T_ct_base[:3, 3]
-    d, i = cKDTree(ct.points_ct).query(p, distance_upper_bound=dist_m)
-    ok = np.isfinite(d)
-    if ok.sum() < 10:
-        return np.full((6, 6), np.nan)
-    n = ct.normals_ct[i[ok]]
-    J = np.hstack([np.cross(n, p[ok]), -n])
-    r = np.einsum("ij,ij->i", n, p[ok] - ct.points_ct[i[ok]])
-    s2 = max(float(np.var(r)), 1e-8)
-    try:
-        return np.linalg.inv(J.T @ J / s2)
-    except np.linalg.LinAlgError:
-        return np.full((6, 6), np.nan)

@@ -48,6 +48,8 @@ class StitchResult:
     timing_s: float
     warnings: list[str] = field(default_factory=list)
     view_index: list[np.ndarray] | None = None  # per view, the index in cloud_base of each of its points
+    # the view left at its forward-kinematics pose that the others were aligned to (None: each at its own)
+    anchor: int | None = None
 
 
 def _transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -118,7 +120,8 @@ def stitch_kiss(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: S
     T_list = [est[v] for v in range(len(clouds_cam))]
     t1 = time.perf_counter()
     cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)
-    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where,
+                        order[0])
 
 
 def _order_by_centrality(T_list: list[np.ndarray]) -> list[int]:
@@ -162,7 +165,7 @@ def stitch_pairwise_fpfh(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray
         acc.estimate_normals(param_n)
     t1 = time.perf_counter()
     cloud, where = merge_indexed(clouds_cam, T_list, cfg.output_voxel_m)
-    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where)
+    return StitchResult(cloud, T_list, [T @ inv_T(Tf) for T, Tf in zip(T_list, T_base_cam_fk)], t1 - t0, warnings, where, 0)
 
 
 def stitch(clouds_cam: list[Cloud], T_base_cam_fk: list[np.ndarray], cfg: StitchConfig | None = None,

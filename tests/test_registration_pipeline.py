@@ -226,6 +226,19 @@ def test_paper_pipeline_runs_on_the_same_session(world):
     assert pose_error(r.T_base_ct, T_bct)[1] < 0.02
 
 
+def test_the_held_calibration_pipeline_covariance_holds_the_truth_and_the_hand_eye(world):
+    """`--no-joint` holds the hand-eye and the readings: their errors must be in its covariance,
+    which then holds the true pose; a looser hand-eye widens it."""
+    s, T_bct = world
+    cfg = dataclasses.replace(RegistrationConfig(), use_joint=False, head_base=(0.0, 1.0, 0.0))
+    r = register_session(s, world_calibration(), cfg)
+    assert r.joint is None and r.converged
+    xi = gtsam.Pose3.Logmap(gtsam.Pose3(r.T_base_ct).between(gtsam.Pose3(T_bct)))
+    assert xi @ np.linalg.solve(r.cov_T_base_ct, xi) < 22.46   # chi2(6) at 99.9 %
+    loose = register_session(s, world_calibration(cov_scale=100.0), cfg)
+    assert np.trace(loose.cov_T_base_ct[3:, 3:]) > 4 * np.trace(r.cov_T_base_ct[3:, 3:])
+
+
 def test_a_view_whose_arm_reading_disagrees_with_its_surface_is_named(world, result, tmp_path):
     s, _ = world
     assert result.joint.view_checks and not any(c.flagged for c in result.joint.view_checks)
