@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from ..robot.errors import DegenerateError
 from . import keys as K
 
 
@@ -67,7 +68,11 @@ def envelope(cov_model: np.ndarray, cov_other: np.ndarray, null_eigenvalues: np.
     that raw figure tripled the variance along it (100 % coverage where 95 % was asked).
     Without them the envelope holds both ellipsoids.
     """
-    L = np.linalg.cholesky(cov_model)
+    try:
+        L = np.linalg.cholesky(cov_model)
+    except np.linalg.LinAlgError:
+        raise DegenerateError("the calibration's covariance is not positive definite: these stations leave "
+                              "some unknown unobserved; add stations that turn the camera about other axes") from None
     M = np.linalg.solve(L, np.linalg.solve(L, cov_other).T)   # L^-1 C L^-T
     w, V = np.linalg.eigh(0.5 * (M + M.T))
     if null_eigenvalues is not None:
@@ -179,7 +184,10 @@ def station_jackknife(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, s
         D = -np.einsum("cij,cj->ci", loo, np.array(gs))   # GTSAM linearises to A dx = b with b = -error
         cov_all = np.linalg.inv(H_all)
     except np.linalg.LinAlgError:
-        return None   # some station alone observes an unknown: no jackknife to be had
+        # some station alone observes an unknown: no jackknife to be had. Only where that is exact;
+        # where a station nearly alone observes one, its leave-out spread is huge, and
+        # station_check names the station the result rests on
+        return None
     G = len(D)
     idx = np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in keys])
     shifts = {sid: d[idx] for sid, d in zip(sids, D)}

@@ -569,6 +569,12 @@ def test_linearised_jackknife_matches_solves_without_each_station():
     assert cos.min() > 0.95, cos
 
 
+def test_an_envelope_of_a_singular_covariance_is_refused_not_a_numpy_error():
+    from ugrt.calib.jackknife import envelope
+    with pytest.raises(DegenerateError, match="not positive definite"):
+        envelope(np.diag([1.0, 1.0, 0.0]), np.eye(3))
+
+
 def test_jackknife_null_matches_its_spread_when_the_model_holds():
     """Data drawn from the graph's own noise model (corner noise, flange noise at its prior): the
     jackknife's whitened eigenvalues, averaged over seeds, are what the null simulation predicts,
