@@ -26,6 +26,10 @@ def markdown_tables(ev: Evaluation) -> str:
         lines.append(_row(REGION_NAMES.get(k, k), s))
     lines.append(f"| paper | - | {PAPER['mae_x_mm']:.3f} | {PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
                  f"{PAPER['mae_t_mm']:.3f} | {PAPER['min_t_mm']:.3f} | {PAPER['max_t_mm']:.3f} | - | - |")
+    # the repeat runs share one calibration and one planning CT, whose errors move every run alike
+    lines += ["", "The repeat runs of one session share its calibration and its CT, so their errors, and whether "
+              "they fall inside the 95 % ellipsoids, are correlated: the share inside is a session's, not that "
+              "of independent trials."]
     lines += ["", "## Table 2: random positioning (random skin points)", "",
               "| point | error X (mm) | error Y (mm) | error Z (mm) | translation (mm) | 95 % radius (mm) |",
               "|---|---|---|---|---|---|"]
