@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, get, read_json
+from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, check_cov_frame, cov_frame, get, read_json
 from ..datasets.session import CameraIntrinsics, now_iso
 
 CALIBRATION_SCHEMA = "ugrt.calibration/1"
@@ -29,7 +29,7 @@ class Calibration:
     depth_scale: float = 1.0
     depth_offset_m: float = 0.0
     T_base_cam: np.ndarray | None = None      # eye-to-hand
-    cov_T_base_cam: np.ndarray | None = None
+    cov_T_base_cam: np.ndarray | None = None  # 6x6, tangent [rot, trans], camera (body) frame
     rms_px: float = float("nan")
     per_station: list[dict[str, Any]] = field(default_factory=list)
     stations_used: list[int] = field(default_factory=list)
@@ -50,6 +50,8 @@ class Calibration:
         if self.T_base_cam is not None:
             d["T_base_cam"] = self.T_base_cam
             d["cov_T_base_cam"] = self.cov_T_base_cam
+        if (self.cov_T_flange_cam if self.mount == "eye-in-hand" else self.cov_T_base_cam) is not None:
+            d["cov_frame"] = calibration_cov_frame(self.mount)
         d.update({"T_base_board": self.T_base_board, "intrinsics": self.intrinsics.to_json(),
                   "depth": {"scale": self.depth_scale, "offset_m": self.depth_offset_m},
                   "residuals": {"rms_px": self.rms_px, "per_station": self.per_station},
@@ -57,6 +59,12 @@ class Calibration:
                   "ugrt_version": _version()})
         d.update(self.extra)
         return d
+
+
+def calibration_cov_frame(mount: str) -> str:
+    """The frame of the hand-eye covariance: the graph's marginal (and the jackknife envelope, in
+    the same tangent) of T_flange_cam or T_base_cam, whose body frame is the camera's."""
+    return cov_frame("T_flange_cam" if mount == "eye-in-hand" else "T_base_cam", "cam")
 
 
 def _version() -> str:
@@ -187,7 +195,8 @@ def read_calibration(path: Path | str) -> Calibration:
         raise FormatError(path, "stations_used", f"expected a list of station ids, got {used!r}")
     used = [_whole(v, path, f"stations_used[{i}]") for i, v in enumerate(used)]
     _check_extra(d, path)
-    known = {"schema", "mount", "method", "T_flange_cam", "cov_T_flange_cam", "T_base_cam", "cov_T_base_cam",
+    check_cov_frame(d, path, calibration_cov_frame(mount))
+    known = {"schema", "mount", "method", "T_flange_cam", "cov_T_flange_cam", "T_base_cam", "cov_T_base_cam", "cov_frame",
              "T_base_board", "intrinsics", "depth", "residuals", "stations_used", "created", "ugrt_version"}
     return Calibration(
         mount=mount, method=str(d.get("method", "")),

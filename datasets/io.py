@@ -33,6 +33,31 @@ class FormatError(UgrtError, ValueError):
         return type(self), (self.path, self.field, self.message)
 
 
+def itk_reason(e: RuntimeError, max_chars: int = 400) -> str:
+    """What an ITK exception says, without its source location and object address.
+
+    ITK puts the reason on the line after "file.hxx:145:" and may continue it over several lines
+    (a direction matrix, NRRD's chain of "[nrrd] ..." causes): the last line alone can be "0 0 1".
+    """
+    import re
+
+    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+    if lines and lines[0].startswith("Exception thrown in SimpleITK") and len(lines) > 1:
+        lines = lines[1:]                                       # "... ImageFileReader_Execute: /path/x.hxx:145:"
+    if lines:   # "ITK ERROR: Image(0x5601...): ", "sitk::ERROR: "
+        lines[0] = re.sub(r"^(\w+::|ITK )?ERROR: (\w+\(0x[0-9a-fA-F]+\): )?", "", lines[0])
+    text = " ".join(lines)
+    if len(text) > max_chars and len(lines) > 3:   # NRRD's chain of causes: the first says what, the last two why
+        text = " ".join([lines[0], "...", *lines[-2:]])
+    return text or "unknown error"
+
+
+def itk_unreadable(path: Path | str, e: RuntimeError) -> FormatError:
+    """The one message for a volume SimpleITK cannot read, whichever command read it (the CT
+    extraction, the phantom builder): the file and ITK's reason, not ITK's source path."""
+    return FormatError(path, None, f"SimpleITK cannot read it ({itk_reason(e)})")
+
+
 def _read_umask() -> int:
     # os.umask can only be read by setting it: set and restore once, at import (single-threaded then)
     mask = os.umask(0o022)
@@ -285,3 +310,22 @@ def as_pose(value: Any, path: Path, field: str, max_translation_m: float = 10.0)
         raise FormatError(path, field, f"translation {np.linalg.norm(T[:3, 3]):.1f} exceeds "
                           f"{max_translation_m} m: it looks like millimetres where metres are due")
     return T
+
+
+# ---- pose covariances: the frame a file says they are in ----------------------------------
+
+def cov_frame(pose: str, body: str) -> str:
+    """The `cov_frame` a file gives for the 6x6 covariance of `pose` (DESIGN.md: files say which
+    frame). GTSAM's marginals perturb on the right, `T * Exp(xi)`, so `xi = [rot, trans]` is in
+    the pose's body frame: the child frame `body` of T_parent_child."""
+    return f"tangent [rot, trans] of {pose}, body ({body}) frame"
+
+
+def check_cov_frame(d: dict, path: Path, expected: str) -> None:
+    """A file's `cov_frame`, where it gives one, must be the frame ugrt reads the covariance in:
+    one in another frame would be propagated wrongly, silently. Older files without it are read
+    as written by ugrt (they were)."""
+    got = d.get("cov_frame")
+    if got is not None and got != expected:
+        raise FormatError(path, "cov_frame", f"expected {expected!r} (the frame ugrt reads the covariance in), "
+                                             f"got {got!r}")

@@ -36,8 +36,9 @@ truth.json extras "intrinsics_color" (they differ from the session's only on `ha
 values: 1 body, 2 bladder, 3 uterus, 4 rectum, 5 bone, 6 tumour (body mask = labels > 0; the
 couch is in the HU volume but unlabelled). Markers are white 10 mm discs on the skin.
 
-Eye-to-hand truth: `T_flange_cam` and `T_base_board` are identity placeholders; the extras
-`T_base_cam` and `T_flange_board` carry the truth.
+Eye-to-hand truth: `T_flange_cam` and `T_base_board` are null (the camera is not on the flange,
+the board moves with it); the extras `T_base_cam` and `T_flange_board` carry the truth. Without
+calibration stations there is no board: `T_base_board` is null too.
 """
 
 from __future__ import annotations
@@ -370,7 +371,7 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
             T_base_cam_static = look_at(eye, np.array([0.30, -0.10, 0.12]), up=(0.0, 0.0, 1.0))
             placements = calib_stations_eye_to_hand(cfg.n_stations, r_stations, true_intr, plate, T_base_cam_static,
                                                     T_flange_board, world.obstacles)
-            extras = {"mount": "eye-to-hand", "T_base_cam": T_base_cam_static, "T_flange_board": T_flange_board}
+            extras = {"T_base_cam": T_base_cam_static, "T_flange_board": T_flange_board}
     timing["stations_ik"] = time.perf_counter() - t0 - sum(timing.values())
 
     # ---- scan views (eye-in-hand only) ---------------------------------------------------
@@ -476,8 +477,9 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
     R_bb = world.T_base_body[:3, :3]
     tumour_ct = np.asarray(body.tumour.centre_m) + body.c_ct
     truth = Truth(
-        T_flange_cam=T_flange_cam if cfg.mount == "eye-in-hand" else np.eye(4),
-        T_base_board=plate.T_base_board if (plate is not None and cfg.mount == "eye-in-hand") else np.eye(4),
+        # null where the world has no such pose: an identity there would read as a true fact
+        T_flange_cam=T_flange_cam if cfg.mount == "eye-in-hand" else None,
+        T_base_board=plate.T_base_board if (plate is not None and cfg.mount == "eye-in-hand") else None,
         T_base_ct=world.T_base_ct,
         tumor_ct_m=tumour_ct, tumor_base_m=apply_T(world.T_base_ct, tumour_ct[None])[0],
         targets=[TruthTarget(m.name, m.region, p, apply_T(world.T_base_ct, p[None])[0], R_bb @ m.n_body)
@@ -493,6 +495,7 @@ def make_phantom(out_dir: Path | str, config: PhantomConfig | None = None, progr
                "stations_joints_rad": [pl.q for pl in placements], "views_joints_rad": [pl.q for _, pl in views],
                "views_region": [r for r, _ in views], "T_base_body": world.T_base_body,
                "board_print_scale": prof.print_scale},
+        mount=cfg.mount,
     )
     write_truth(tdir, truth)
     V = np.concatenate([world.scene.surfaces[0].vertices_base, world.scene.surfaces[1].vertices_base])

@@ -166,23 +166,23 @@ def read_volume(path: Path) -> tuple[np.ndarray, CTGrid]:
     """
     import SimpleITK as sitk
 
-    from .io import FormatError
+    from .io import FormatError, itk_unreadable
 
     path = Path(path)
-    if path.is_dir():
-        reader = sitk.ImageSeriesReader()
-        files = reader.GetGDCMSeriesFileNames(str(path))
-        if not files:
-            raise FormatError(path, None, "no DICOM series in this folder")
-        reader.SetFileNames(files)
-        img = reader.Execute()
-    else:
-        if not path.is_file():
-            raise FormatError(path, None, "volume file not found")
-        try:
+    try:   # ITK's own text starts with its source path: itk_unreadable gives `ugrt ct extract`'s message
+        if path.is_dir():
+            reader = sitk.ImageSeriesReader()
+            files = reader.GetGDCMSeriesFileNames(str(path))
+            if not files:
+                raise FormatError(path, None, "no DICOM series in this folder")
+            reader.SetFileNames(files)
+            img = reader.Execute()
+        else:
+            if not path.is_file():
+                raise FormatError(path, None, "volume file not found")
             img = sitk.ReadImage(str(path))
-        except RuntimeError as e:
-            raise FormatError(path, None, f"not a readable volume ({str(e).splitlines()[0]})") from None
+    except RuntimeError as e:
+        raise itk_unreadable(path, e) from None
     if img.GetDimension() != 3:
         raise FormatError(path, None, f"expected a 3-D volume, got {img.GetDimension()}-D")
     D = np.asarray(img.GetDirection()).reshape(3, 3)

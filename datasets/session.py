@@ -433,6 +433,7 @@ def read_session(root: Path | str) -> Session:
 
 
 CT_VOLUME_NAMES = ("ct.nii.gz", "ct.nii", "ct.nrrd", "ct.nhdr", "ct.mha", "ct.mhd", "dicom")
+CT_TARGETS_NAMES = ("targets.mrk.json", "targets.fcsv")   # the first found is the session's skin targets
 _NOT_DICOM = (".json", ".nii", ".gz", ".nrrd", ".nhdr", ".mha", ".mhd", ".raw", ".fcsv")
 
 
@@ -469,8 +470,19 @@ def find_ct(ct_dir: Path) -> CTFiles | None:
                    if (ct_dir / n).exists()), None)
     lj = ct_dir / "labels.json"
     names = read_label_names(lj) if lj.exists() else None
-    targets = next((ct_dir / n for n in ("targets.mrk.json", "targets.fcsv") if (ct_dir / n).exists()), None)
+    targets = next((ct_dir / n for n in CT_TARGETS_NAMES if (ct_dir / n).exists()), None)
     return CTFiles(volume, labels, names, targets)
+
+
+def targets_beside(volume: Path) -> Path | None:
+    """The skin targets `find_ct` would pair with this CT: in the folder holding it (a DICOM series
+    folder holds them itself, unless it is a session's ct/dicom/), or None.
+
+    `ugrt ct extract` takes them so that the cache entry it fills is the one the session's
+    localisation looks up (the targets are part of the key)."""
+    v = Path(volume)
+    folder = v if v.is_dir() and v.name != "dicom" else v.parent
+    return next((folder / n for n in CT_TARGETS_NAMES if (folder / n).exists()), None)
 
 
 # ---- writing ---------------------------------------------------------------------------

@@ -38,3 +38,18 @@ def count_option(name: str, value: int, minimum: int) -> int:
     if value < minimum:
         raise FormatError(name, None, f"expected a whole number >= {minimum}, got {value}")
     return value
+
+
+def print_plan_warnings(plan, stored: bool = True) -> None:
+    """The plan's warnings (`stored`; the planner's one line per refused target among them), then
+    how `ugrt move` takes a plan with refusals. That hint is printed, not stored: plan.json keeps
+    each refusal once, and a re-plan that reaches every target would leave a stored hint stale."""
+    from rich.markup import escape
+
+    for w in plan.warnings if stored else []:
+        console.print(f"[yellow]warning:[/] {escape(w)}")
+    refused = [t.name for t in plan.targets if t.status == "refused"]
+    if refused:
+        console.print(f"[yellow]warning:[/] {len(refused)} target{'s' if len(refused) > 1 else ''} refused "
+                      f"({escape(', '.join(refused))}): `ugrt move` refuses this plan unless given --skip-refused, "
+                      "which moves through the others")

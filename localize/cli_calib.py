@@ -44,7 +44,9 @@ def side_files(out: Path) -> tuple[Path, Path]:
 
 @calib_app.command("solve")
 def solve(session: Path = typer.Argument(..., help="session folder, or a pose-pair file (.json/.yaml/.csv)"),
-          method: str = typer.Option("graph", "--method", help="graph|tsai|park|horaud|andreff|daniilidis|shah|li|all"),
+          # words, not one a|b|c token: the help column wraps at spaces and cuts a token it cannot fit
+          method: str = typer.Option("graph", "--method", help="graph, tsai, park, horaud, andreff, daniilidis, "
+                                     "shah, li, or all (every method side by side)"),
           mount: Optional[str] = typer.Option(None, "--mount", help="eye-in-hand|eye-to-hand (default: the session's)"),
           out: Path = typer.Option(Path("calibration.json"), "-o", "--out", help="calibration.json to write"),
           intrinsics: str = typer.Option("camera", "--intrinsics", help="camera (intrinsics.json) | calibrate (from the board images)"),

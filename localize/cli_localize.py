@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import Iterator, Optional
 
 import typer
-from rich.markup import escape
 from rich.table import Table
 
-from .cli_app import app, console, number_option
+from .cli_app import app, console, number_option, print_plan_warnings
 from .cli_registration import HEADS
 
 
@@ -119,10 +118,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             if no_ik:
                 plan = localization_to_plan(loc, cfg.T_flange_probe)
             else:
+                # the planner lists each refusal in plan.warnings; print_plan_warnings adds the hint
                 plan = plan_localization(loc, cfg.T_flange_probe, gates,
                                          PlannerConfig(on_failure="mark", collision_file=collision))
-                plan.warnings += [f"target {t.name} refused: {t.message} (`ugrt move --skip-refused` moves "
-                                  "through the others)" for t in plan.targets if t.status == "refused"]
         plan.timing_s["total"] = time.perf_counter() - t0
     finally:
         # waits at most for the view in hand: a helper left behind would outlive the command
@@ -143,8 +141,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         write_rrd(rrd, loc, plan, s)
         console.print(f"rerun recording -> {rrd}")
     console.print(_summary(loc, None if no_ik else plan))
-    for w in plan.warnings:
-        console.print(f"[yellow]warning:[/] {escape(w)}")
+    print_plan_warnings(plan)
     console.print(f"registration fitness {loc.registration.fitness:.3f}, rmse {loc.registration.rmse_m * 1e3:.2f} mm; "
                   f"{plan.timing_s['total']:.2f} s -> {output}")
 

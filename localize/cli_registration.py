@@ -52,7 +52,8 @@ def register(session: Path = typer.Argument(..., help="session folder with scan/
 @ct_app.command("extract")
 def ct_extract(ct: Path = typer.Argument(..., help="CT volume (NIfTI, NRRD, MHA) or DICOM series folder"),
                labels: Optional[Path] = typer.Option(None, "--labels", "-l", help="label map (.nii.gz, .nrrd, .seg.nrrd)"),
-               targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv)"),
+               targets: Optional[Path] = typer.Option(None, "--targets", help="skin targets (.mrk.json or .fcsv; "
+                                                      "default: targets.mrk.json or targets.fcsv beside the CT)"),
                out: Path = typer.Option(Path("ct_model"), "-o", "--out"),
                no_ct_cache: bool = typer.Option(False, "--no-ct-cache", help="extract afresh; neither read nor fill "
                                                 "the per-CT cache ($UGRT_CACHE_DIR or ~/.cache/ugrt/ct)")) -> None:
@@ -65,6 +66,13 @@ def ct_extract(ct: Path = typer.Argument(..., help="CT volume (NIfTI, NRRD, MHA)
         from ..datasets.labels import read_label_names
 
         names = read_label_names(labels.parent / "labels.json")   # the session reader's names: the same cache key
+    if targets is None:
+        from ..datasets.session import targets_beside
+
+        # the session reader pairs a session's ct/ with the targets beside it: the same cache key again
+        targets = targets_beside(ct)
+        if targets is not None:
+            console.print(f"skin targets: {escape(str(targets))} (beside the CT; --targets names others)")
     # the same arguments as register_session's lookup, so a later localisation of this CT is a hit
     found = cached_ct_model(ct, labels, names, targets, use_cache=not no_ct_cache)
     model = found.model

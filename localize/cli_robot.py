@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from .cli_app import app, console, number_option
+from .cli_app import app, console, number_option, print_plan_warnings
 
 
 def _read_plan(path: Path):
@@ -48,10 +48,12 @@ def plan_cmd(
     standoff_m: float = typer.Option(0.030, help="approach stand-off along the normal (m)"),
     axis_tol_deg: float = typer.Option(0.5, help="probe axis within this angle of the normal"),
     collision: Optional[Path] = typer.Option(None, help="capsule file (default: the packaged RM65-6F model)"),
-    mark_refused: bool = typer.Option(False, "--mark-refused",
-                                      help="write refused targets as refused instead of failing"),
+    # what `ugrt plan` always does now (as `ugrt localize` does); kept so that scripts passing it still run
+    mark_refused: bool = typer.Option(False, "--mark-refused", hidden=True,
+                                      help="no effect: refused targets are always marked refused"),
 ) -> None:
-    """IK, approach and clearance for every target of a plan."""
+    """IK, approach and clearance for every target of a plan; a target no route reaches is marked refused."""
+    from ..robot.errors import SafetyError
     from ..robot.ik import IKConfig
     from ..robot.plan import write_plan
     from ..robot.planner import PlannerConfig, plan_targets
@@ -64,14 +66,25 @@ def plan_cmd(
     number_option("--axis-tol-deg", axis_tol_deg, positive=True)
     _within_move_gates(standoff_m, axis_tol_deg)
     plan = _read_plan(plan_file)
+    # Refused targets are marked, not the end of the run (as in `ugrt localize`): `ugrt move` takes
+    # such a plan only with --skip-refused, and then moves through the planned targets alone.
     cfg = PlannerConfig(ik=IKConfig(axis_tol_deg=axis_tol_deg, margin_m=margin_m), standoff_m=standoff_m,
-                        collision_file=collision, on_failure="mark" if mark_refused else "raise")
+                        collision_file=collision, on_failure="mark")
     with console.status("planning probe poses"):
         plan = plan_targets(plan, load_scene(scene), cfg)
     for t in plan.targets:
         console.print(f"{t.name:10s} {t.status:8s} {t.message}", markup=False, highlight=False)
+    # A plan no move could run, even skipping refusals, is refused whole as `ugrt localize`'s safety
+    # gates refuse it: nothing written, so it cannot replace a plan.json that can be moved.
+    no_target = bool(plan.targets) and not any(t.planned for t in plan.targets)
+    no_return = [w for w in plan.warnings if w.startswith("back to start refused")]
+    if no_target or no_return:
+        why = "no target could be planned" if no_target else "the arm has no clear way back to the start"
+        raise SafetyError(f"{plan_file}: {why}, nothing written: "
+                          + "; ".join(w for w in plan.warnings if w.startswith(("target ", "back to start "))))
     record_scene(plan, scene, output or plan_file)     # for `ugrt move` to measure again
     out = write_plan(output or plan_file, plan)
+    print_plan_warnings(plan, stored=False)     # each target's line above says why
     console.print(f"wrote {out} ({plan.timing_s.get('plan', 0):.2f} s)")
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets.io import FormatError
+from ..datasets.io import FormatError, itk_unreadable
 from ..datasets.labels import TUMOUR_NAMES, find_label, slicer_segments  # noqa: F401  (find_label: re-exported)
 
 VOLUME_SUFFIXES = (".nii", ".nii.gz", ".nrrd", ".mha", ".mhd", ".seg.nrrd")
@@ -78,26 +78,7 @@ def _read_image(path: Path) -> sitk.Image:
         _check_nifti_length(path)
         return sitk.ReadImage(str(path))
     except RuntimeError as e:
-        raise FormatError(path, None, f"SimpleITK cannot read it ({_itk_reason(e)})") from None
-
-
-def _itk_reason(e: RuntimeError, max_chars: int = 400) -> str:
-    """What an ITK exception says, without its source location and object address.
-
-    ITK puts the reason on the line after "file.hxx:145:" and may continue it over several lines
-    (a direction matrix, NRRD's chain of "[nrrd] ..." causes): the last line alone can be "0 0 1".
-    """
-    import re
-
-    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
-    if lines and lines[0].startswith("Exception thrown in SimpleITK") and len(lines) > 1:
-        lines = lines[1:]                                       # "... ImageFileReader_Execute: /path/x.hxx:145:"
-    if lines:   # "ITK ERROR: Image(0x5601...): ", "sitk::ERROR: "
-        lines[0] = re.sub(r"^(\w+::|ITK )?ERROR: (\w+\(0x[0-9a-fA-F]+\): )?", "", lines[0])
-    text = " ".join(lines)
-    if len(text) > max_chars and len(lines) > 3:   # NRRD's chain of causes: the first says what, the last two why
-        text = " ".join([lines[0], "...", *lines[-2:]])
-    return text or "unknown error"
+        raise itk_unreadable(path, e) from None
 
 
 SLICE_STEP_TOL = 0.05   # share of the series' slice step two neighbouring slices may deviate from it

@@ -9,10 +9,11 @@ from typing import Any
 import numpy as np
 
 from ..calib.result import _cov, _version
-from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, get, read_json
+from ..datasets.io import FormatError, as_float, as_pose, atomic_write_json, check_cov_frame, cov_frame, get, read_json
 from ..datasets.session import now_iso
 
 REGISTRATION_SCHEMA = "ugrt.registration/1"
+COV_FRAME = cov_frame("T_base_ct", "ct")   # the joint graph's marginal of T_base_ct
 
 
 @dataclass
@@ -33,7 +34,7 @@ class RegistrationRecord:
 
     def to_json(self) -> dict:
         d = {"schema": REGISTRATION_SCHEMA, "T_base_ct": self.T_base_ct, "cov_T_base_ct": self.cov_T_base_ct,
-             "cov_frame": "tangent [rot, trans] of T_base_ct, body (ct) frame",
+             "cov_frame": COV_FRAME,
              "T_flange_cam": self.T_flange_cam, "cov_T_flange_cam": self.cov_T_flange_cam,
              "fitness": self.fitness, "rmse_m": self.rmse_m, "overlap": self.overlap, "converged": self.converged,
              "failure": self.failure, "timing_s": self.timing_s, "warnings": self.warnings,
@@ -52,6 +53,7 @@ def read_registration(path: Path | str) -> RegistrationRecord:
     if get(d, "schema", path) != REGISTRATION_SCHEMA:
         raise FormatError(path, "schema", f"expected {REGISTRATION_SCHEMA!r}, got {d.get('schema')!r}")
     cov = _cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct")
+    check_cov_frame(d, path, COV_FRAME)
     timing = d.get("timing_s", {}) or {}
     if not isinstance(timing, dict):
         raise FormatError(path, "timing_s", "expected an object of stage -> seconds")

@@ -14,9 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from ..datasets.io import FormatError, as_float, as_pose, as_vector, atomic_write_json, get, read_json
+from ..datasets.io import (FormatError, as_float, as_pose, as_vector, atomic_write_json, check_cov_frame, cov_frame,
+                           get, read_json)
 
 PLAN_SCHEMA = "ugrt.plan/1"
+# registration.json's: the registration's marginal, plus the depth calibration's share in the same tangent
+COV_FRAME = cov_frame("T_base_ct", "ct")
 STATUSES = ("pending", "planned", "refused")
 
 
@@ -59,7 +62,7 @@ class PlanTarget:
 class Plan:
     T_flange_probe: np.ndarray
     T_base_ct: np.ndarray
-    cov_T_base_ct: np.ndarray                  # 6x6, tangent [rot, trans]
+    cov_T_base_ct: np.ndarray                  # 6x6, tangent [rot, trans], body (ct) frame: COV_FRAME
     tumor: Tumor | None                        # None: the CT has no tumour label (written as null)
     targets: list[PlanTarget]
     registration: RegistrationQuality
@@ -100,7 +103,7 @@ def target_to_json(t: PlanTarget) -> dict:
 def plan_to_json(plan: Plan) -> dict:
     d: dict[str, Any] = {
         "schema": PLAN_SCHEMA, "robot": plan.robot, "T_flange_probe": plan.T_flange_probe,
-        "T_base_ct": plan.T_base_ct, "cov_T_base_ct": plan.cov_T_base_ct,
+        "T_base_ct": plan.T_base_ct, "cov_T_base_ct": plan.cov_T_base_ct, "cov_frame": COV_FRAME,
         "tumor": None if plan.tumor is None else {"base_m": plan.tumor.base_m, "cov_m2": plan.tumor.cov_m2},
         "targets": [target_to_json(t) for t in plan.targets],
         "registration": {"fitness": plan.registration.fitness, "rmse_m": plan.registration.rmse_m},
@@ -204,7 +207,8 @@ def read_plan(path: Path | str) -> Plan:
     dup = sorted({n for n in names if n is not None and names.count(n) > 1})
     if dup:
         raise FormatError(path, "targets", f"target names must be unique; repeated: {dup}")
-    known = {"schema", "robot", "T_flange_probe", "T_base_ct", "cov_T_base_ct", "tumor", "targets",
+    check_cov_frame(d, path, COV_FRAME)
+    known = {"schema", "robot", "T_flange_probe", "T_base_ct", "cov_T_base_ct", "cov_frame", "tumor", "targets",
              "registration", "timing_s", "warnings", "start_joints_rad"}
     extra = {k: v for k, v in d.items() if k not in known}
     lifts = extra.get("return_transit_joints_rad")
