@@ -103,7 +103,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         from .pipeline import LocalizeConfig, localize_session
         from .planning import localization_to_plan, plan_localization
 
-        cfg = LocalizeConfig(gate_radius95_m=gate_mm / 1000.0)
+        cfg = LocalizeConfig()   # the radius gate is SafetyGates', below
         cfg.registration.ct_cache = not no_ct_cache
         cfg.registration.head_base = HEADS[head] if head else None
         # A target the IK cannot reach safely is marked refused, not the end of the run: the plan

@@ -34,7 +34,6 @@ Progress = Callable[[str], None]
 @dataclass
 class LocalizeConfig:
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    gate_radius95_m: float = 0.002        # refuse to plan when a target's 95 % radius exceeds this
     normal_source: str = "ct"             # "ct": planning-CT surface mapped to base; "scan": today's RGBD surface
     normal_check_deg: float = 5.0         # warn when CT and scan normals disagree by more
     target_sigma_ct_m: float = 0.0        # picking uncertainty of a planned CT point (per axis), if known
