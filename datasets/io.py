@@ -220,7 +220,7 @@ def read_json(path: Path | str) -> Any:
     if not path.is_file():
         raise FormatError(path, None, "file not found")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise FormatError(path, None, f"not valid JSON ({e})") from None
 
@@ -228,7 +228,7 @@ def read_json(path: Path | str) -> Any:
 def jsonl_line_numbers(path: Path | str) -> list[int]:
     """The file line of each row read_jsonl returns (it skips blank lines): for messages that name
     the line a user sees in an editor. Only called when there is something to report, or on a small file."""
-    return [n for n, line in enumerate(Path(path).read_text().splitlines(), start=1) if line.strip()]
+    return [n for n, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1) if line.strip()]
 
 
 def read_jsonl(path: Path | str) -> list[Any]:
@@ -236,7 +236,7 @@ def read_jsonl(path: Path | str) -> list[Any]:
     if not path.is_file():
         raise FormatError(path, None, "file not found")
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise FormatError(path, None, f"not valid JSON lines ({e})") from None
     rows = []

@@ -98,7 +98,7 @@ def _read_fcsv(path: Path) -> list[Markup]:
     if not path.is_file():
         raise FormatError(path, None, "file not found")
     system, columns, out = "RAS", None, []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
         if line.startswith("#"):
             body = line[1:].strip()
             if body.startswith("CoordinateSystem"):

@@ -290,7 +290,7 @@ def _clear_previous(sdir: Path, tdir: Path) -> None:
             continue
         ours = False
         try:
-            doc = json.loads((d / marker).read_text())
+            doc = json.loads((d / marker).read_text(encoding="utf-8"))
             ours = str(doc.get("notes", "")).startswith("ugrt phantom") if marker == "session.json" \
                 else doc.get("schema") == "ugrt.truth/1"
         except (OSError, ValueError):

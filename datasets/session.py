@@ -517,7 +517,7 @@ def append_jsonl(path: Path, row: dict) -> None:
     import os
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
+    with open(path, "a", encoding="utf-8") as f:
         f.write(json.dumps(row) + "\n")
         f.flush()
         os.fsync(f.fileno())

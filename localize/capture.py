@@ -104,7 +104,7 @@ class SessionWriter:
         p = self.root / rel
         if not p.exists():
             return []
-        lines = [ln for ln in p.read_text().splitlines() if ln.strip()]
+        lines = [ln for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip()]
         try:
             json.loads(lines[-1]) if lines else None
         except json.JSONDecodeError:
@@ -118,7 +118,7 @@ class SessionWriter:
             if not isinstance(rows[-1], dict) or not isinstance(rows[-1].get("id"), int):
                 raise FormatError(p, f"line {i}", "expected an object with an integer id")
         keep = [r for r in rows if not r.get("partial")]
-        if len(keep) != len(lines) or len(lines) != len(p.read_text().splitlines()):
+        if len(keep) != len(lines) or len(lines) != len(p.read_text(encoding="utf-8").splitlines()):
             atomic_write_jsonl(p, keep)
         return keep
 

@@ -70,7 +70,7 @@ _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml's safe 
 def load_collision_model(path: Path | str | None = None) -> CollisionModel:
     """Read a capsule file; without a path, the packaged RM65-6F model."""
     if path is None:
-        text = resources.files(__package__).joinpath(DEFAULT_FILE).read_text()
+        text = resources.files(__package__).joinpath(DEFAULT_FILE).read_text(encoding="utf-8")
         where = Path(DEFAULT_FILE)
     else:
         where = Path(path)

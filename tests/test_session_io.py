@@ -117,6 +117,30 @@ def _raises(root: Path, filename: str, field: str | None, match: str, reader=rea
         assert e.value.field == field
 
 
+def test_files_are_read_as_utf8_whatever_the_c_locale(tmp_path):
+    """Reading a DICOM series (GDCM) sets the C locale's LC_CTYPE to "C", and Python's default text
+    encoding with it: files read after a CT must still be UTF-8, as Slicer writes them."""
+    import locale
+
+    mrk = tmp_path / "targets.mrk.json"
+    write_mrk_json(mrk, [Markup("Nabel-süd", np.array([0.01, 0.02, 0.03]), "über dem Tumor")])
+    text = mrk.read_text(encoding="utf-8").replace("\\u00fc", "ü")   # Slicer writes the characters themselves
+    mrk.write_bytes(text.encode("utf-8"))
+    fcsv = tmp_path / "targets.fcsv"
+    fcsv.write_bytes("# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n"
+                     "# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID\n"
+                     "1,10,20,30,0,0,0,1,1,1,0,Nabel-süd,über dem Tumor,\n".encode("utf-8"))
+    saved = locale.setlocale(locale.LC_CTYPE)
+    try:
+        locale.setlocale(locale.LC_CTYPE, "C")
+        assert locale.getpreferredencoding(False) != "UTF-8"
+        for path in (mrk, fcsv):
+            (m,) = read_markups(path)
+            assert m.name == "Nabel-süd" and m.description == "über dem Tumor"
+    finally:
+        locale.setlocale(locale.LC_CTYPE, saved)
+
+
 def test_missing_file(session):
     root, _ = session
     (root / "camera" / "intrinsics.json").unlink()
