@@ -29,8 +29,8 @@ from .alignment import AlignConfig, align_ct_to_scan, align_multistart, overlap_
 from .ct_cache import cached_ct_model
 from .ct_surface import CTModel, CTSurfaceConfig
 from .filters import dbscan_largest, gaussian_depth, remove_couch, voxel_down
-from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
 from .held import held_covariance
+from .joint import DepthModel, DepthPrior, JointConfig, JointSolution, ViewPoints, solve_joint
 from .result import RegistrationRecord
 from .rgbd import (DEFAULT_FUSION, DEFAULT_PIXEL_STRIDE, Cloud, DepthRangeError, FusedDepth, calibration_intrinsics,
                    depth_grid, depth_to_cloud, fuse_depth_files, fused_view_key)
