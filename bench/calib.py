@@ -12,8 +12,12 @@ the fact OpenCV's methods assume. The targets are judged on `graph`.
 The OpenCV methods above get ugrt's detections (saddle-fitted corners, markers searched again), the
 strongest baseline OpenCV's solvers can have. The same sessions are also run through OpenCV's own
 detector (`cvdet_*`: CharucoDetector's cornerSubPix corners as they are, no marker search; the
-bursts merged and the intrinsics taken as for ugrt), the pipeline a user of OpenCV would run, with
-the graph on those corners too (what the solver alone gains at OpenCV's corner noise).
+bursts merged as for ugrt), the pipeline a user of OpenCV would run, with the graph on those
+corners too (what the solver alone gains at OpenCV's corner noise). A user of OpenCV who does not
+trust the camera's factory intrinsics calibrates them from the same board views first
+(`cv2.calibrateCamera`): every OpenCV method runs both ways, with camera/intrinsics.json and with
+its own calibration (`cal_*` on ugrt's corners, `cvcal_*` on OpenCV's), and "best OpenCV" is the
+best of both. ugrt's graph keeps the factory intrinsics and refines them where the corners say so.
 
   .venv/bin/python bench/calib.py            full: 20 seeds x {d435i, hard}, coverage over >= 50 runs
   .venv/bin/python bench/calib.py --quick    a smoke run (or UGRT_BENCH_QUICK=1)
@@ -46,6 +50,9 @@ CHI2_6_95 = 12.5916
 METHODS = ("graph", "graph_certified") + CLASSICAL_METHODS
 CV_PREFIX = "cvdet_"   # the same methods on OpenCV's own corners
 CV_METHODS = tuple(CV_PREFIX + m for m in ("graph",) + CLASSICAL_METHODS)
+# (prefix, ugrt's corners, intrinsics calibrated from the board views) of every run of the OpenCV methods
+BASELINE_RUNS = (("", True, False), ("cal_", True, True), (CV_PREFIX, False, False), ("cvcal_", False, True))
+CAL_METHODS = tuple(p + m for p, _, cal in BASELINE_RUNS if cal for m in CLASSICAL_METHODS)
 CERTIFIED_SIGMA = 1e-4   # board.json print_scale_sigma of a certified target (what OpenCV's methods assume: exact)
 BAD_READING_DEG, BAD_STATION = 0.1, 7
 
@@ -117,10 +124,13 @@ def run_case(case: Case) -> dict:
            "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"], "solve_cpu_s": run.timing_s["solve_cpu"],
            "detect_s": run.timing_s["detect"], "total_s": total, "methods": {}}
     _score_methods(row, run, case, "")
-    # OpenCV's detector as it comes: the corners a user of OpenCV's pipeline would hand its solvers
-    cv = CalibConfig()
-    cv = replace(cv, detection=replace(cv.detection, saddle_fit=False, refine_markers=False))
-    _score_methods(row, calibrate_session(s, "all", "eye-in-hand", cv), case, CV_PREFIX)
+    for prefix, ugrt_corners, calibrate_intrinsics in BASELINE_RUNS[1:]:
+        # OpenCV's detector as it comes: the corners a user of OpenCV's pipeline would hand its solvers
+        cfg = CalibConfig(calibrate_intrinsics=calibrate_intrinsics)
+        if not ugrt_corners:
+            cfg = replace(cfg, detection=replace(cfg.detection, saddle_fit=False, refine_markers=False))
+        other = calibrate_session(s, "all", "eye-in-hand", cfg)
+        _score_methods(row, other, case, prefix, with_graph=prefix == CV_PREFIX)
     if case.board_print_scale == 1.0:
         # the board is exactly as specified, so a certificate saying so is true: the graph told what
         # OpenCV's methods take for granted (never on `hard`, whose print is 0.3 % large)
@@ -135,12 +145,14 @@ def run_case(case: Case) -> dict:
     cal = run.calibration
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(case.T_flange_cam).between(gtsam.Pose3(cal.T_flange_cam)))
     row["mahalanobis2"] = float(xi @ np.linalg.solve(cal.cov_T_flange_cam, xi))
-    # the graph's own information (its Cramer-Rao bound at the solution): per-axis sigmas, and the
-    # RMS error norm they predict, to set the errors against what these stations can give
+    # the reported covariance (the graph's marginals, widened by the station jackknife where it
+    # spreads more): per-axis sigmas, and the RMS error norm they predict, to set the errors
+    # against what these stations can give (the marginals alone, the Cramer-Rao bound at the
+    # solution, are model_trans_rms_mm below)
     sd = np.sqrt(np.diag(cal.cov_T_flange_cam))
     row["sigma_rot_deg"], row["sigma_trans_mm"] = np.rad2deg(sd[:3]).tolist(), (sd[3:] * 1e3).tolist()
-    row["crb_trans_rms_mm"] = float(np.linalg.norm(sd[3:]) * 1e3)
-    row["crb_rot_rms_deg"] = float(np.rad2deg(np.linalg.norm(sd[:3])))
+    row["sigma_trans_rms_mm"] = float(np.linalg.norm(sd[3:]) * 1e3)
+    row["sigma_rot_rms_deg"] = float(np.rad2deg(np.linalg.norm(sd[:3])))
     # the graph's marginals alone (the reported covariance is their envelope with a station jackknife)
     u = cal.extra.get("uncertainty")
     if u:
@@ -157,8 +169,10 @@ def run_case(case: Case) -> dict:
     return row
 
 
-def _score_methods(row: dict, run, case: Case, prefix: str) -> None:
+def _score_methods(row: dict, run, case: Case, prefix: str, with_graph: bool = True) -> None:
     for m in run.methods:
+        if m.method == "graph" and not with_graph:
+            continue
         if m.T_hand_eye is None:
             row["methods"][prefix + m.method] = {"rot_deg": None, "trans_mm": None, "error": m.error}
             continue
@@ -196,13 +210,15 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
     for p in sorted({r["profile"] for r in rows}):
         pr = [r for r in rows if r["profile"] == p]
         table = {}
-        for m in METHODS + CV_METHODS:
+        for m in METHODS + CV_METHODS + CAL_METHODS:
             rot, rot90, n = _med(rows, p, m, "rot_deg")
             tr, tr90, _ = _med(rows, p, m, "trans_mm")
             table[m] = {"median_rot_deg": rot, "p90_rot_deg": rot90, "median_trans_mm": tr, "p90_trans_mm": tr90, "n": n}
-        best_cv = min((table[m]["median_trans_mm"], m) for m in CLASSICAL_METHODS if table[m]["n"])
-        best_pipe = min(((table[CV_PREFIX + m]["median_trans_mm"], CV_PREFIX + m) for m in CLASSICAL_METHODS
-                         if table[CV_PREFIX + m]["n"]), default=(float("nan"), ""))
+
+        def best(prefixes):   # the best OpenCV method over the runs given (factory or own intrinsics)
+            return min(((table[q + m]["median_trans_mm"], q + m) for q in prefixes for m in CLASSICAL_METHODS
+                        if table[q + m]["n"]), default=(float("nan"), ""))
+        best_cv, best_pipe = best(("", "cal_")), best((CV_PREFIX, "cvcal_"))
         out["profiles"][p] = {
             "runs": len(pr), "methods": table, "best_opencv": best_cv[1],
             "graph_over_best_opencv_trans": table["graph"]["median_trans_mm"] / best_cv[0],
@@ -211,8 +227,8 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
             "graph_over_best_opencv_pipeline_trans": table["graph"]["median_trans_mm"] / best_pipe[0],
             "cvdet_graph_over_best_opencv_pipeline_trans": table[CV_PREFIX + "graph"]["median_trans_mm"] / best_pipe[0],
             "depth_scale_err_pct_median": float(np.median([r["depth_scale_err_pct"] for r in pr])),
-            "crb_trans_rms_mm_median": float(np.median([r["crb_trans_rms_mm"] for r in pr])),
-            "crb_rot_rms_deg_median": float(np.median([r["crb_rot_rms_deg"] for r in pr])),
+            "sigma_trans_rms_mm_median": float(np.median([r["sigma_trans_rms_mm"] for r in pr])),
+            "sigma_rot_rms_deg_median": float(np.median([r["sigma_rot_rms_deg"] for r in pr])),
             "model_trans_rms_mm_median": float(np.median([r.get("model_trans_rms_mm", np.nan) for r in pr])),
             "sigma_trans_mm_median": np.median([r["sigma_trans_mm"] for r in pr], axis=0).tolist(),
             "depth_scale_err_pct_max": float(np.max([r["depth_scale_err_pct"] for r in pr])),
@@ -240,12 +256,13 @@ def summarise(rows: list[dict], cover_rows: list[dict]) -> dict:
 def print_tables(summary: dict) -> None:
     for p, s in summary["profiles"].items():
         print(f"\nT_flange_cam error, profile {p} ({s['runs']} seeds), detection on rendered images")
-        print(f"{'method':<16} {'rot med deg':>12} {'rot p90':>9} {'trans med mm':>13} {'trans p90':>10}")
+        print(f"{'method':<18} {'n':>3} {'rot med deg':>12} {'rot p90':>9} {'trans med mm':>13} {'trans p90':>10}")
         for m, t in s["methods"].items():
             if t["n"] == 0:
                 continue
-            print(f"{m:<16} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
-        print(f"graph / best OpenCV ({s['best_opencv']}) median translation: {s['graph_over_best_opencv_trans']:.3f}")
+            print(f"{m:<18} {t['n']:>3} {t['median_rot_deg']:>12.4f} {t['p90_rot_deg']:>9.4f} {t['median_trans_mm']:>13.4f} {t['p90_trans_mm']:>10.4f}")
+        print(f"graph / best OpenCV on ugrt's corners, factory or own intrinsics ({s['best_opencv']}) median translation: "
+              f"{s['graph_over_best_opencv_trans']:.3f}")
         print(f"on OpenCV's own corners (cvdet_*): ugrt's graph / best OpenCV pipeline ({s['best_opencv_pipeline']}) "
               f"{s['graph_over_best_opencv_pipeline_trans']:.3f}; the graph on those corners / it "
               f"{s['cvdet_graph_over_best_opencv_pipeline_trans']:.3f}")
@@ -253,8 +270,8 @@ def print_tables(summary: dict) -> None:
             print(f"graph_certified: board.json declares print_scale_sigma {CERTIFIED_SIGMA:g} (the board is as specified, "
                   f"as OpenCV assumes): / best OpenCV {s['graph_certified_over_best_opencv_trans']:.3f}")
         print(f"graph's own sigma of T_flange_cam (median over seeds): trans {np.round(s['sigma_trans_mm_median'], 3)} mm "
-              f"(RMS norm {s['crb_trans_rms_mm_median']:.3f} mm; the marginals alone {s['model_trans_rms_mm_median']:.3f} mm), "
-              f"rot RMS norm {s['crb_rot_rms_deg_median']:.4f} deg")
+              f"(RMS norm {s['sigma_trans_rms_mm_median']:.3f} mm; the marginals alone {s['model_trans_rms_mm_median']:.3f} mm), "
+              f"rot RMS norm {s['sigma_rot_rms_deg_median']:.4f} deg")
         print(f"depth scale error: median {s['depth_scale_err_pct_median']:.4f} %, max {s['depth_scale_err_pct_max']:.4f} %")
         print(f"arm-reading test: false alarms in {s['arm_false_alarm_runs']} of {s['runs']} clean runs; station {BAD_STATION}'s "
               f"joint 6 read {BAD_READING_DEG} deg off: over its limit in {s['bad_reading_found']} of {s['bad_reading_runs']} runs "
