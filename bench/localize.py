@@ -7,13 +7,15 @@ frames, a planning CT) is localised twice:
           calibration graph): calibrate_session(method="graph") + localize_session(graph=...)
   paper   the best classical OpenCV hand-eye method, chosen by its own reprojection residuals (never
           by the truth), + RegistrationConfig.paper(): best frame, Gaussian, DBSCAN, voxel, FPFH/RANSAC
-          + ICP, no joint graph
+          + ICP, no joint graph; the probe axis from the scan's normals (RKNN, 20 neighbours within
+          0.05 m, PCA, as the paper), where ugrt takes the CT's
 
 and scored with the paper's protocol (localize/evaluate.py): repeat positioning (every target from
 >= 10 different camera-pose sets), random positioning (8 random skin points), probe-axis error
 against the true normal, share of true positions inside the reported 95 % ellipsoids. Errors of all
-seeds are pooled per region. A failed localisation counts as a failure (listed, never dropped
-silently). `ugrt localize` time = localisation of all 8 views + IK plan, as the CLI does it.
+seeds are pooled per region; the rows of one session share its calibration and CT, so the pooled
+coverage comes with an interval from resampling whole sessions. A failed localisation counts as a
+failure (listed, never dropped silently). `ugrt localize` time = localisation of all 8 views + IK plan, as the CLI does it.
 The scan views' arm-reading test (calib/station_check.py in the joint graph) is scored too: its
 false alarms on the clean localisations, and whether it names view 3 when its joint 6 is read
 0.1 deg off (20 x the d435i arm's noise, 5 x the hard one's).
@@ -99,7 +101,9 @@ def best_classical(run) -> str:
 
 def _pipeline(name: str, case: Case, session, truth, cal, graph, n_repeat: int) -> dict:
     reg = RegistrationConfig() if name == "ugrt" else RegistrationConfig.paper()
-    lc = LocalizeConfig(registration=reg)
+    # the paper's probe axis is the scan's normal ("RKNN ... max_nn was set to 20 ... maximum search
+    # radius was 0.05 ... PCA"), estimate_normals' hybrid search with those settings; ugrt's is the CT's
+    lc = LocalizeConfig(registration=reg) if name == "ugrt" else LocalizeConfig(registration=reg, normal_source="scan")
     out: dict = {"pipeline": name, "calibration": cal.method,
                  "depth": {"scale": cal.depth_scale, "offset_m": cal.depth_offset_m}}
     t = time.perf_counter()
@@ -203,6 +207,20 @@ def _stats(rows: list[dict]) -> ErrorStats:
                        np.array([r["cov_m2"] for r in rows]), np.array([r["axis_err_deg"] for r in rows]))
 
 
+def session_coverage(per_session: list[list[dict]], n_boot: int = 4000, seed: int = 0) -> dict | None:
+    """The pooled 95 % coverage with a 90 % interval from resampling whole sessions: a session's
+    rows share its calibration and CT, so they are not independent trials, and the interval of
+    ~10 sessions is what the pooled share can be trusted to."""
+    sessions = [(sum(bool(r["inside95"]) for r in rows), len(rows)) for rows in per_session if rows]
+    if not sessions:
+        return None
+    k, n = np.array(sessions, float).T
+    pick = np.random.default_rng(seed).integers(0, len(k), (n_boot, len(k)))
+    boot = k[pick].sum(axis=1) / n[pick].sum(axis=1)
+    return {"sessions": len(k), "per_session": (k / n).tolist(), "pooled": float(k.sum() / n.sum()),
+            "ci90": [float(np.percentile(boot, 5)), float(np.percentile(boot, 95))]}
+
+
 def aggregate(cases: list[dict], profile: str, name: str) -> dict:
     """Pool every seed's repeat-positioning rows per region; count failures as failures."""
     runs = [c["pipelines"][name] for c in cases if c["profile"] == profile and name in c.get("pipelines", {})]
@@ -218,6 +236,8 @@ def aggregate(cases: list[dict], profile: str, name: str) -> dict:
         rr = rows if region == "overall" else [r for r in rows if str(r["region"]) == region]
         if rr:
             out["repeat"][region] = _stats(rr).to_json()
+    out["coverage95_sessions"] = session_coverage([[r for r in p["rows"] if "failed" not in r]
+                                                   for p in runs if "failed" not in p])
     rnd = [r for p in runs if "failed" not in p for r in p["random_rows"]]
     out["random"] = (error_stats(np.array([r["pred_base_m"] for r in rnd]), np.array([r["true_base_m"] for r in rnd]),
                                  np.array([r["cov_m2"] for r in rnd])).to_json() if rnd else None)
@@ -284,7 +304,10 @@ def tables(summary: dict) -> str:
                 lines.append(f"| {name} | {REGION_NAMES[region]} | {s['n']} | {_f(s['mae_x_mm'])} | {_f(s['mae_y_mm'])} | "
                              f"{_f(s['mae_z_mm'])} | {_f(s['mae_t_mm'])} | {_f(s['min_t_mm'])} | {_f(s['max_t_mm'])} | "
                              f"{_f(s['axis_err_mean_deg'], '{:.2f}')} | {_f(100 * s['coverage95'], '{:.0f} %')} |")
-        lines.append(f"| paper (CIRS 404A) | all | - | {PAPER['mae_x_mm']:.3f} | {PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
+        # the paper gives the per-axis MAE of its worst region ("the maximum values of MAE in the X, Y,
+        # and Z directions"), and the translation MAE over all
+        lines.append(f"| paper (CIRS 404A) | X, Y, Z: its worst region; transl.: all | - | {PAPER['mae_x_mm']:.3f} | "
+                     f"{PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
                      f"{PAPER['mae_t_mm']:.3f} | {PAPER['min_t_mm']:.3f} | {PAPER['max_t_mm']:.3f} | - | - |")
         lines += ["", f"## profile {profile}: random positioning, failures, time", "",
                   "| pipeline | sessions | failed sessions | repeat runs failed | random n | random max (mm) | "
@@ -317,6 +340,13 @@ def tables(summary: dict) -> str:
         fails = [(n, f) for n in PIPELINES for f in per[n]["failed_sessions"]]
         if fails:
             lines += ["", "Failures:"] + [f"- {n} {f}" for n, f in fails]
+        for name in PIPELINES:
+            cs = per[name].get("coverage95_sessions")
+            if cs:
+                lines.append(f"Targets inside their 95 % ellipsoids, {name}: {100 * cs['pooled']:.0f} % pooled, "
+                             f"{100 * cs['ci90'][0]:.0f}-{100 * cs['ci90'][1]:.0f} % (90 % interval over its "
+                             f"{cs['sessions']} sessions, resampled whole); per session "
+                             + ", ".join(f"{100 * c:.0f}" for c in cs["per_session"]) + " %.")
         vt = per["ugrt"].get("view_test")
         if vt:
             lines += ["", f"Scan views' arm-reading test, ugrt: false alarms in {vt['false_alarm_sessions']} of "
@@ -330,9 +360,13 @@ def tables(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _head_flag(T_base_ct: np.ndarray) -> str:
-    """The room's set-up as an operator gives it: the patient's head along the nearest of +-x, +-y."""
-    h = T_base_ct[:3, :3] @ np.array([0.0, 0.0, 1.0])      # CT superior (LPS +z) in the base frame
+def _head_flag() -> str:
+    """The room's set-up as an operator gives it: the patient's head along the nearest of +-x, +-y.
+    The phantom's nominal set-up (CT superior along R_BASE_BODY's third column), known without the
+    truth, as a couch's orientation is; each seed's few degrees of set-up error are not."""
+    from ugrt.datasets.phantom import R_BASE_BODY
+
+    h = R_BASE_BODY[:, 2]
     i = int(np.argmax(np.abs(h[:2])))
     return ("+" if h[i] > 0 else "-") + "xy"[i]
 
@@ -352,7 +386,7 @@ def cli_times(profile: str, seeds: list[int], repeats: int) -> dict:
             cal = Path(tmp) / f"cal_{seed}.json"
             subprocess.run([ugrt, "calib", "solve", str(case.session_dir), "-o", str(cal)], check=True,
                            capture_output=True, env=env)
-            head = _head_flag(read_truth(case.truth_dir).T_base_ct)
+            head = _head_flag()
             base = [ugrt, "localize", str(case.session_dir), "-c", str(cal), "-o", str(Path(tmp) / "plan.json")]
             subprocess.run(base, check=True, capture_output=True, env=env)      # the CT cache, byte code: warm
             for _ in range(repeats):

@@ -24,7 +24,8 @@ def markdown_tables(ev: Evaluation) -> str:
     lines = ["## Table 1: repeat positioning (each target from >= 10 camera-pose sets)", "", head]
     for k, s in ev.repeat.items():
         lines.append(_row(REGION_NAMES.get(k, k), s))
-    lines.append(f"| paper | - | {PAPER['mae_x_mm']:.3f} | {PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
+    # the paper's X, Y, Z are its worst region's MAE, its translation MAE is over all
+    lines.append(f"| paper (X, Y, Z: its worst region) | - | {PAPER['mae_x_mm']:.3f} | {PAPER['mae_y_mm']:.3f} | {PAPER['mae_z_mm']:.3f} | "
                  f"{PAPER['mae_t_mm']:.3f} | {PAPER['min_t_mm']:.3f} | {PAPER['max_t_mm']:.3f} | - | - |")
     # the repeat runs share one calibration and one planning CT, whose errors move every run alike
     lines += ["", "The repeat runs of one session share its calibration and its CT, so their errors, and whether "
