@@ -115,7 +115,8 @@ def warm_cache(n_seeds: int, n_stations: int, n_small: int) -> None:
         print(f"cached small seed {1000 + i}", file=sys.stderr, flush=True)
 
 
-def run_case(case: Case) -> dict:
+def run_case(case: Case, baselines: bool = True) -> dict:
+    """`baselines`: the OpenCV methods' other runs too (the coverage runs score the graph alone)."""
     s = read_session(case.session)
     t0 = time.perf_counter()
     run = calibrate_session(s, "all", "eye-in-hand", CalibConfig())
@@ -124,7 +125,7 @@ def run_case(case: Case) -> dict:
            "stations_used": len(run.calibration.stations_used), "solve_s": run.timing_s["solve"], "solve_cpu_s": run.timing_s["solve_cpu"],
            "detect_s": run.timing_s["detect"], "total_s": total, "methods": {}}
     _score_methods(row, run, case, "")
-    for prefix, ugrt_corners, calibrate_intrinsics in BASELINE_RUNS[1:]:
+    for prefix, ugrt_corners, calibrate_intrinsics in BASELINE_RUNS[1:] if baselines else ():
         # OpenCV's detector as it comes: the corners a user of OpenCV's pipeline would hand its solvers
         cfg = CalibConfig(calibrate_intrinsics=calibrate_intrinsics)
         if not ugrt_corners:
@@ -331,7 +332,7 @@ def main() -> None:
         profile = "d435i" if seed % 2 == 0 else "hard"
         case = (make_synthetic_case(profile, seed, 15) if a.coverage_source == "synthetic"
                 else make_case(profile, seed, 8, small=True))
-        r = run_case(case)
+        r = run_case(case, baselines=False)
         r["source"] = a.coverage_source
         cover.append(r)
         print(f"coverage run {len(cover)}: {profile} d2 {r['mahalanobis2']:.1f}", file=sys.stderr, flush=True)
