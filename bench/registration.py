@@ -1,19 +1,27 @@
 """Registration benchmark: ugrt vs the paper's pipeline on the same phantom sessions.
 
-    .venv/bin/python bench/registration.py            # full: d435i + hard, 10 seeds, >= 200 random starts
-    .venv/bin/python bench/registration.py --quick    # 2 seeds, d435i, 20 starts (or UGRT_BENCH_QUICK=1)
+    .venv/bin/python bench/registration.py            # full: d435i + hard, 10 seeds, 200 basin starts per profile, each pipeline
+    .venv/bin/python bench/registration.py --quick    # 2 seeds, d435i, 20 starts each (or UGRT_BENCH_QUICK=1)
 
-Per session (8 views x 10 frames, cached under /tmp/ugrt-bench-cache/registration/):
+Per session (the phantom's default: 25 calibration stations, 8 views x 10 frames; cached under
+/tmp/ugrt-bench-cache/registration/ with the calibration solved from it):
   - ugrt: weighted burst fusion, couch removal, kiss-icp stitching from FK, bounded FPFH/RANSAC +
     multistart, robust point-to-plane ICP, joint GTSAM graph with the hand-eye prior;
   - paper: best frame, Gaussian, DBSCAN per view, voxel, pairwise FPFH+RANSAC+ICP stitching,
     unbounded FPFH+RANSAC + point-to-point ICP.
-Both start from the supine set-up (known head direction, a protocol fact) and share the CT model.
-TRE at the tumour centroid and the skin targets (truth from the phantom, read here only).
-Random starts: rotation about the couch normal (vertical) +-45 deg, about the other two axes
-+-15 deg, translation +-100 mm, about the true pose; the surface registration (coarse + fine)
-runs from each; success = TRE(tumour) < 2 mm; a "silent failure" is a wrong answer not flagged.
-The calibration given to both is the phantom's hand-eye with a 0.05 deg / 0.3 mm covariance.
+Both get what a user has, nothing from the truth: the same calibration, solved from the session's
+own calibration stations (`calibrate_session`, graph method: hand-eye, its covariance, intrinsics,
+depth scale), the same CT model, and the room's nominal head direction (the phantom's supine set-up,
+CT superior -> base -y, `R_BASE_BODY`; the per-seed set-up error is unknown to both).
+The truth (the session's truth/ folder) is read only to score: TRE at the tumour centroid and the
+skin targets, stitching and FK errors, the calibration's hand-eye error.
+Random starts: a CONVERGENCE-BASIN TEST AROUND THE TRUTH, not a test of the pipeline's accuracy.
+Each start is the true pose perturbed (rotation about the couch normal (vertical) +-45 deg, about
+the other two axes +-15 deg, translation +-100 mm) - the only truth-derived input in this file.
+The surface registration (coarse + fine) of each pipeline runs from it on the same stitched scan
+(ugrt's body cloud of that session), both from the same starts, as many for each; scored by the same
+rule for both: success = the alignment reports converged and TRE(tumour) < 2 mm; a "silent failure"
+is converged with TRE >= 2 mm; "flagged" = reported not converged (a failure, never a success).
 Timing on a shared 2-core machine is noisy: compare ratios, not absolute seconds.
 """
 
@@ -31,33 +39,54 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # before Open3D loads: OpenMP spi
 
 import numpy as np
 
-from ugrt.calib.result import Calibration
+from ugrt.calib.pipeline import calibrate_session
+from ugrt.calib.result import read_calibration, write_calibration
 from ugrt.datasets.io import atomic_write_json
 from ugrt.datasets.session import read_session
 from ugrt.datasets.truth import read_truth
 from ugrt.registration.alignment import AlignConfig, align_ct_to_scan
 from ugrt.registration.ct_surface import extract_ct_model
 from ugrt.registration.pipeline import RegistrationConfig, register_session
-from ugrt.robot.transforms import apply_T, make_T, rot_x, rot_y, rot_z
+from ugrt.robot.transforms import apply_T, make_T, pose_error, rot_x, rot_y, rot_z
 
 CACHE = Path(os.environ.get("UGRT_BENCH_CACHE", "/tmp/ugrt-bench-cache")) / "registration"
 OUT = Path(__file__).resolve().parent / "results" / "registration.json"
-PAPER_STARTS = 3
 
 
 def session_dir(profile: str, seed: int) -> Path:
+    """The phantom's default session (25 calibration stations, 8 views x 10 frames), cached."""
     from ugrt.datasets.phantom import PhantomConfig, make_phantom
 
-    out = CACHE / f"{profile}-s{seed}"
+    cfg = PhantomConfig(seed=seed, n_views=8, frames_per_view=10, noise=profile)
+    out = CACHE / f"{profile}-s{seed}-st{cfg.n_stations}"
     t0 = time.time()
     while out.exists() and not (out / "truth" / "truth.json").exists() and time.time() - t0 < 900:
         time.sleep(5)  # another process is writing this session
     if not (out / "truth" / "truth.json").exists():
-        try:
-            make_phantom(out, PhantomConfig(seed=seed, n_stations=0, n_views=8, frames_per_view=10, noise=profile))
-        except Exception:
-            make_phantom(out, PhantomConfig(seed=seed, n_stations=3, n_views=8, frames_per_view=10, noise=profile))
+        make_phantom(out, cfg)
     return out
+
+
+def session_calibration(root: Path, session) -> tuple:
+    """What a user would hand to `ugrt register`: `ugrt calib` on the session's own stations
+    (graph method), cached beside the session as calibration.json. Returns (calibration, solve s or None)."""
+    path = root / "calibration.json"
+    if path.exists():
+        return read_calibration(path), None
+    t0 = time.perf_counter()
+    cal = calibrate_session(session, method="graph").calibration
+    dt = time.perf_counter() - t0
+    write_calibration(path, cal)
+    return read_calibration(path), dt   # as read back, so a cached and a fresh run hand on the same thing
+
+
+def nominal_head() -> tuple[float, float, float]:
+    """The room's set-up, known without the truth: the patient lies supine with the head along base -y
+    (the phantom's nominal orientation, CT superior = R_BASE_BODY's third column). The per-seed set-up
+    error (a few degrees) is not known, as on a real couch."""
+    from ugrt.datasets.phantom import R_BASE_BODY
+
+    return tuple(float(x) for x in R_BASE_BODY[:, 2])
 
 
 def tre_mm(T_est: np.ndarray, T_ref: np.ndarray, p_ct: np.ndarray) -> np.ndarray:
@@ -65,17 +94,8 @@ def tre_mm(T_est: np.ndarray, T_ref: np.ndarray, p_ct: np.ndarray) -> np.ndarray
     return 1e3 * np.linalg.norm(apply_T(T_est, p) - apply_T(T_ref, p), axis=1)
 
 
-def nominal_head(T_base_ct: np.ndarray) -> tuple[float, float, float]:
-    """The protocol's head direction: the base axis nearest the CT's superior axis."""
-    z = T_base_ct[:3, 2].copy()
-    z[2] = 0.0
-    k = int(np.argmax(np.abs(z)))
-    h = np.zeros(3)
-    h[k] = np.sign(z[k])
-    return tuple(h)
-
-
 def random_start(T_true: np.ndarray, centre: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A perturbation of the TRUE pose (convergence-basin test): the only truth-derived input."""
     R = rot_z(np.radians(rng.uniform(-45, 45))) @ rot_x(np.radians(rng.uniform(-15, 15))) @ rot_y(np.radians(rng.uniform(-15, 15)))
     P = make_T(np.eye(3), centre) @ make_T(R, rng.uniform(-0.1, 0.1, 3)) @ make_T(np.eye(3), -centre)
     return P @ T_true
@@ -88,20 +108,23 @@ def view_errors_mm(T_base_cam: list[np.ndarray], T_true: list[np.ndarray], at_ca
 def run_session(profile: str, seed: int, n_starts: int, rng: np.random.Generator) -> dict:
     root = session_dir(profile, seed)
     s = read_session(root / "session")
-    tr = read_truth(root / "truth")
-    cov = np.diag([np.radians(0.05) ** 2] * 3 + [0.0003 ** 2] * 3)
-    cal = Calibration("eye-in-hand", "graph", tr.T_flange_cam.copy(), cov, None, s.intrinsics)
+    cal, t_cal = session_calibration(root, s)   # both pipelines get this one calibration
     t0 = time.perf_counter()
     ct = extract_ct_model(s.ct.volume, s.ct.labels, s.ct.labels_names, s.ct.targets)
     t_ct = time.perf_counter() - t0
-    head = nominal_head(tr.T_base_ct)
+    head = nominal_head()
+    tr = read_truth(root / "truth")   # from here on: scoring only
     targets_ct = np.array([t.ct_m for t in tr.targets]) if tr.targets else np.zeros((0, 3))
     T_true_cam = [T @ tr.T_flange_cam for T in tr.views_T_base_flange]
-    row = {"profile": profile, "seed": seed, "ct_extract_s": t_ct, "n_ct_points": int(len(ct.points_ct))}
+    he_rot, he_pos = pose_error(cal.T_flange_cam, tr.T_flange_cam)
+    row = {"profile": profile, "seed": seed, "ct_extract_s": t_ct, "n_ct_points": int(len(ct.points_ct)),
+           "head_base": list(head),
+           "calibration": {"method": cal.method, "stations_used": len(cal.stations_used), "rms_px": cal.rms_px,
+                           "solve_s": t_cal, "handeye_err_deg": float(np.degrees(he_rot)),
+                           "handeye_err_mm": 1e3 * he_pos}}
     for name, cfg in (("ugrt", RegistrationConfig(raise_on_failure=False, head_base=head)),
                       ("paper", dataclasses.replace(RegistrationConfig.paper(), raise_on_failure=False, head_base=head))):
         r = register_session(s, cal, cfg, ct_model=ct)
-        T_cam_est = [v.T_base_flange @ (r.T_flange_cam if name == "ugrt" else tr.T_flange_cam) for v in s.views]
         stitched = [C @ T for C, T in zip(r.stitch_corrections, [v.T_base_flange @ cal.T_flange_cam for v in s.views])]
         row[name] = {"tre_tumour_mm": float(tre_mm(r.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
                      "tre_targets_mm": tre_mm(r.T_base_ct, tr.T_base_ct, targets_ct).tolist() if len(targets_ct) else [],
@@ -115,22 +138,20 @@ def run_session(profile: str, seed: int, n_starts: int, rng: np.random.Generator
             body = r.body_cloud_base
             if r.ct_model.tumour_centroid_ct is not None:
                 row["ct_tumour_err_mm"] = float(1e3 * np.linalg.norm(r.ct_model.tumour_centroid_ct - tr.tumor_ct_m))
-    # random starts: surface registration (coarse + fine) from perturbed set-ups
+    # Convergence-basin test around the truth: both alignments (coarse + fine) from the same perturbed
+    # true poses, on the same scan (ugrt's body cloud, from the calibrated hand-eye). The perturbed
+    # start is the only truth-derived input; the truth otherwise only scores.
     centre = tr.T_base_ct[:3, :3] @ tr.tumor_ct_m + tr.T_base_ct[:3, 3]
     starts = []
     for k in range(n_starts):
         S = random_start(tr.T_base_ct, centre, rng)
-        c0 = time.process_time()
-        a = align_ct_to_scan(body, ct, S, AlignConfig())
-        ca = time.process_time() - c0
-        row_s = {"ugrt_tre_mm": float(tre_mm(a.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
-                 "ugrt_converged": bool(a.converged), "ugrt_cpu_s": ca}
-        # The paper's unbounded FPFH + RANSAC ignores the start: a few runs (seeds) per session suffice.
-        if k < PAPER_STARTS:
+        row_s = {}
+        # the paper's RANSAC gets its own seed per start (its unbounded search barely depends on the start)
+        for name, acfg in (("ugrt", AlignConfig()), ("paper", dataclasses.replace(AlignConfig.paper(), seed=k))):
             c0 = time.process_time()
-            b = align_ct_to_scan(body, ct, S, dataclasses.replace(AlignConfig.paper(), seed=k))
-            row_s.update(paper_tre_mm=float(tre_mm(b.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
-                         paper_cpu_s=time.process_time() - c0)
+            a = align_ct_to_scan(body, ct, S, acfg)
+            row_s.update({f"{name}_tre_mm": float(tre_mm(a.T_base_ct, tr.T_base_ct, tr.tumor_ct_m)[0]),
+                          f"{name}_converged": bool(a.converged), f"{name}_cpu_s": time.process_time() - c0})
         starts.append(row_s)
     row["starts"] = starts
     return row
@@ -174,13 +195,20 @@ def summarise(rows: list[dict]) -> dict:
                 [sum(v for k, v in r[name]["timing_s"].items() if k in whole) for r in rs]))
         st = [s for r in rs for s in r["starts"]]
         if st:
-            ok_u = [s["ugrt_tre_mm"] < 2.0 and s["ugrt_converged"] for s in st]
-            silent = [s["ugrt_converged"] and s["ugrt_tre_mm"] >= 2.0 for s in st]
-            d["starts"] = {"n": len(st), "ugrt_success": float(np.mean(ok_u)), "ugrt_silent_failures": int(sum(silent)),
-                           "paper_n": int(sum("paper_tre_mm" in s for s in st)),
-                           "paper_success": float(np.mean([s["paper_tre_mm"] < 2.0 for s in st if "paper_tre_mm" in s])),
-                           "ugrt_align_cpu_s_median": float(np.median([s["ugrt_cpu_s"] for s in st])),
-                           "paper_align_cpu_s_median": float(np.median([s["paper_cpu_s"] for s in st if "paper_cpu_s" in s]))}
+            # one rule for both: success = reported converged and TRE < 2 mm
+            d["starts"] = {"test": "convergence basin around the true pose (starts = perturbed truth)"}
+            for name in ("ugrt", "paper"):
+                sn = [s for s in st if f"{name}_tre_mm" in s]
+                conv = np.array([s[f"{name}_converged"] for s in sn], bool)
+                good = np.array([s[f"{name}_tre_mm"] < 2.0 for s in sn], bool)
+                d["starts"][name] = {"n": len(sn), "success": float(np.mean(conv & good)),
+                                     "silent_failures": int(np.sum(conv & ~good)),
+                                     "flagged": int(np.sum(~conv)), "flagged_but_tre_ok": int(np.sum(~conv & good)),
+                                     "align_cpu_s_median": float(np.median([s[f"{name}_cpu_s"] for s in sn]))}
+        if all("calibration" in r for r in rs):   # rows of older partial files have none
+            d["calibration"] = {"handeye_err_deg_median": float(np.median([r["calibration"]["handeye_err_deg"] for r in rs])),
+                                "handeye_err_mm_median": float(np.median([r["calibration"]["handeye_err_mm"] for r in rs])),
+                                "head_base": rs[0]["head_base"]}
         d["tre_ratio_paper_over_ugrt"] = d["paper"]["tre_tumour_median_mm"] / max(d["ugrt"]["tre_tumour_median_mm"], 1e-9)
         d["stitch_speedup_kiss_vs_fpfh"] = (d["paper"]["time_stage_median_s"].get("stitch", np.nan)
                                             / max(d["ugrt"]["time_stage_median_s"].get("stitch", np.nan), 1e-9))
@@ -206,9 +234,18 @@ def print_table(summary: dict) -> None:
                   f"{x['registration_wall_s']:10.2f}")
         s = d.get("starts")
         if s:
-            print(f"{prof:8} random starts: ugrt success {100 * s['ugrt_success']:.1f} % of {s['n']} "
-                  f"(silent failures {s['ugrt_silent_failures']}), paper success {100 * s['paper_success']:.1f} % of {s['paper_n']}; "
-                  f"align CPU s median ugrt {s['ugrt_align_cpu_s_median']:.2f}, paper {s['paper_align_cpu_s_median']:.2f}")
+            print(f"{prof:8} convergence basin around the TRUE pose (random perturbed-truth starts; success = "
+                  "converged and TRE < 2 mm, both):")
+            for name in ("ugrt", "paper"):
+                x = s[name]
+                print(f"{prof:8}   {name:5} success {100 * x['success']:5.1f} % of {x['n']} starts "
+                      f"(silent failures {x['silent_failures']}, flagged not converged {x['flagged']}, "
+                      f"of which TRE < 2 mm {x['flagged_but_tre_ok']}); align CPU s median {x['align_cpu_s_median']:.2f}")
+        c = d.get("calibration")
+        if c:
+            print(f"{prof:8} calibration given to both (graph, from the session's stations): hand-eye error vs truth "
+                  f"median {c['handeye_err_deg_median']:.4f} deg / {c['handeye_err_mm_median']:.3f} mm; "
+                  f"head direction {c['head_base']} (nominal set-up)")
         print(f"{prof:8} TRE ratio paper/ugrt {d['tre_ratio_paper_over_ugrt']:.1f}x; "
               f"kiss-icp stitching {d['stitch_speedup_kiss_vs_fpfh']:.1f}x faster than pairwise FPFH+ICP")
         st = d["ugrt"]["time_stage_median_s"]
@@ -222,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", default=bool(os.environ.get("UGRT_BENCH_QUICK")))
     ap.add_argument("--seeds", type=int, default=None)
-    ap.add_argument("--starts", type=int, default=None, help="random starts in total per profile")
+    ap.add_argument("--starts", type=int, default=None, help="random starts in total per profile (each pipeline)")
     ap.add_argument("--profiles", default=None, help="comma-separated: d435i,hard")
     ap.add_argument("--merge", nargs="*", default=None, help="only summarise these partial result files")
     a = ap.parse_args(argv)
