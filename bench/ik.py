@@ -6,8 +6,8 @@
 
 What the planner is given: what a user has. The phantom session is calibrated and localised by
 ugrt's own pipeline (calibrate_session + localize_session, as `ugrt localize` does); the scene
-is the registered scan `registration.body_cloud_base`, the cloud `ugrt localize` plans against
-and writes as plan_scene.ply (the couch is cut from it by the pipeline). Targets are planning-CT
+is the registered scan with the couch top the camera saw (`registration.scene_points_base()`),
+the cloud `ugrt localize` plans against and writes as plan_scene.ply. Targets are planning-CT
 skin points mapped to the base frame by the registration, with the CT normal (mean of the CT
 surface normals within 5 mm: LocalizeConfig's default normal source), within 25 mm of each
 region's localised markers, plus a group "any": CT skin points drawn anywhere on the scanned
@@ -631,9 +631,9 @@ def main() -> None:
     t0 = time.perf_counter()
     loc = localise(pdir / "session")
     t_loc = time.perf_counter() - t0
-    cloud = np.asarray(loc.registration.body_cloud_base, float)
-    # the planner's scene: the registered scan, as robot/planner.py builds it from plan_scene's points
-    scene = Scene.from_points(cloud, source="registered scan (body_cloud_base)")
+    cloud = np.asarray(loc.registration.scene_points_base(), float)
+    # the planner's scene: the registered scan and the couch, as robot/planner.py builds it from plan_scene's points
+    scene = Scene.from_points(cloud, source="registered scan and couch (scene_points_base)")
     cm = load_collision_model()
     cands = region_targets(loc, rng, 10 * per_region)
     print("loading the true scene (scoring only) ...", flush=True)
@@ -721,8 +721,8 @@ def main() -> None:
                           "selection": f"CT skin points within {REGION_RADIUS_M * 1e3:.0f} mm of the localised markers, "
                                        f"wrist centre in the reach shell, axis within {APPROACH_CONE_DEG:g} deg of down; "
                                        "no solver consulted"},
-              "planner_scene": {"source": "registration.body_cloud_base (the scan `ugrt localize` plans against)",
-                                "points": int(len(cloud)), "couch_in_scene": False,
+              "planner_scene": {"source": "registration.scene_points_base() (the scan and couch `ugrt localize` plans against)",
+                                "points": int(len(cloud)), "couch_points": int(len(loc.registration.couch_cloud_base)),
                                 "registration_fitness": float(loc.registration.fitness),
                                 "registration_rmse_mm": float(loc.registration.rmse_m * 1e3), "localize_s": t_loc},
               "judge": {"fk": fk_note, "capsules": str(SPEC_FILE), "scene": "truth/body_base.ply (skin + couch), exact "

@@ -135,7 +135,7 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         write_plan(output, plan)
     else:       # with the surface it was planned against, for `ugrt move` to measure again
         from ..robot.plan_inputs import write_plan_with_scene
-        write_plan_with_scene(output, plan, loc.registration.body_cloud_base)
+        write_plan_with_scene(output, plan, loc.registration.scene_points_base())
     if rrd is not None:
         from .visualize import write_rrd
         write_rrd(rrd, loc, plan, s)

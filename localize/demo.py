@@ -78,7 +78,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     # stopping the whole run at the first out-of-reach target; the uncertainty gates stay hard.
     gates = SafetyGates(allow_refused_targets=True)
     plan = plan_localization(loc, lc.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
-    write_plan_with_scene(out_dir / "plan.json", plan, loc.registration.body_cloud_base)
+    write_plan_with_scene(out_dir / "plan.json", plan, loc.registration.scene_points_base())
     refused = [t.name for t in plan.targets if not t.planned]
     if refused:
         say(f"not planned (see plan.json warnings): {', '.join(refused)}")

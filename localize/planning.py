@@ -47,6 +47,6 @@ def plan_localization(loc: Localization, T_flange_probe: np.ndarray, gates: Safe
     if not reg.converged:   # a failed registration (raise_on_failure=False) never reaches the IK
         raise SafetyError(f"registration failed, refusing to plan: {reg.failure or 'not converged'}")
     plan = localization_to_plan(loc, T_flange_probe, robot)
-    plan = plan_targets(plan, loc.registration.body_cloud_base, planner, q_current)
+    plan = plan_targets(plan, loc.registration.scene_points_base(), planner, q_current)
     check_plan(plan, gates)
     return plan

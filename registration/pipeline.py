@@ -110,6 +110,11 @@ class RegistrationResult:
     cpu_s: dict[str, float] = field(default_factory=dict)
     target_normals: list[TargetNormal] = field(default_factory=list)
     cov_includes_depth: bool = False   # the depth correction's error is in cov_T_base_ct already
+    couch_cloud_base: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))   # what the couch cut took
+
+    def scene_points_base(self) -> np.ndarray:
+        """The surface to plan the arm's moves against: the body and the couch the camera saw."""
+        return np.vstack([self.body_cloud_base, self.couch_cloud_base])
 
     def to_record(self) -> RegistrationRecord:
         extra = {"n_body_points": int(len(self.body_cloud_base)), "cpu_s": self.cpu_s,
@@ -126,6 +131,9 @@ class RegistrationResult:
         return RegistrationRecord(self.T_base_ct, self.cov_T_base_ct, self.T_flange_cam, self.fitness, self.rmse_m,
                                   self.overlap, self.converged, self.timing_s, self.cov_T_flange_cam,
                                   list(self.warnings), self.failure, extra)
+
+
+COUCH_VOXEL_M = 0.005   # the couch in the planning scene: its clearances are checked at the IK's 1 cm voxels
 
 
 class _Timer:
@@ -309,6 +317,21 @@ def _kept(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, ma
     return keep
 
 
+def couch_points(clouds: list[Cloud], T_base_cam: list[np.ndarray], plane: np.ndarray | None, lo, hi,
+                 margin: float, voxel_m: float = COUCH_VOXEL_M) -> np.ndarray:
+    """What the couch cut took from the views (the couch top and what lies below it, inside the
+    workspace box), in the base frame: no part of the registration, but an obstacle the arm must
+    clear, so the planning scene keeps it."""
+    if plane is None:
+        return np.zeros((0, 3))
+    pts = []
+    for c, T in zip(clouds, T_base_cam):
+        p = c.points @ T[:3, :3].T + T[:3, 3]
+        pts.append(p[~_kept(Cloud(p), np.eye(4), plane, None, None, margin) & _kept(Cloud(p), np.eye(4), None, lo, hi, 0.0)])
+    pts = np.vstack(pts) if pts else np.zeros((0, 3))
+    return voxel_down(Cloud(pts), voxel_m).points if len(pts) else pts
+
+
 def _cut(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, margin: float) -> Cloud:
     return c.select(_kept(c, T_base_cam, plane, lo, hi, margin))
 
@@ -350,9 +373,10 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     warnings += [w for w in getattr(ct, "warnings", []) if w not in warnings]
     timer.stage("filter")
     T_fk = [v.T_base_flange @ Y0 for v in session.views]
-    plane, sources = None, None
+    plane, sources, couch = None, None, np.zeros((0, 3))
     if cfg.remove_couch and cfg.couch_before_stitch:
         plane = couch_plane(raw, T_fk, up)
+        couch = couch_points(raw, T_fk, plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.002)
         # the couch stays in what kiss-icp registers: a large plane that holds each view's height and tilt
         sources = [c.points[::4] for c in raw]
         # half the final margin: the stitched poses differ from FK by a millimetre or so
@@ -367,6 +391,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     if cfg.remove_couch and not cfg.couch_before_stitch:
         # the plane is found on a coarse copy (it is big and flat) and cut from the full cloud
         _, plane = remove_couch(voxel_down(body, 0.006), up)
+        couch = couch_points([body], [np.eye(4)], plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
     if cfg.remove_couch and plane is None:
         warnings.append("no couch plane found: kept every point")
     keep = _kept(body, np.eye(4), plane, cfg.workspace_lo_base, cfg.workspace_hi_base, 0.004)
@@ -456,7 +481,7 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     timing.update({f"align_{k}": v for k, v in timing_align.items()})
     res = RegistrationResult(T_bc, cov_bc, Y, cov_Y, fitness, rmse, overlap, converged, timing, final_cloud.points,
                              ct, warnings, failure, al.T_base_ct, al.T_base_ct_coarse, st.corrections, joint,
-                             dict(timer.cpu), tn, cov_has_depth)
+                             dict(timer.cpu), tn, cov_has_depth, couch)
     if not converged and cfg.raise_on_failure:
         raise NotConvergedError(f"registration of {session.root} failed: {failure}")
     return res

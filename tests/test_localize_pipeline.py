@@ -189,6 +189,28 @@ def test_cli_marks_an_unreachable_target_and_plans_the_others(world: World, tmp_
     assert "target BACK refused" in " ".join(stdout.split()) and "--skip-refused" in stdout
 
 
+def test_the_plan_scene_keeps_the_couch_the_registration_cut(world: World, tmp_path, monkeypatch, capsys):
+    """The couch is cut from the registration's cloud, not from the arm's way: the planning scene
+    (and plan_scene.ply, which `ugrt move` measures against) holds the couch top the camera saw."""
+    from ugrt.datasets.ply import read_ply
+    from ugrt.registration.filters import ransac_plane
+
+    reg = world.loc.registration
+    couch, body = reg.couch_cloud_base, reg.body_cloud_base
+    assert len(couch) > 1000
+    # a flat top, facing up, under the body
+    n, d, inliers = ransac_plane(couch, 0.004, 300, np.random.default_rng(0))
+    n, d = (n, d) if n[2] > 0 else (-n, -d)
+    assert len(inliers) > 0.9 * len(couch) and n[2] > np.cos(np.radians(5.0))
+    assert (body @ n + d).min() > 0.0
+    out = tmp_path / "plan.json"
+    code, _, err = _ugrt(monkeypatch, capsys, "localize", str(world.session_dir), "--calibration",
+                         str(world.calibration_path), "-o", str(out))
+    assert code == 0, err
+    scene = read_ply(tmp_path / "plan_scene.ply").vertices
+    assert len(scene) == len(body) + len(couch) and np.sum(np.abs(scene @ n + d) < 0.004) >= len(inliers)
+
+
 def test_cli_concave_marker_takes_a_slim_probe_not_a_wide_one(world: World, tmp_path, monkeypatch, capsys):
     # R2-1 lies at the bottom of the concave region (14 mm deep, ~70 mm across): a flat 100 mm
     # face meets the skin beside it at every turn; a slim probe fits (the collision file the user passes)
