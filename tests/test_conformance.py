@@ -16,7 +16,7 @@ from test_localize_pipeline import _ugrt as _ugrt_checked, world  # noqa: F401  
 from torso_plan import BODY, two_marker_plan, write_torso_ply
 
 from ugrt.datasets.io import FormatError
-from ugrt.datasets.markups import Markup, read_markups, write_mrk_json
+from ugrt.datasets.markups import read_markups, write_mrk_json
 from ugrt.datasets.session import read_session
 from ugrt.datasets.truth import Truth, TruthTarget, read_truth, write_truth
 from ugrt.robot.plan import PlanTarget, read_plan, write_plan
@@ -185,24 +185,7 @@ def test_plan_with_no_reachable_target_writes_nothing(tmp_path, monkeypatch, cap
     assert src.read_bytes() == before
 
 
-# ---- 4: a refusal is said once -------------------------------------------------------------------
-
-def test_localize_says_each_refusal_once(world, tmp_path, monkeypatch, capsys):
-    markers = read_markups(world.session_dir / "ct" / "targets.mrk.json")[:2]
-    verts = world.loc.registration.ct_model.vertices_ct
-    back = verts[np.argmax(verts[:, 1])]           # on the patient's back, on the couch: out of reach
-    write_mrk_json(tmp_path / "targets.mrk.json", markers + [Markup("BACK", back)])
-    out = tmp_path / "plan.json"
-    code, stdout, err = _ugrt_checked(monkeypatch, capsys, "localize", str(world.session_dir), "--calibration",
-                                      str(world.calibration_path), "--targets", str(tmp_path / "targets.mrk.json"),
-                                      "-o", str(out))
-    assert code == 0, err
-    d = json.loads(out.read_text())
-    assert [w for w in d["warnings"] if "BACK" in w] == [w for w in d["warnings"] if w.startswith("target BACK refused")]
-    assert len([w for w in d["warnings"] if "BACK" in w]) == 1
-    said = " ".join(stdout.split())
-    assert said.count("target BACK refused") == 1 and "--skip-refused" in said
-    assert d["cov_frame"] == BODY_CT
+# ---- 4: a refusal is said once: tests/test_localize_pipeline.py, test_cli_marks_an_unreachable_target_...
 
 
 # ---- 5: the help lists every method at 80 columns ---------------------------------------------

@@ -186,7 +186,11 @@ def test_cli_marks_an_unreachable_target_and_plans_the_others(world: World, tmp_
     status = {t.name: t.status for t in read_plan(out).targets}
     assert status["BACK"] == "refused"
     assert [status[m.name] for m in markers] == ["planned", "planned"]
-    assert "target BACK refused" in " ".join(stdout.split()) and "--skip-refused" in stdout
+    # the refusal said once, in plan.json and on the console, with how `ugrt move` takes such a plan
+    warnings = [w for w in read_plan(out).warnings if "BACK" in w]
+    assert len(warnings) == 1 and warnings[0].startswith("target BACK refused")
+    said = " ".join(stdout.split())
+    assert said.count("target BACK refused") == 1 and "--skip-refused" in said
 
 
 def test_the_plan_scene_keeps_the_couch_the_registration_cut(world: World, tmp_path, monkeypatch, capsys):
