@@ -38,9 +38,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..calib import keys as K
-from ..robot.transforms import inv_T
+from ..robot.errors import DegenerateError
+from ..robot.transforms import inv_T, make_T
 from .joint import (DepthPrior, DepthRays, JointConfig, ViewPoints, _sample_view, match_views, patch_widening,
-                    residual_sigma, surface_factor, surface_residual, treatment_graph)
+                    residual_sigma, surface_factor, surface_residual, treatment_graph, view_flange_cov)
 
 
 @dataclass
@@ -88,12 +89,11 @@ def held_covariance(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: 
     # saw, the depth correction (a reading that places nothing seen carries no error into T_base_ct)
     priors = treatment_graph(T_flange_cam, cov_T_flange_cam, cfg)
     priors.insert_pose(K.T_BASE_CT, T_base_ct)
-    iso = np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
     readings = sorted({carried_by[vi][0] for vi in seen})
     for a in readings:
-        cov_f = views[a].flange_cov6 if views[a].flange_cov6 is not None else iso
         priors.insert_pose(K.T_BASE_FLANGE_VIEW(a), views[a].T_base_flange)
-        priors.add_pose_prior(K.T_BASE_FLANGE_VIEW(a), views[a].T_base_flange, cov_f * flange_sigma_scale ** 2)
+        priors.add_pose_prior(K.T_BASE_FLANGE_VIEW(a), views[a].T_base_flange,
+                              view_flange_cov(views[a], cfg, flange_sigma_scale))
     if use_depth:
         priors.values.insert(K.DEPTH, depth_prior.scale_offset.copy())
         priors.add_factor(depth_prior.factor())
@@ -102,7 +102,11 @@ def held_covariance(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: 
     H = _hessian(surface, priors.values, [K.T_BASE_CT] + held)
     P_inv = _hessian(priors.graph, priors.values, held)
     H_TT, H_TN = H[:6, :6], H[:6, 6:]
-    cov_surface = np.linalg.inv(H_TT)
+    try:
+        cov_surface = np.linalg.inv(H_TT)
+    except np.linalg.LinAlgError:
+        raise DegenerateError("the scanned skin does not pin T_base_ct (a flat or cylindrical patch alone): "
+                              "scan more of the body") from None
     A = cov_surface @ H_TN
     cov = cov_surface + A @ np.linalg.solve(P_inv, A.T)
     carried = [vi for vi in seen if carried_by[vi][0] != vi]
@@ -110,7 +114,7 @@ def held_covariance(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: 
         s2 = (sigma * widen) ** 2
         # each carried view's camera frame moved to its points' centroid: where the stitching put
         # it, and where its own reading would have
-        c = {vi: _shift(own[vi].mean(axis=0)) for vi in carried}
+        c = {vi: make_T(np.eye(3), own[vi].mean(axis=0)) for vi in carried}
         at = {vi: G[vi] @ T_flange_cam @ carried_by[vi][1] @ c[vi] for vi in carried}
         off = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(inv_T(views[vi].T_base_flange @ T_flange_cam @ c[vi]) @ at[vi]))
                         for vi in carried])
@@ -137,8 +141,3 @@ def _hessian(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, keys: list
         raise ValueError(f"information over {len(keys)} keys has shape {H.shape}, expected {dims}")
     return H
 
-
-def _shift(c: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = c
-    return T

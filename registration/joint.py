@@ -298,6 +298,14 @@ def match_views(points_cam: list[np.ndarray], X: np.ndarray, Y: np.ndarray, G: l
     return matches, np.concatenate(res)
 
 
+def view_flange_cov(view: ViewPoints, cfg: JointConfig, flange_sigma_scale: float = 1.0) -> np.ndarray:
+    """A view's reported flange pose prior: its joints' noise through the Jacobian where known, else
+    the arm's repeatability; scaled by the variance component the calibration measured."""
+    if view.flange_cov6 is not None:
+        return view.flange_cov6 * flange_sigma_scale ** 2
+    return np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3) * flange_sigma_scale ** 2
+
+
 def residual_sigma(res: np.ndarray, cfg: JointConfig) -> float:
     """The surface noise the residuals show (their MAD), never below the CT skin's own accuracy."""
     return max(1.4826 * float(np.median(np.abs(res - np.median(res)))), cfg.sigma_floor_m)
@@ -351,13 +359,12 @@ def solve_joint(views: list[ViewPoints], ct_points: np.ndarray, ct_normals: np.n
     G = [np.asarray(v.T_base_flange, float) for v in views]   # the views' flange poses (refined or not)
     view_priors: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     if cfg.refine_flange:
-        iso = np.diag([cfg.flange_sigma_rad ** 2] * 3 + [cfg.flange_sigma_m ** 2] * 3)
         for vi, v in enumerate(views):
             k = K.T_BASE_FLANGE_VIEW(vi)
             if cg.values.exists(k):
                 cg.values.update(k, gtsam.Pose3(G[vi]))
             else:
-                cov_f = (v.flange_cov6 if v.flange_cov6 is not None else iso) * flange_sigma_scale ** 2
+                cov_f = view_flange_cov(v, cfg, flange_sigma_scale)
                 cg.insert_pose(k, G[vi])
                 cg.add_pose_prior(k, G[vi], cov_f)
                 view_priors[vi] = (G[vi], cov_f)
