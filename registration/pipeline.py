@@ -318,16 +318,18 @@ def _kept(c: Cloud, T_base_cam: np.ndarray, plane: np.ndarray | None, lo, hi, ma
 
 
 def couch_points(clouds: list[Cloud], T_base_cam: list[np.ndarray], plane: np.ndarray | None, lo, hi,
-                 margin: float, voxel_m: float = COUCH_VOXEL_M) -> np.ndarray:
+                 margin: float, voxel_m: float = COUCH_VOXEL_M, stride: int = 4) -> np.ndarray:
     """What the couch cut took from the views (the couch top and what lies below it, inside the
     workspace box), in the base frame: no part of the registration, but an obstacle the arm must
-    clear, so the planning scene keeps it."""
+    clear, so the planning scene keeps it. Every `stride`-th point: the views sample the couch far
+    more densely than its voxels."""
     if plane is None:
         return np.zeros((0, 3))
     pts = []
     for c, T in zip(clouds, T_base_cam):
-        p = c.points @ T[:3, :3].T + T[:3, 3]
-        pts.append(p[~_kept(Cloud(p), np.eye(4), plane, None, None, margin) & _kept(Cloud(p), np.eye(4), None, lo, hi, 0.0)])
+        p = c.points[::stride] @ T[:3, :3].T + T[:3, 3]
+        below = p @ plane[:3] + plane[3] <= margin
+        pts.append(p[below & _kept(Cloud(p), np.eye(4), None, lo, hi, 0.0)])
     pts = np.vstack(pts) if pts else np.zeros((0, 3))
     return voxel_down(Cloud(pts), voxel_m).points if len(pts) else pts
 
