@@ -124,6 +124,10 @@ def _kind(value) -> str:
 
 
 FCSV_SYSTEMS = {"0": "RAS", "1": "LPS", "RAS": "RAS", "LPS": "LPS"}   # Slicer's codes; 2 is IJK (voxel indices)
+FCSV_COLUMNS = ["id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID"]
+# Slicer 5 writes each point's position status after the named columns, unnamed in `# columns`:
+# 0 undefined, 1 preview, 2 defined, 3 missing (a point the planner skipped)
+FCSV_STATUS = {"0": "undefined", "1": "preview", "2": "defined", "3": "missing"}
 
 
 def _read_fcsv(path: Path) -> list[Markup]:
@@ -145,8 +149,15 @@ def _read_fcsv(path: Path) -> list[Markup]:
         if not line.strip():
             continue
         cells = next(csv.reader([line]))   # Slicer quotes labels and descriptions holding commas
-        cols = columns or ["id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID"]
+        cols = columns or FCSV_COLUMNS
         row = dict(zip(cols, cells))
+        if cols == FCSV_COLUMNS and len(cells) > len(cols):
+            status = cells[len(cols)].strip()
+            if status not in FCSV_STATUS:
+                raise FormatError(path, f"line {n}: field {len(cols) + 1} (position status)",
+                                  f"expected 0 (undefined), 1 (preview), 2 (defined) or 3 (missing), got {status!r}")
+            if FCSV_STATUS[status] != "defined":
+                continue
         try:
             p = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
         except (KeyError, ValueError):

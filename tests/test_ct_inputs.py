@@ -273,6 +273,8 @@ def test_mrk_json_control_point_without_a_label_gets_slicers_default_name(tmp_pa
     ("1,nan,20,50,0,0,0,1,1,1,0,top,,\n", r"field 'line 2': x, y, z contain NaN"),
     ("1,60,20,50,0,0,0,1,1,1,0,top,,\n2,61,20,50,0,0,0,1,1,1,0,top,,\n",
      r"field 'line 3 label': target name 'top' is used twice"),
+    ("1,60,20,50,0,0,0,1,1,1,0,top,,,7,0\n", r"field 'line 2: field 15 \(position status\)': expected 0 \(undefined\)"),
+    ("1,60,20,50,0,0,0,1,1,1,0,top,,,3,0\n", r"no control points"),   # Slicer's "missing": skipped
 ])
 def test_bad_fcsv_rows_are_refused(tmp_path, rows, message):
     p = tmp_path / "t.fcsv"

@@ -6,10 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from slicer_mrml import SlicerScene
 from test_registration_world import A_M, B_M, make_ct
 
 from ugrt.datasets.markups import Markup, write_mrk_json
-from ugrt.registration.ct_io import Volume, write_volume
+from ugrt.registration.ct_io import Volume, read_volume, write_volume
 from ugrt.registration.ct_surface import extract_ct_model, tumour_stats
 
 
@@ -121,6 +122,18 @@ def test_surface_plys_say_frame_and_units_and_slicers_is_in_mm(ct_files, tmp_pat
     first = ply.read_bytes()
     write_ct_model(tmp_path, m)
     assert ply.read_bytes() == first                  # deterministic bytes
+
+    # 3D Slicer itself (its scene is RAS): the mesh where Slicer's model reader puts it, in the frame
+    # Slicer's volume reader puts the CT in; both are ugrt's CT frame, so the mesh lies on the CT
+    sl = SlicerScene()
+    mm_ras = 1000.0 * m.vertices_ct * [-1.0, -1.0, 1.0]
+    np.testing.assert_allclose(sl.model_points_ras(mm), mm_ras, rtol=0,
+                               atol=np.finfo(np.float32).eps * np.abs(mm_ras).max())   # Slicer keeps floats
+    hu, ras_to_ijk = sl.volume(ct_files / "ct.nrrd")
+    ct = read_volume(ct_files / "ct.nrrd")
+    np.testing.assert_array_equal(hu, ct.array)
+    np.testing.assert_allclose(np.linalg.inv(ras_to_ijk), np.diag([-1.0, -1.0, 1.0, 1.0]) @ np.diag([1e3] * 3 + [1])
+                               @ ct.index_to_ct, rtol=0, atol=1e-9)
 
 
 def _fat_sphere_ct(radius_m: float, spacing=(0.001, 0.001, 0.0025), hu_in: float = -90.0) -> Volume:

@@ -1,5 +1,6 @@
 """`ugrt localize --slicer DIR`: the files 3D Slicer opens on the planning CT, read back with
-independent readers (the PLY and VTK headers parsed here, json, SimpleITK).
+independent readers (the PLY and VTK headers parsed here, json, SimpleITK), then loaded by 3D
+Slicer's own MRML storage nodes (slicer-core) into a scene beside the planning CT, as a user would.
 
 One small phantom (two views, no calibration stations: the calibration is built from the truth,
 which only a test may read) goes through the real `ugrt localize --slicer`; every check reads
@@ -18,6 +19,7 @@ import pytest
 from scipy.stats import chi2
 
 from cli_runner import run_ugrt
+from slicer_mrml import SlicerScene, on_skin, vtk_points
 from ugrt.calib.result import Calibration, write_calibration
 from ugrt.datasets.io import FormatError
 from ugrt.datasets.phantom import PhantomConfig, make_phantom
@@ -54,7 +56,8 @@ def run(tmp_path_factory):
     assert (e.value.code or 0) == 0
     plan = json.loads((root / "plan.json").read_text())
     return {"dir": root / "slicer", "plan": plan, "T_base_ct": np.array(plan["T_base_ct"]),
-            "scene_base_m": _read_ply(root / "plan_scene.ply")["vertex"][:, :3], "truth": truth}
+            "scene_base_m": _read_ply(root / "plan_scene.ply")["vertex"][:, :3], "truth": truth,
+            "session": ph.session_dir}
 
 
 # ---- independent readers ------------------------------------------------------------------
@@ -90,7 +93,7 @@ def _read_ply(path: Path) -> dict:
     return out
 
 
-def _read_vtk_points(path: Path) -> tuple[str, np.ndarray, np.ndarray]:
+def _readvtk_points(path: Path) -> tuple[str, np.ndarray, np.ndarray]:
     """A legacy binary VTK polydata file of points and vertex cells: (header line, points, cells)."""
     data = path.read_bytes()
     at = 0
@@ -140,7 +143,7 @@ def _plan_points(plan: dict) -> list[dict]:
 # ---- the files ----------------------------------------------------------------------------
 
 def test_scan_is_the_plans_scene_mapped_into_the_ct_in_millimetres(run):
-    header, pts, cells = _read_vtk_points(run["dir"] / sx.SCAN_FILE)
+    header, pts, cells = _readvtk_points(run["dir"] / sx.SCAN_FILE)
     # Slicer takes the first SPACE= it finds (RAS before LPS): only LPS may be there
     assert "SPACE=LPS" in header and "SPACE=RAS" not in header and "millimetres" in header
     expected = _to_ct_mm(run["T_base_ct"], run["scene_base_m"])
@@ -230,7 +233,7 @@ def test_transform_file_is_the_resampling_transform_slicer_inverts(run):
     M[:3, 3] = np.array(aff.GetTranslation()) + np.array(aff.GetCenter()) - M[:3, :3] @ np.array(aff.GetCenter())
     to_parent_ras = np.linalg.inv(LPS_RAS @ M @ LPS_RAS)
     scene_ras = (LPS_RAS @ np.c_[run["scene_base_m"] * 1000.0, np.ones(len(run["scene_base_m"]))].T)
-    _, scan_ct_mm, _ = _read_vtk_points(run["dir"] / sx.SCAN_FILE)
+    _, scan_ct_mm, _ = _readvtk_points(run["dir"] / sx.SCAN_FILE)
     np.testing.assert_allclose((LPS_RAS @ to_parent_ras @ scene_ras).T[:, :3], scan_ct_mm, rtol=0, atol=1e-6)
 
 
@@ -243,6 +246,77 @@ def test_readme_and_marker_name_every_file(run):
     assert "millimetres" in readme and "LPS" in readme and "Add Data" in readme
     assert json.loads((run["dir"] / sx.MARKER).read_text())["files"] == list(sx.FILES)
 
+
+# ---- loaded by 3D Slicer itself (slicer-core's MRML storage nodes, RAS scene) --------------
+
+def _ras(p_lps: np.ndarray) -> np.ndarray:
+    return np.asarray(p_lps, float) @ LPS_RAS[:3, :3]
+
+
+def test_slicer_draws_the_scan_on_the_skin_of_the_planning_ct(run):
+    sl = SlicerScene()
+    scan_ras = sl.model_points_ras(run["dir"] / sx.SCAN_FILE)
+    np.testing.assert_allclose(scan_ras, _ras(_to_ct_mm(run["T_base_ct"], run["scene_base_m"])), rtol=0, atol=1e-6)
+    # The CT as Slicer loads it (its own NIfTI reading and RAS geometry, not ugrt's): the scan lies
+    # on its skin. A scan read with its axes flipped (RAS for LPS) or 5 mm off does not.
+    hu, ras_to_ijk = sl.volume(run["session"] / "ct" / "ct.nii.gz")
+    n_inside, share = on_skin(hu, ras_to_ijk, scan_ras, every=5)
+    assert n_inside > 0.5 * len(scan_ras) and share > 0.97, (n_inside, share)
+    assert on_skin(hu, ras_to_ijk, _ras(scan_ras), every=5)[1] < 0.2
+    assert on_skin(hu, ras_to_ijk, scan_ras + [0.0, 5.0, 0.0], every=5)[1] < 0.5
+
+
+def test_slicer_puts_the_markups_on_the_planners_own_ct_targets(run):
+    sl = SlicerScene()
+    got = sl.markups(run["dir"] / sx.TARGETS_FILE)
+    want = _plan_points(run["plan"])
+    assert [g[0] for g in got] == [p["name"] for p in want]
+    for (label, p_ras, description), p in zip(got, want):
+        np.testing.assert_allclose(p_ras, _ras(_to_ct_mm(run["T_base_ct"], p["base_m"])[0]), rtol=0, atol=1e-6)
+        assert description.endswith(f"status {p['status']}"), label
+    # The planner's markups (the session's ct/targets.mrk.json), loaded by Slicer the same way: a
+    # planned target shows exactly on the point that was marked.
+    marked = {label: p for label, p, _ in sl.markups(run["session"] / "ct" / "targets.mrk.json")}
+    assert set(marked) <= {g[0] for g in got}
+    planned = [(label, p) for (label, p, _), w in zip(got, want) if w["status"] == "planned" and label in marked]
+    assert planned
+    for label, p_ras in planned:
+        np.testing.assert_allclose(p_ras, marked[label], rtol=0, atol=1e-6, err_msg=label)
+
+
+def test_slicer_shows_each_95_percent_ellipsoid_around_its_markup(run):
+    sl = SlicerScene()
+    V = sl.model_points_ras(run["dir"] / sx.ELLIPSOIDS_FILE)
+    marks = sl.markups(run["dir"] / sx.TARGETS_FILE)
+    want = _plan_points(run["plan"])
+    n = len(V) // len(want)
+    assert n * len(want) == len(V)
+    R = run["T_base_ct"][:3, :3]
+    flip = LPS_RAS[:3, :3]
+    for k, ((label, centre_ras, _), p) in enumerate(zip(marks, want)):
+        C_ras = flip @ (R.T @ np.array(p["cov_m2"]) @ R * 1e6) @ flip
+        d = V[k * n:(k + 1) * n] - centre_ras
+        m2 = np.einsum("ij,jk,ik->i", d, np.linalg.inv(C_ras), d)
+        # Slicer keeps the PLY's doubles as floats: each coordinate rounded by up to half a float32
+        # ulp of the largest, which moves the point's Mahalanobis radius by at most this much
+        worst = np.sqrt(3) * np.finfo(np.float32).eps / 2 * np.abs(V).max()
+        bound = 2 * worst / (np.sqrt(CHI2_3_95) * np.sqrt(np.linalg.eigvalsh(C_ras).min()))
+        np.testing.assert_allclose(m2, CHI2_3_95, rtol=2 * bound, err_msg=label)
+
+
+def test_slicer_moves_a_base_frame_model_onto_the_scan_under_the_transform(run, tmp_path):
+    sl = SlicerScene()
+    tx = sl.load(sl.sc.vtkMRMLLinearTransformNode(), sl.sc.vtkMRMLTransformStorageNode(),
+                 run["dir"] / sx.TRANSFORM_FILE)
+    # What the README tells a user: a base-frame model in millimetres, axes read as LPS, put under
+    # the transform and hardened, lands where the export's scan lies in the CT.
+    base = tmp_path / "scene_base_mm.vtk"
+    base.write_bytes(sx.vtk_points_bytes(run["scene_base_m"] * 1000.0, "SPACE=LPS base frame, millimetres"))
+    model = sl.load(sl.sc.vtkMRMLModelNode(), sl.sc.vtkMRMLModelStorageNode(), base)
+    model.SetAndObserveTransformNodeID(tx.GetID())
+    model.HardenTransform()
+    np.testing.assert_allclose(vtk_points(model.GetPolyData()), sl.model_points_ras(run["dir"] / sx.SCAN_FILE),
+                               rtol=0, atol=1e-6)
 
 # ---- the folder: refusals, replacement, nothing partial -----------------------------------
 
@@ -281,12 +355,12 @@ def test_replaces_its_own_export_but_not_one_holding_a_users_files(tmp_path):
     sx.write_slicer_export(d, _plan(), SCAN)
     first = (d / sx.SCAN_FILE).read_bytes()
     sx.write_slicer_export(d, _plan(), SCAN[:2])   # a previous export: replaced whole
-    assert (d / sx.SCAN_FILE).read_bytes() != first and len(_read_vtk_points(d / sx.SCAN_FILE)[1]) == 2
+    assert (d / sx.SCAN_FILE).read_bytes() != first and len(_readvtk_points(d / sx.SCAN_FILE)[1]) == 2
     assert _leftovers(tmp_path) == []
     (d / "scene.mrml").write_text("a Slicer scene saved here")
     with pytest.raises(FormatError, match=r"holds files ugrt did not write \(scene.mrml\)"):
         sx.write_slicer_export(d, _plan(), SCAN)
-    assert (d / "scene.mrml").is_file() and len(_read_vtk_points(d / sx.SCAN_FILE)[1]) == 2
+    assert (d / "scene.mrml").is_file() and len(_readvtk_points(d / sx.SCAN_FILE)[1]) == 2
 
 
 def test_a_failure_leaves_no_partial_folder_and_the_previous_export_whole(tmp_path, monkeypatch):
