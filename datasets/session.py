@@ -210,11 +210,13 @@ class ScanView:
     joints_rad: np.ndarray | None
     T_base_flange: np.ndarray
     frames: list[ScanFrame]
+    partial: bool = False   # its burst was cut short by an interrupted capture (localize/capture.py)
 
     def to_json(self) -> dict:
         return {"id": self.id, "joints_rad": None if self.joints_rad is None else list(map(float, self.joints_rad)),
                 "T_base_flange": self.T_base_flange.tolist(),
-                "frames": [{"color": f.color, "depth": f.depth, "t": f.t} for f in self.frames]}
+                "frames": [{"color": f.color, "depth": f.depth, "t": f.t} for f in self.frames],
+                **({"partial": True} if self.partial else {})}
 
 
 @dataclass
@@ -424,7 +426,7 @@ def read_session(root: Path | str) -> Session:
                 d = _image_path(get(f, "depth", vp, pre), root, vp, pre + "depth")
                 frames.append(ScanFrame(c, d, as_float(f.get("t", 0.0), vp, pre + "t",
                                                         hint=" (seconds)")))
-            s.views.append(ScanView(vid, q, T, frames))
+            s.views.append(ScanView(vid, q, T, frames, _as_bool(r.get("partial", False), vp, f"views[{vid}].partial")))
 
     s.ct = find_ct(root / "ct")
     if (s.stations or s.views) and s.intrinsics is None:

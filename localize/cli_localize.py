@@ -106,6 +106,13 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         raise IsADirectoryError(21, "is a directory (-o names the plan file to write)", str(output))
     cal = read_calibration(calibration)
     s = read_session(session)
+    robot = s.info.robot   # the IK plans with this arm's kinematics, never another's
+    if not no_ik:
+        from ..robot.kinematics import MODELS
+        if robot not in MODELS:
+            from ..datasets.io import FormatError
+            raise FormatError(s.root / "session.json", "robot", f"ugrt has kinematics for {', '.join(sorted(MODELS))}, "
+                                                                  f"not {robot!r}: localise with --no-ik")
     if targets is not None:
         from ..datasets.markups import read_markups
         read_markups(targets)   # a missing or malformed file fails first
@@ -135,11 +142,12 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
             loc = localize_session(s, cal, cfg, targets_path=targets, progress=stage)
             stage("IK plan")
             if no_ik:
-                plan = localization_to_plan(loc, cfg.T_flange_probe)
+                plan = localization_to_plan(loc, cfg.T_flange_probe, robot)
             else:
                 # the planner lists each refusal in plan.warnings; print_plan_warnings adds the hint
                 plan = plan_localization(loc, cfg.T_flange_probe, gates,
-                                         PlannerConfig(on_failure="mark", collision_file=collision), room=room_obstacles)
+                                         PlannerConfig(on_failure="mark", collision_file=collision), robot=robot,
+                                         room=room_obstacles)
         plan.timing_s["total"] = time.perf_counter() - t0
     finally:
         # waits at most for the view in hand: a helper left behind would outlive the command

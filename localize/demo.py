@@ -79,7 +79,7 @@ def run_demo(out_dir: Path, seed: int = 0, noise: str = "d435i", stage: Say = la
     # The demo plans every reachable target and names the others (plan.warnings), rather than
     # stopping the whole run at the first out-of-reach target; the uncertainty gates stay hard.
     gates = SafetyGates(allow_refused_targets=True)
-    plan = plan_localization(loc, lc.T_flange_probe, gates, PlannerConfig(on_failure="mark"))
+    plan = plan_localization(loc, lc.T_flange_probe, gates, PlannerConfig(on_failure="mark"), robot=session.info.robot)
     write_plan_with_scene(out_dir / "plan.json", plan, loc.registration.scene_points_base())
     write_slicer_export(out_dir / "slicer", plan, loc.registration.scene_points_base())   # open with the CT in 3D Slicer
     refused = [t.name for t in plan.targets if not t.planned]

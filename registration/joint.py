@@ -85,7 +85,8 @@ class JointConfig:
 @dataclass
 class DepthModel:
     """How a view's points were made from its depth pixels: z_true = scale z + offset_m on the pixel
-    grid, then `T_cam_grid` (identity unless depth is aligned to another stream's grid)."""
+    grid, then `T_cam_grid` into `cam` (identity for depth aligned to the colour grid; T_color_depth
+    for depth on the depth camera's own grid)."""
     scale: float
     offset_m: float
     T_cam_grid: np.ndarray = field(default_factory=lambda: np.eye(4))

@@ -166,8 +166,11 @@ class _Timer:
 
 
 def _T_cam_grid(intr_all: CameraIntrinsics) -> np.ndarray:
-    """The depth camera frame from the pixel grid the depth image lives on (the colour grid when aligned)."""
-    return inv_T(intr_all.T_color_depth) if intr_all.aligned else np.eye(4)
+    """The `cam` frame (the colour camera's optical frame: the one the calibration's T_flange_cam
+    is of) from the frame of the pixel grid the depth image lives on. Aligned depth is on the colour
+    grid, so its points are in `cam` already, whatever T_color_depth says; depth on its own grid is
+    in the depth camera's frame, which T_color_depth maps into the colour camera's."""
+    return np.eye(4) if intr_all.aligned else np.asarray(intr_all.T_color_depth, float)
 
 
 def _view_files(session: Session, v) -> str:
@@ -223,17 +226,17 @@ def check_duplicate_views(session: Session) -> list[str]:
 
 def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationConfig,
                 timer: _Timer | None = None, pool: ThreadPoolExecutor | None = None) -> list[Cloud]:
-    """One back-projected cloud per scan view in the depth camera frame (not yet voxelised).
+    """One back-projected cloud per scan view in the `cam` frame (not yet voxelised).
 
     `pool` decodes and fuses the next views while this thread back-projects the current one;
     views fused ahead (`prefetch_fused_views`) are taken as they are.
     """
     if not session.views:
         raise DegenerateError(f"{session.root}: the session has no scan views (scan/views.jsonl)")
-    # Aligned depth lives on the colour grid; the `cam` frame is the depth optical frame.
+    # Aligned depth lives on the colour grid; the `cam` frame is the colour optical frame.
     intr_all = calibration_intrinsics(calibration, session)
     intr = depth_grid(intr_all)
-    T_depth_grid = _T_cam_grid(intr_all)
+    T_cam_grid = _T_cam_grid(intr_all)
     k = max(1, int(cfg.pixel_stride))  # fuse only the pixels that will be used
 
     def fused(v) -> tuple[FusedDepth, np.ndarray | None]:
@@ -270,8 +273,8 @@ def view_clouds(session: Session, calibration: Calibration, cfg: RegistrationCon
                                stride=k, sampled=True, image_size=f.image_size)
         except DegenerateError as e:
             raise _in_view(session, v, e) from None
-        if not np.allclose(T_depth_grid, np.eye(4)):
-            c = Cloud(c.points @ T_depth_grid[:3, :3].T + T_depth_grid[:3, 3], c.colors)
+        if not np.allclose(T_cam_grid, np.eye(4)):
+            c = Cloud(c.points @ T_cam_grid[:3, :3].T + T_cam_grid[:3, 3], c.colors)
         out.append(c)
     return out
 
@@ -359,6 +362,11 @@ def register_session(session: Session, calibration: Calibration, config: Registr
     intrinsics = calibration_intrinsics(calibration, session)   # refused before any work, not after the CT surface
     up = np.asarray(cfg.up_base, float)
     warnings: list[str] = check_duplicate_views(session)
+    partial = [v.id for v in session.views if v.partial]
+    if partial:
+        warnings.append(f"scan views {partial} were cut short when the capture was interrupted (\"partial\" in "
+                        f"{session.root / 'scan' / 'views.jsonl'}): registered with the frames they hold; "
+                        "`ugrt scan capture` with the same plan captures them again")
     if calibration.cov_T_flange_cam is None and graph is None and cfg.use_joint:
         sr, st = cfg.joint.default_cov_T_flange_cam
         warnings.append(f"{calibration.source} has no cov_T_flange_cam: the joint solve assumes a hand-eye "

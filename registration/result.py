@@ -14,6 +14,7 @@ from ..datasets.session import now_iso
 
 REGISTRATION_SCHEMA = "ugrt.registration/1"
 COV_FRAME = cov_frame("T_base_ct", "ct")   # the joint graph's marginal of T_base_ct
+HAND_EYE_COV_FRAME = cov_frame("T_flange_cam", "cam")   # and of the hand-eye it refined
 
 
 @dataclass
@@ -36,6 +37,7 @@ class RegistrationRecord:
         d = {"schema": REGISTRATION_SCHEMA, "T_base_ct": self.T_base_ct, "cov_T_base_ct": self.cov_T_base_ct,
              "cov_frame": COV_FRAME,
              "T_flange_cam": self.T_flange_cam, "cov_T_flange_cam": self.cov_T_flange_cam,
+             **({"cov_T_flange_cam_frame": HAND_EYE_COV_FRAME} if self.cov_T_flange_cam is not None else {}),
              "fitness": self.fitness, "rmse_m": self.rmse_m, "overlap": self.overlap, "converged": self.converged,
              "failure": self.failure, "timing_s": self.timing_s, "warnings": self.warnings,
              "created": self.created, "ugrt_version": _version()}
@@ -54,10 +56,12 @@ def read_registration(path: Path | str) -> RegistrationRecord:
         raise FormatError(path, "schema", f"expected {REGISTRATION_SCHEMA!r}, got {d.get('schema')!r}")
     cov = _cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct")
     check_cov_frame(d, path, COV_FRAME)
+    check_cov_frame(d, path, HAND_EYE_COV_FRAME, "cov_T_flange_cam_frame")
     timing = d.get("timing_s", {}) or {}
     if not isinstance(timing, dict):
         raise FormatError(path, "timing_s", "expected an object of stage -> seconds")
-    known = {"schema", "T_base_ct", "cov_T_base_ct", "cov_frame", "T_flange_cam", "cov_T_flange_cam", "fitness",
+    known = {"schema", "T_base_ct", "cov_T_base_ct", "cov_frame", "T_flange_cam", "cov_T_flange_cam",
+             "cov_T_flange_cam_frame", "fitness",
              "rmse_m", "overlap", "converged", "failure", "timing_s", "warnings", "created", "ugrt_version"}
     conv = get(d, "converged", path)
     if not isinstance(conv, bool):

@@ -1,4 +1,5 @@
-"""Depth + colour frames to coloured point clouds in the depth optical frame, and burst fusion.
+"""Depth + colour frames to coloured point clouds in the frame of the camera whose pixel grid the depth
+is on (the colour camera when aligned), and burst fusion.
 
 A burst is 10-15 frames taken at one arm station. The paper keeps the "best" one; fusing all of
 them per pixel lowers the temporal noise by ~sqrt(n) (median: ~sqrt(n / 1.57)) and fills

@@ -2,7 +2,7 @@
 
 `ugrt localize` writes the targets (position, covariance, normal); `ugrt plan` fills each
 target's probe pose, approach pose, joints and clearance; `ugrt move` executes it. Fields
-beyond DESIGN.md's contract (status, message, transit, region, start joints, speeds) are
+beyond DESIGN.md's contract (status, message, transits, clearances, region, start joints) are
 additions; unknown fields of a file are kept and written back (`extra`). The additions ugrt
 itself reads are typed fields, written under the same keys, and only when set.
 """

@@ -289,7 +289,8 @@ def test_cli_scan_and_calib_capture(source, scan_recording, calib_recording, sim
                          "--recording", scan_recording, "--frames", "3", "--speed", "1.0")
     assert code == 2 and "recording ended after 8 frames" in err and "Traceback" not in err
     short = read_session(tmp_path / "short")
-    assert [len(v.frames) for v in short.views] == [3, 3, 2]   # the last one marked partial
+    assert [len(v.frames) for v in short.views] == [3, 3, 2]
+    assert [v.partial for v in short.views] == [False, False, True]   # the session says which burst was cut short
     code, _, err = _ugrt(monkeypatch, capsys, "scan", "capture", tmp_path / "s2", "--robot", "realman://127.0.0.1:1",
                          "--recording", scan_recording)
     assert code == 2 and "could not connect" in err

@@ -148,6 +148,26 @@ def test_plan_json_says_the_frame_of_cov_T_base_ct(tmp_path):
         read_plan(tmp_path / "other.json")
 
 
+def test_registration_json_says_the_frame_of_both_covariances(tmp_path):
+    from ugrt.registration.result import RegistrationRecord, read_registration, write_registration
+
+    rec = RegistrationRecord(np.eye(4), np.eye(6) * 1e-8, np.eye(4), 0.99, 3e-4, 0.8, True, {},
+                             cov_T_flange_cam=np.eye(6) * 1e-9)
+    path = write_registration(tmp_path / "registration.json", rec)
+    d = json.loads(path.read_text())
+    assert d["cov_frame"] == BODY_CT
+    # the refined hand-eye's, as calibration.json words it for T_flange_cam
+    assert d["cov_T_flange_cam_frame"] == "tangent [rot, trans] of T_flange_cam, body (cam) frame"
+    assert "cov_T_flange_cam_frame" not in read_registration(path).extra
+    d["cov_T_flange_cam_frame"] = "tangent [rot, trans] of T_flange_cam, space (flange) frame"
+    (tmp_path / "other.json").write_text(json.dumps(d))
+    with pytest.raises(FormatError, match=r"other.json: field 'cov_T_flange_cam_frame'"):
+        read_registration(tmp_path / "other.json")
+    no_cov = write_registration(tmp_path / "none.json", RegistrationRecord(np.eye(4), np.eye(6) * 1e-8, np.eye(4),
+                                                                          0.99, 3e-4, 0.8, True, {}))
+    assert "cov_T_flange_cam_frame" not in json.loads(no_cov.read_text())   # no covariance, no frame
+
+
 def test_plan_json_says_the_frame_of_the_3x3_covariances(tmp_path):
     """tumor.cov_m2 and targets[].cov_m2 are position covariances along the base axes, and say so."""
     path = write_plan(tmp_path / "plan.json", two_marker_plan())

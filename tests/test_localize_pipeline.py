@@ -333,3 +333,76 @@ def test_the_depth_correction_is_an_unknown_of_the_joint_solve(world: World):
     assert abs(s - world.calibration.depth_scale) < 5 * sig.sigma_scale
     assert abs(o - world.calibration.depth_offset_m) < 5 * sig.sigma_offset_m
     assert np.array_equal(world.loc.cov_T_base_ct, reg.cov_T_base_ct)
+
+
+@pytest.fixture(scope="module")
+def edited(world: World, tmp_path_factory) -> Localization:
+    """The world's session with what other tools write that ugrt's own capture does not, same
+    images: the D435i's colour-depth extrinsics (~15 mm apart) beside aligned depth, as the
+    RealSense SDK reports them, and a last view marked partial (a capture interrupted mid-burst)."""
+    import dataclasses
+    import json
+
+    from ugrt.robot.transforms import make_T, rot_z
+    T_color_depth = make_T(rot_z(np.radians(0.3)), [0.015, 0.0001, 0.0003])
+    sdir = tmp_path_factory.mktemp("edited") / "session"
+    shutil.copytree(world.session_dir, sdir)
+    path = sdir / "camera" / "intrinsics.json"
+    doc = json.loads(path.read_text())
+    assert doc["aligned"] is True and np.allclose(doc["T_color_depth"], np.eye(4))
+    doc["T_color_depth"] = T_color_depth.tolist()
+    path.write_text(json.dumps(doc))
+    views = sdir / "scan" / "views.jsonl"
+    rows = [json.loads(ln) for ln in views.read_text().splitlines()]
+    rows[-1]["partial"] = True
+    views.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    intr = dataclasses.replace(world.calibration.intrinsics, T_color_depth=T_color_depth)
+    return localize_session(read_session(sdir), dataclasses.replace(world.calibration, intrinsics=intr),
+                            LocalizeConfig())
+
+
+def test_aligned_depth_is_in_the_colour_frame_whatever_t_color_depth_says(world: World, edited: Localization):
+    # Aligned depth is on the colour grid, so its points are in the colour camera's frame, the
+    # frame the hand-eye is of: the targets land where they do with the identity. Moving the
+    # points by the extrinsics put them ~14 mm off.
+    same = {t.name: t.base_m for t in world.loc.targets}
+    assert [t.name for t in edited.targets] == list(same)
+    for t in edited.targets:
+        assert 1e3 * np.linalg.norm(t.base_m - same[t.name]) < 0.01, t.name
+    assert edited.registration.fitness == pytest.approx(world.loc.registration.fitness, abs=1e-3)
+
+
+def test_a_view_cut_short_by_an_interrupted_capture_is_named(world: World, edited: Localization):
+    last = world.session.views[-1].id
+    said = [w for w in edited.warnings if "cut short" in w]
+    assert len(said) == 1 and f"[{last}]" in said[0] and "ugrt scan capture" in said[0], edited.warnings
+    assert not any("cut short" in w for w in world.loc.warnings)
+
+
+def test_cli_plans_only_for_the_sessions_own_arm(world: World, tmp_path, monkeypatch, capsys):
+    # An arm ugrt has no kinematics of: the IK would plan it as an RM65-6F, so localising with the
+    # IK is refused before any work; without it the plan names the session's arm, and `ugrt plan`
+    # then refuses it as well.
+    import json
+
+    import ugrt.localize.pipeline as pipeline
+
+    sdir = tmp_path / "session"
+    shutil.copytree(world.session_dir, sdir)
+    info = json.loads((sdir / "session.json").read_text())
+    assert info["robot"] == "RM65-6F"
+    info["robot"] = "UR5e"
+    (sdir / "session.json").write_text(json.dumps(info))
+    out = tmp_path / "plan.json"
+    args = ["localize", str(sdir), "--calibration", str(world.calibration_path), "-o", str(out)]
+    with monkeypatch.context() as m:
+        m.setattr(pipeline, "localize_session", lambda *a, **k: pytest.fail("the run started before the refusal"))
+        code, _, err = _ugrt(monkeypatch, capsys, *args)
+    said = " ".join(err.split())
+    assert code == 2 and str(sdir / "session.json") in said and "'robot'" in said and "--no-ik" in said, err
+    assert not out.exists()
+    code, _, err = _ugrt(monkeypatch, capsys, *args, "--no-ik")
+    assert code == 0, err
+    assert read_plan(out).robot == "UR5e"
+    code, _, err = _ugrt(monkeypatch, capsys, "plan", str(out), "--scene", str(world.phantom.truth_dir / "body_base.ply"))
+    assert code == 2 and "UR5e" in err, err
