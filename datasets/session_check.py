@@ -102,17 +102,16 @@ def check_session(root: Path | str) -> dict[str, object]:
     if empty:   # a dropped frame of a burst is survivable (fusion takes the others), but say so
         summary["empty depth images"] = f"{len(empty)}: " + ", ".join(empty[:5]) + (" ..." if len(empty) > 5 else "")
     if s.ct is not None:
-        from .phantom_ct import read_volume
+        # the pipeline's own readers: the check refuses what localisation refuses, and no more (a
+        # label map on another grid is resampled onto the CT's, an oblique CT is read as it is)
+        from ..registration.ct_io import read_labels, read_volume
 
-        arr, grid = read_volume(s.ct.volume)
-        summary["ct"] = f"{arr.shape[2]}x{arr.shape[1]}x{arr.shape[0]} @ " + \
-            "x".join(f"{v * 1000:.2f}" for v in grid.spacing_m) + " mm"
+        ct = read_volume(s.ct.volume)
+        nz, ny, nx = ct.array.shape
+        summary["ct"] = f"{nx}x{ny}x{nz} @ " + "x".join(f"{v * 1000:.2f}" for v in ct.spacing_m) + " mm"
         if s.ct.labels is not None:
-            lab, lgrid = read_volume(s.ct.labels)
-            if lab.shape != arr.shape or not np.allclose(lgrid.origin_ct_m, grid.origin_ct_m, atol=1e-6) or \
-                    not np.allclose(lgrid.spacing_m, grid.spacing_m, atol=1e-9):
-                raise FormatError(s.ct.labels, None, "label map grid differs from the CT grid")
-            summary["labels"] = ", ".join(f"{k}:{v}" for k, v in sorted((s.ct.labels_names or {}).items()))
+            lab = read_labels(s.ct.labels, s.ct.labels_names, reference=ct)
+            summary["labels"] = ", ".join(f"{k}:{v}" for k, v in sorted(lab.names.items()))
         if s.ct.targets is not None:
             summary["targets"] = len(read_markups(s.ct.targets))
     return summary

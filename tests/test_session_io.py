@@ -316,3 +316,29 @@ def test_board_needing_more_markers_than_its_dictionary_is_refused():
         BoardSpec.from_json(d, Path("board.json"))
     d["dictionary"] = "DICT_5X5_1000"
     assert BoardSpec.from_json(d, Path("board.json")).squares == (30, 30)
+
+
+def test_check_reads_the_ct_as_localisation_does(tmp_path):
+    """`ugrt phantom check` takes an oblique CT and a label map on a coarser grid, as the pipeline's
+    readers do (the label map resampled onto the CT's grid), not the phantom's axis-aligned reader."""
+    import SimpleITK as sitk
+
+    write_session_info(tmp_path, SessionInfo(created="2026-01-01T00:00:00+00:00", camera_serial="X1"))
+    (tmp_path / "ct").mkdir()
+    k, j, i = np.indices((30, 40, 50))
+    body = (abs(i - 25) < 15) & (abs(j - 20) < 12) & (abs(k - 15) < 10)
+
+    def image(arr, spacing_mm):
+        img = sitk.GetImageFromArray(arr)
+        img.SetSpacing(spacing_mm)
+        img.SetOrigin((-25.0, -20.0, -37.5))
+        img.SetDirection(rot_z(np.radians(12.0)).ravel().tolist())   # oblique: a tilted gantry's frame
+        return img
+
+    sitk.WriteImage(image(np.where(body, 40, -1000).astype(np.int16), (1.0, 1.0, 2.5)), str(tmp_path / "ct" / "ct.nii.gz"))
+    coarse = body[::2, ::2, ::2].astype(np.uint8)   # the same body on a grid of twice the spacing
+    sitk.WriteImage(image(coarse, (2.0, 2.0, 5.0)), str(tmp_path / "ct" / "labels.nii.gz"))
+    (tmp_path / "ct" / "labels.json").write_text(json.dumps({"1": "body"}))
+    summary = check_session(tmp_path)
+    assert summary["ct"] == "50x40x30 @ 1.00x1.00x2.50 mm"
+    assert summary["labels"] == "1:body"
