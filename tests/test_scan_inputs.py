@@ -227,6 +227,29 @@ def test_depth_outside_the_working_range_names_view_file_and_units(tmp_path):
     assert "depth_units_m" in msg and str(root / "session.json") in msg
 
 
+@pytest.mark.parametrize("aligned", [True, False], ids=["aligned", "depth-grid"])
+def test_view_clouds_are_in_the_colour_frame(tmp_path, aligned):
+    """`cam` is the colour camera's frame (the hand-eye's). Depth aligned to the colour grid is in it
+    already, whatever T_color_depth says; depth on the depth camera's own grid is mapped into it by
+    T_color_depth (the D435i's colour camera sits ~15 mm beside its depth camera)."""
+    from ugrt.registration.pipeline import RegistrationConfig, view_clouds
+    from ugrt.robot.transforms import make_T, rot_y
+
+    w, h, z = 848, 480, 0.4
+    T_color_depth = make_T(rot_y(np.radians(0.5)), [0.015, -0.0002, 0.0004])
+    root = _depth_session(tmp_path / "s", np.full((h, w), z, np.float32))
+    doc = json.loads((root / "camera" / "intrinsics.json").read_text())
+    doc["T_color_depth"], doc["aligned"] = T_color_depth.tolist(), aligned
+    (root / "camera" / "intrinsics.json").write_text(json.dumps(doc))
+    s = read_session(root)
+    (cloud,) = view_clouds(s, _calibration(s.intrinsics), RegistrationConfig())
+    # the plane z = 0.4 m of the camera whose pixel grid the depth is on, in the colour frame
+    T = np.eye(4) if aligned else T_color_depth
+    n, d = T[:3, 2], T[:3, 2] @ T[:3, 3] + z
+    np.testing.assert_allclose(cloud.points @ n, d, rtol=0, atol=1e-6)
+    assert len(cloud) > 1000
+
+
 # ---- 4: evaluation against another session's truth ---------------------------------------------
 
 def test_evaluation_refuses_the_truth_of_another_session(world: World, tmp_path, monkeypatch, capsys):  # noqa: F811
