@@ -49,6 +49,8 @@ def read_markups(path: Path | str) -> list[Markup]:
     path = Path(path)
     if path.suffix == ".fcsv":
         return _read_fcsv(path)
+    if path.suffix.lower() == ".dcm":
+        return _read_rtstruct_points(path)
     doc = read_json(path)
     out: list[Markup] = []
     where: list[str] = []   # each point's label field, for messages
@@ -116,6 +118,22 @@ def _unique_names(points: list[Markup], where: list[str], path: Path) -> None:
             raise FormatError(path, w, f"target name {p.name!r} is used twice (first at {first[p.name]}); "
                                        "each target needs its own name")
         first[p.name] = w
+
+
+def _read_rtstruct_points(path: Path) -> list[Markup]:
+    """A DICOM RT structure set's point ROIs (markers, else untyped points) as targets."""
+    from .rtstruct import point_targets, read_rtstruct
+
+    rt = read_rtstruct(path)
+    out = [Markup(name, p) for name, p in point_targets(rt)]
+    if not out:
+        points = [f"{r.name} ({r.interpreted_type})" for r in rt.rois if r.points]
+        found = (f"its point ROIs are {', '.join(points)}, not markers (an isocentre lies inside the body)"
+                 if points else "it holds no POINT contour")
+        raise FormatError(path, "ROIContourSequence", f"no skin target: {found}; mark the skin points as ROIs of "
+                                                      "type MARKER, or give them as 3D Slicer markups with --targets")
+    _unique_names(out, [f"ROI {m.name}" for m in out], path)
+    return out
 
 
 def _kind(value) -> str:

@@ -91,6 +91,10 @@ def body_from_ct(ct_path: Path, labels_path: Path | None, rng: np.random.Generat
 
     ct_path = Path(ct_path)
     if labels_path is not None:
+        from .rtstruct import is_rtstruct
+        if is_rtstruct(labels_path):   # no grid of its own: the phantom builds its body from a voxel label map
+            raise FormatError(labels_path, None, "an RT structure set: `--from-ct` takes a label map (NIfTI, NRRD, "
+                                                 ".seg.nrrd); localisation reads the structure set itself")
         lab, grid = read_volume(labels_path)
         mask = _largest_component(lab > 0)
         field_zyx, level = ndimage.gaussian_filter(mask.astype(np.float32), 0.5), 0.5

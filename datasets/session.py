@@ -473,6 +473,11 @@ def find_ct(ct_dir: Path) -> CTFiles | None:
     lj = ct_dir / "labels.json"
     names = read_label_names(lj) if lj.exists() else None
     targets = next((ct_dir / n for n in CT_TARGETS_NAMES if (ct_dir / n).exists()), None)
+    if labels is None or targets is None:
+        # a planning system's export: the DICOM CT with its RT structure set (body, tumour, markers)
+        rt, marks = _rtstruct_beside(ct_dir, volume)
+        labels = labels or rt
+        targets = targets or (rt if marks else None)
     return CTFiles(volume, labels, names, targets)
 
 
@@ -484,7 +489,23 @@ def targets_beside(volume: Path) -> Path | None:
     localisation looks up (the targets are part of the key)."""
     v = Path(volume)
     folder = v if v.is_dir() and v.name != "dicom" else v.parent
-    return next((folder / n for n in CT_TARGETS_NAMES if (folder / n).exists()), None)
+    found = next((folder / n for n in CT_TARGETS_NAMES if (folder / n).exists()), None)
+    if found is None:
+        rt, marks = _rtstruct_beside(folder, v)
+        return rt if marks else None
+    return found
+
+
+def _rtstruct_beside(folder: Path, volume: Path) -> tuple[Path | None, bool]:
+    """The RT structure set in the CT's folder or its DICOM series folder, and whether it marks skin
+    targets (datasets/rtstruct.py)."""
+    from .rtstruct import find_rtstruct
+
+    for f in dict.fromkeys([folder, volume if volume.is_dir() else folder]):
+        rt, marks = find_rtstruct(f)
+        if rt is not None:
+            return rt, marks
+    return None, False
 
 
 # ---- writing ---------------------------------------------------------------------------

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.io import FormatError, itk_unreadable
-from ..datasets.labels import TUMOUR_NAMES, find_label, slicer_segments  # noqa: F401  (find_label: re-exported)
+from ..datasets.labels import BODY_NAMES, TUMOUR_NAMES, find_label, slicer_segments  # noqa: F401  (find_label: re-exported)
+from ..datasets.rtstruct import contour_slices, fill_roi, is_rtstruct, read_rtstruct, series_frame_of_reference
 
 
 @dataclass
@@ -241,11 +242,14 @@ def read_volume(path: Path | str) -> Volume:
 def read_labels(path: Path | str, names: dict[int, str] | None = None, reference: Volume | None = None) -> Volume:
     """A label map (NIfTI / NRRD / MHA / Slicer .seg.nrrd) as an int32 Volume with value -> name.
 
-    With `reference`, a label map on another grid is resampled onto it (nearest neighbour).
+    With `reference`, a label map on another grid is resampled onto it (nearest neighbour). A DICOM
+    RT structure set has no grid of its own: its contours are filled onto `reference`'s.
     """
     import SimpleITK as sitk
 
     path = Path(path)
+    if is_rtstruct(path):
+        return _rtstruct_labels(path, reference)
     img = _read_image(path)
     _check_whole_numbers(img, path)
     segs = slicer_segments(img)
@@ -302,6 +306,54 @@ def read_labels(path: Path | str, names: dict[int, str] | None = None, reference
     if not (vol.array > 0).any():
         raise FormatError(path, None, "label map is empty (no voxel > 0)")
     return vol
+
+
+def _rtstruct_labels(path: Path, reference: Volume | None) -> Volume:
+    """The structure set's body (label 1) and tumour (label 2) filled onto the CT's grid; only the
+    two ugrt uses, named so that the body and tumour names find them (the ROI's own name after)."""
+    if reference is None:
+        raise FormatError(path, None, "an RT structure set has no voxel grid of its own: read it with its CT")
+    rt = read_rtstruct(path)
+    ct_frame = series_frame_of_reference(reference.path) if reference.path and reference.path.is_dir() else None
+    if ct_frame and rt.frame_of_reference_uid and ct_frame != rt.frame_of_reference_uid:
+        # a DICOM CT says which patient space it is in: contours drawn in another are another scan's
+        raise FormatError(path, "ReferencedFrameOfReferenceSequence", f"frame of reference "
+                          f"{rt.frame_of_reference_uid} is not the CT's ({ct_frame}, {reference.path}): "
+                          "this structure set was drawn on another CT")
+    body = rt.body() or _roi_named(rt, BODY_NAMES)
+    if body is None:
+        raise FormatError(path, "RTROIObservationsSequence", "no ROI of type EXTERNAL (or named "
+                          f"{', '.join(BODY_NAMES)}) with closed contours: the body outline is needed; ROIs: "
+                          + ", ".join(f"{r.name} ({r.interpreted_type or 'no type'})" for r in rt.rois))
+    tumour = rt.tumour() or _roi_named(rt, TUMOUR_NAMES)
+    shape, T = reference.array.shape, reference.index_to_ct
+    arr = np.zeros(shape, np.int32)
+    body_mask = fill_roi(body, shape, T, path)
+    if not body_mask.any():
+        raise FormatError(path, f"ROI {body.number} ({body.name})", "its contours cover no voxel of the CT")
+    arr[body_mask] = 1
+    vol = Volume(arr, reference.spacing_m.copy(), reference.origin_m.copy(), reference.direction.copy(), path,
+                 {1: f"body ({body.name})"})
+    if tumour is not None and tumour is not body:
+        ks = [k for k, _ in contour_slices(tumour, T, path)]
+        if min(ks) < 0 or max(ks) >= shape[0]:
+            raise FormatError(path, f"ROI {tumour.number} ({tumour.name})",
+                              f"the tumour's contours reach slices {min(ks)} to {max(ks)}, beyond the CT's 0 to "
+                              f"{shape[0] - 1}: the scan range cuts the tumour, so its centroid would be wrong")
+        mask = fill_roi(tumour, shape, T, path)
+        if mask.any():
+            arr[mask] = 2   # inside the body: the tumour wins where the two overlap
+            vol.names[2] = f"tumour ({tumour.name})"
+            vol.tumour_mask = mask
+            check_tumour_not_cut(vol)
+    return vol
+
+
+def _roi_named(rt, names: tuple[str, ...]):
+    """The first ROI with closed contours whose name matches (labels.py's matching), or None."""
+    closed = {r.number: r.name for r in rt.rois if r.closed}
+    n = find_label(closed, *names)
+    return next((r for r in rt.rois if r.number == n), None) if n is not None else None
 
 
 def _resample_onto(img: sitk.Image, reference: Volume) -> sitk.Image:

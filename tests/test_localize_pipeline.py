@@ -406,3 +406,46 @@ def test_cli_plans_only_for_the_sessions_own_arm(world: World, tmp_path, monkeyp
     assert read_plan(out).robot == "UR5e"
     code, _, err = _ugrt(monkeypatch, capsys, "plan", str(out), "--scene", str(world.phantom.truth_dir / "body_base.ply"))
     assert code == 2 and "UR5e" in err, err
+
+
+def test_localises_from_a_planning_systems_dicom_ct_and_rt_structure_set(world: World, tmp_path):
+    # The session's CT as a treatment planning system exports it: a DICOM CT series and an RT
+    # structure set (the body as EXTERNAL, the tumour as GTV, the skin markers as MARKER points),
+    # in place of the NIfTI, the label map and the 3D Slicer markups. Same anatomy, same answer.
+    import SimpleITK as sitk
+    from pydicom.uid import generate_uid
+    from test_rtstruct import outline, write_ct_series, write_rtstruct
+
+    from ugrt.datasets.labels import BODY_NAMES, TUMOUR_NAMES, find_label
+    from ugrt.datasets.markups import read_markups
+    from ugrt.registration.ct_io import read_labels, read_volume
+
+    sdir = tmp_path / "session"
+    shutil.copytree(world.session_dir, sdir)
+    ct_dir = sdir / "ct"
+    ct, lab = read_volume(ct_dir / "ct.nii.gz"), None
+    lab = read_labels(ct_dir / "labels.nii.gz", world.session.ct.labels_names, reference=ct)
+    marks = read_markups(ct_dir / "targets.mrk.json")
+    img = sitk.GetImageFromArray(np.rint(ct.array).astype(np.int16))
+    img.SetSpacing((ct.spacing_m * 1000).tolist())
+    img.SetOrigin((ct.origin_m * 1000).tolist())
+    img.SetDirection(ct.direction.ravel().tolist())
+    study, series, frame = generate_uid(), generate_uid(), generate_uid()
+    write_ct_series(ct_dir / "dicom", img, study, series, frame)
+    T_mm = np.diag([1000.0, 1000.0, 1000.0, 1.0]) @ ct.index_to_ct
+    body, tumour = lab.array == find_label(lab.names, *BODY_NAMES), lab.array == find_label(lab.names, *TUMOUR_NAMES)
+    rois = [("Skin", "EXTERNAL", outline(body | tumour, T_mm)), ("GTV_1", "GTV", outline(tumour, T_mm))]
+    rois += [(m.name, "MARKER", [("POINT", 1000.0 * m.lps_m[None])]) for m in marks]
+    write_rtstruct(ct_dir / "RS.plan.dcm", rois, frame, study_uid=study, ct_series_uid=series)
+    for f in ("ct.nii.gz", "labels.nii.gz", "labels.json", "targets.mrk.json"):
+        (ct_dir / f).unlink()
+
+    s = read_session(sdir)
+    assert s.ct.volume == ct_dir / "dicom" and s.ct.labels == s.ct.targets == ct_dir / "RS.plan.dcm"
+    loc = localize_session(s, world.calibration, LocalizeConfig())
+    before = {t.name: t.base_m for t in world.loc.targets}
+    assert [t.name for t in loc.targets] == list(before)
+    for t in loc.targets:   # HU rounded to whole numbers for DICOM: a few micrometres at most
+        assert 1e3 * np.linalg.norm(t.base_m - before[t.name]) < 0.02, t.name
+    assert 1e3 * np.linalg.norm(loc.tumor.base_m - world.loc.tumor.base_m) < 0.02
+    assert 1e3 * np.linalg.norm(loc.tumor.base_m - world.truth.tumor_base_m) < TUMOUR_MM
