@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from dicom_ct import image_of, write_ct_series
 
 from ugrt.datasets.io import FormatError
 from ugrt.registration.ct_io import Volume, find_label, read_labels, read_volume, write_volume
@@ -56,25 +57,9 @@ def test_nifti_is_read_as_lps_not_ras(tmp_path):
 
 
 def _write_dicom_series(folder, vol: Volume):
-    folder.mkdir(parents=True, exist_ok=True)
-    img = sitk.GetImageFromArray(vol.array.astype(np.int16))
-    img.SetSpacing((vol.spacing_m * 1000).tolist())
-    img.SetOrigin((vol.origin_m * 1000).tolist())
-    img.SetDirection(vol.direction.ravel().tolist())
-    w = sitk.ImageFileWriter()
-    w.KeepOriginalImageUIDOn()
-    D = vol.direction
     uid = "1.2.826.0.1.3680043.2.1125.1"
-    for k in range(img.GetDepth()):
-        sl = img[:, :, k]
-        for tag, val in [("0008|0060", "CT"), ("0020|000d", uid + ".1"), ("0020|000e", uid + ".2"),
-                         ("0020|0037", "\\".join(f"{x:.8f}" for x in (*D[:, 0], *D[:, 1]))),
-                         ("0020|0032", "\\".join(f"{x:.6f}" for x in img.TransformIndexToPhysicalPoint((0, 0, k)))),
-                         ("0020|0013", str(k + 1)), ("0018|0050", f"{vol.spacing_m[2] * 1000:.6f}"),
-                         ("0028|1052", "0"), ("0028|1053", "1")]:
-            sl.SetMetaData(tag, val)
-        w.SetFileName(str(folder / f"slice{k:03d}.dcm"))
-        w.Execute(sl)
+    write_ct_series(folder, image_of(vol.array, vol.spacing_m, vol.origin_m, vol.direction), uid + ".1", uid + ".2",
+                    name=lambda k: f"slice{k:03d}.dcm")
 
 
 def test_dicom_series_folder(tmp_path):

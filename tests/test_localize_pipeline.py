@@ -412,9 +412,9 @@ def test_localises_from_a_planning_systems_dicom_ct_and_rt_structure_set(world: 
     # The session's CT as a treatment planning system exports it: a DICOM CT series and an RT
     # structure set (the body as EXTERNAL, the tumour as GTV, the skin markers as MARKER points),
     # in place of the NIfTI, the label map and the 3D Slicer markups. Same anatomy, same answer.
-    import SimpleITK as sitk
     from pydicom.uid import generate_uid
-    from test_rtstruct import outline, write_ct_series, write_rtstruct
+    from dicom_ct import image_of, write_ct_series
+    from test_rtstruct import outline, write_rtstruct
 
     from ugrt.datasets.labels import BODY_NAMES, TUMOUR_NAMES, find_label
     from ugrt.datasets.markups import read_markups
@@ -423,15 +423,11 @@ def test_localises_from_a_planning_systems_dicom_ct_and_rt_structure_set(world: 
     sdir = tmp_path / "session"
     shutil.copytree(world.session_dir, sdir)
     ct_dir = sdir / "ct"
-    ct, lab = read_volume(ct_dir / "ct.nii.gz"), None
+    ct = read_volume(ct_dir / "ct.nii.gz")
     lab = read_labels(ct_dir / "labels.nii.gz", world.session.ct.labels_names, reference=ct)
     marks = read_markups(ct_dir / "targets.mrk.json")
-    img = sitk.GetImageFromArray(np.rint(ct.array).astype(np.int16))
-    img.SetSpacing((ct.spacing_m * 1000).tolist())
-    img.SetOrigin((ct.origin_m * 1000).tolist())
-    img.SetDirection(ct.direction.ravel().tolist())
     study, series, frame = generate_uid(), generate_uid(), generate_uid()
-    write_ct_series(ct_dir / "dicom", img, study, series, frame)
+    write_ct_series(ct_dir / "dicom", image_of(ct.array, ct.spacing_m, ct.origin_m, ct.direction), study, series, frame)
     T_mm = np.diag([1000.0, 1000.0, 1000.0, 1.0]) @ ct.index_to_ct
     body, tumour = lab.array == find_label(lab.names, *BODY_NAMES), lab.array == find_label(lab.names, *TUMOUR_NAMES)
     rois = [("Skin", "EXTERNAL", outline(body | tumour, T_mm)), ("GTV_1", "GTV", outline(tumour, T_mm))]

@@ -34,6 +34,7 @@ import numpy as np
 import pydicom
 import pytest
 import SimpleITK as sitk
+from dicom_ct import write_ct_series
 from matplotlib.path import Path as MplPath
 from pydicom.data import get_testdata_file
 from pydicom.dataelem import RawDataElement
@@ -54,7 +55,6 @@ from ugrt.registration.ct_io import read_labels, read_volume
 pytestmark = pytest.mark.filterwarnings("ignore:The 'pydicom.pixel_data_handlers' module:DeprecationWarning")
 
 RTSTRUCT_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.481.3"
-CT_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.2"
 CONTOUR_DATA = 0x30060050
 
 
@@ -439,27 +439,6 @@ def test_ct_slice_is_no_rtstruct():
 
 
 # ---- 5. a session's ct/ folder as a planning system exports it ---------------------------------
-
-def write_ct_series(folder: Path, img: sitk.Image, study_uid, series_uid, frame_uid):
-    """An int16 HU image as a DICOM CT series, one file per slice (SimpleITK's DICOM series
-    example): each slice its own position."""
-    folder.mkdir(parents=True, exist_ok=True)
-    direction = np.array(img.GetDirection()).reshape(3, 3)
-    w = sitk.ImageFileWriter()
-    w.KeepOriginalImageUIDOn()      # the UIDs set here, not new ones per file
-    orientation = "\\".join(f"{x:.8f}" for x in (*direction[:, 0], *direction[:, 1]))
-    for k in range(img.GetDepth()):
-        sl = img[:, :, k]
-        for tag, val in [("0008|0016", CT_SOP_CLASS), ("0008|0018", generate_uid()), ("0008|0060", "CT"),
-                         ("0020|000d", study_uid), ("0020|000e", series_uid), ("0020|0052", frame_uid),
-                         ("0020|0037", orientation),
-                         ("0020|0032", "\\".join(f"{x:.6f}" for x in img.TransformIndexToPhysicalPoint((0, 0, k)))),
-                         ("0020|0013", str(k + 1)), ("0018|0050", f"{img.GetSpacing()[2]:.6f}"),
-                         ("0028|1052", "0"), ("0028|1053", "1")]:
-            sl.SetMetaData(tag, val)
-        w.SetFileName(str(folder / f"CT.{k + 1:03d}.dcm"))
-        w.Execute(sl)
-
 
 @pytest.mark.parametrize("layout", ["ct/dicom", "ct", "ct/dicom, RS in ct"])
 def test_session_ct_folder_with_rtstruct(tmp_path, layout):
