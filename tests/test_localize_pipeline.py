@@ -441,7 +441,8 @@ def test_localises_from_a_planning_systems_dicom_ct_and_rt_structure_set(world: 
     loc = localize_session(s, world.calibration, LocalizeConfig())
     before = {t.name: t.base_m for t in world.loc.targets}
     assert [t.name for t in loc.targets] == list(before)
-    for t in loc.targets:   # HU rounded to whole numbers for DICOM: a few micrometres at most
-        assert 1e3 * np.linalg.norm(t.base_m - before[t.name]) < 0.02, t.name
-    assert 1e3 * np.linalg.norm(loc.tumor.base_m - world.loc.tumor.base_m) < 0.02
+    for t in loc.targets:   # HU rounded to whole numbers for DICOM: 0.06 um here
+        assert 1e3 * np.linalg.norm(t.base_m - before[t.name]) < 1e-3, t.name
+    # the GTV filled from its contours is the label map's tumour, voxel for voxel
+    assert 1e3 * np.linalg.norm(loc.tumor.base_m - world.loc.tumor.base_m) < 1e-6
     assert 1e3 * np.linalg.norm(loc.tumor.base_m - world.truth.tumor_base_m) < TUMOUR_MM
