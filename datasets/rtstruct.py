@@ -14,6 +14,7 @@ in one of the CT's slice planes; a contour between slices or tilted against them
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,8 +172,9 @@ def _decimals(elem) -> np.ndarray:
     if isinstance(raw, (bytes, bytearray)):
         text = bytes(raw).strip(b" \x00")
         return np.array(text.split(b"\\"), dtype=np.bytes_).astype(float) if text else np.zeros(0)
-    values = raw if isinstance(raw, (list, tuple)) or hasattr(raw, "__iter__") and not isinstance(raw, str) else [raw]
-    return np.asarray([float(v) for v in values], float)
+    if isinstance(raw, str):
+        raw = raw.split("\\")
+    return np.asarray([float(v) for v in (raw if isinstance(raw, Iterable) else [raw])], float)
 
 
 def _int(item, key: str, path: Path, where: str) -> int:
@@ -188,8 +190,10 @@ def _contour(c, path: Path, where: str) -> RTContour:
         p = _decimals(c.get_item(CONTOUR_DATA))
     except (TypeError, ValueError):
         raise FormatError(path, f"{where}.ContourData", "expected numbers (x, y, z triplets in mm)") from None
-    if p.size == 0 or p.size % 3 or not np.all(np.isfinite(p)):
-        raise FormatError(path, f"{where}.ContourData", f"expected x, y, z triplets in mm, got {p.size} finite-or-not values")
+    if p.size == 0 or p.size % 3:
+        raise FormatError(path, f"{where}.ContourData", f"expected x, y, z triplets in mm, got {p.size} values")
+    if not np.all(np.isfinite(p)):
+        raise FormatError(path, f"{where}.ContourData", "holds NaN or infinite coordinates")
     p = p.reshape(-1, 3) / 1000.0
     if geometry == "CLOSED_PLANAR" and len(p) < 3:
         raise FormatError(path, f"{where}.ContourData", f"a closed contour needs 3 points or more, got {len(p)}")

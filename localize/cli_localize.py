@@ -111,8 +111,9 @@ def localize(session: Path = typer.Argument(..., help="treatment session: scan/ 
         from ..robot.kinematics import MODELS
         if robot not in MODELS:
             from ..datasets.io import FormatError
+            named = f"not {robot!r}" if robot else "and the session names no arm"
             raise FormatError(s.root / "session.json", "robot", f"ugrt has kinematics for {', '.join(sorted(MODELS))}, "
-                                                                  f"not {robot!r}: localise with --no-ik")
+                                                                  f"{named}: localise with --no-ik")
     if targets is not None:
         from ..datasets.markups import read_markups
         read_markups(targets)   # a missing or malformed file fails first
