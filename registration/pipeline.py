@@ -120,7 +120,9 @@ class RegistrationResult:
 
     def to_record(self) -> RegistrationRecord:
         extra = {"n_body_points": int(len(self.body_cloud_base)), "cpu_s": self.cpu_s,
-                 "stitch_corrections": [C for C in self.stitch_corrections]}
+                 "stitch_corrections": [C for C in self.stitch_corrections],
+                 # whether cov_T_base_ct holds the depth calibration's error (localisation adds it when not)
+                 "cov_includes_depth": bool(self.cov_includes_depth)}
         extra["target_normals"] = [{"name": t.name, "base_m": t.base_m, "normal_base_scan": t.normal_base_scan,
                                     "normal_base_ct": t.normal_base_ct, "angle_deg": t.angle_deg}
                                    for t in self.target_normals]
