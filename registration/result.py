@@ -45,6 +45,15 @@ class RegistrationRecord:
         return d
 
 
+def _unmeasured(value) -> np.ndarray:
+    """A failed registration's covariance: NaN where the file holds null."""
+    try:
+        C = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        C = np.zeros(0)
+    return C if C.shape == (6, 6) else np.full((6, 6), np.nan)
+
+
 def write_registration(path: Path | str, rec: RegistrationRecord) -> Path:
     return atomic_write_json(path, rec.to_json())
 
@@ -54,7 +63,11 @@ def read_registration(path: Path | str) -> RegistrationRecord:
     d = read_json(path)
     if get(d, "schema", path) != REGISTRATION_SCHEMA:
         raise FormatError(path, "schema", f"expected {REGISTRATION_SCHEMA!r}, got {d.get('schema')!r}")
-    cov = _cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct")
+    conv = get(d, "converged", path)
+    if not isinstance(conv, bool):
+        raise FormatError(path, "converged", f"expected true or false, got {conv!r}")
+    # a registration that failed is written whole, with what it could not measure as null
+    cov = _cov(get(d, "cov_T_base_ct", path), path, "cov_T_base_ct") if conv else _unmeasured(d.get("cov_T_base_ct"))
     check_cov_frame(d, path, COV_FRAME)
     check_cov_frame(d, path, HAND_EYE_COV_FRAME, "cov_T_flange_cam_frame")
     timing = d.get("timing_s", {}) or {}
@@ -63,16 +76,16 @@ def read_registration(path: Path | str) -> RegistrationRecord:
     known = {"schema", "T_base_ct", "cov_T_base_ct", "cov_frame", "T_flange_cam", "cov_T_flange_cam",
              "cov_T_flange_cam_frame", "fitness",
              "rmse_m", "overlap", "converged", "failure", "timing_s", "warnings", "created", "ugrt_version"}
-    conv = get(d, "converged", path)
-    if not isinstance(conv, bool):
-        raise FormatError(path, "converged", f"expected true or false, got {conv!r}")
+    def score(key: str, hi: float | None) -> float:
+        v = get(d, key, path)
+        return float("nan") if v is None and not conv else as_float(v, path, key, lo=0.0, hi=hi)
+
     return RegistrationRecord(
         T_base_ct=as_pose(get(d, "T_base_ct", path), path, "T_base_ct"), cov_T_base_ct=cov,
         T_flange_cam=as_pose(get(d, "T_flange_cam", path), path, "T_flange_cam", 1.0),
-        fitness=as_float(get(d, "fitness", path), path, "fitness", lo=0.0, hi=1.0),
-        rmse_m=as_float(get(d, "rmse_m", path), path, "rmse_m", lo=0.0),
-        overlap=as_float(get(d, "overlap", path), path, "overlap", lo=0.0, hi=1.0),
+        fitness=score("fitness", 1.0), rmse_m=score("rmse_m", None), overlap=score("overlap", 1.0),
         converged=conv, timing_s={str(k): float(v) for k, v in timing.items()},
-        cov_T_flange_cam=_cov(d.get("cov_T_flange_cam"), path, "cov_T_flange_cam"),
+        cov_T_flange_cam=_cov(d.get("cov_T_flange_cam"), path, "cov_T_flange_cam") if conv else
+        _unmeasured(d.get("cov_T_flange_cam")),
         warnings=[str(w) for w in d.get("warnings", [])], failure=str(d.get("failure", "")),
         extra={k: v for k, v in d.items() if k not in known}, created=str(d.get("created", "")))

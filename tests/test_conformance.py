@@ -168,6 +168,23 @@ def test_registration_json_says_the_frame_of_both_covariances(tmp_path):
     assert "cov_T_flange_cam_frame" not in json.loads(no_cov.read_text())   # no covariance, no frame
 
 
+def test_a_failed_registration_is_written_whole_and_read_back(tmp_path):
+    from ugrt.registration.result import RegistrationRecord, read_registration, write_registration
+
+    failed = RegistrationRecord(np.eye(4), np.full((6, 6), np.nan), np.eye(4), 0.31, float("nan"), 0.2, False, {},
+                                cov_T_flange_cam=np.full((6, 6), np.nan), failure="fitness 0.31 < 0.5")
+    path = write_registration(tmp_path / "registration.json", failed)
+    d = json.loads(path.read_text())
+    assert d["cov_T_base_ct"][0][0] is None and d["rmse_m"] is None   # strict JSON: null, not NaN
+    back = read_registration(path)
+    assert not back.converged and back.failure == "fitness 0.31 < 0.5" and back.fitness == 0.31
+    assert np.isnan(back.rmse_m) and np.isnan(back.cov_T_base_ct).all() and np.isnan(back.cov_T_flange_cam).all()
+    d["converged"] = True   # a converged one must have measured its covariance
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(FormatError, match=r"bad.json: field 'cov_T_base_ct'"):
+        read_registration(tmp_path / "bad.json")
+
+
 def test_plan_json_says_the_frame_of_the_3x3_covariances(tmp_path):
     """tumor.cov_m2 and targets[].cov_m2 are position covariances along the base axes, and say so."""
     path = write_plan(tmp_path / "plan.json", two_marker_plan())
