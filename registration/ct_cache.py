@@ -26,9 +26,10 @@ from .ct_surface import CTModel, CTSurfaceConfig, CTTarget, extract_ct_model
 CACHE_FORMAT = 1
 ENV_DIR = "UGRT_CACHE_DIR"
 MAX_ENTRIES = 16
-# modules whose source shapes an entry (the markups reader: targets are cached too; the label names)
+# modules whose source shapes an entry (the markups reader: targets are cached too; the label names;
+# the RT structure set reader: its contours filled are the labels)
 _CODE_MODULES = ("ugrt.registration.ct_surface", "ugrt.registration.ct_io", "ugrt.registration.ct_cache",
-                 "ugrt.datasets.markups", "ugrt.datasets.labels")
+                 "ugrt.datasets.markups", "ugrt.datasets.labels", "ugrt.datasets.rtstruct")
 _ARRAYS = ("points_ct", "normals_ct", "vertices_ct", "triangles")
 _OPTIONAL = ("tumour_centroid_ct", "tumour_extent_m", "tumour_axes_ct", "tumour_std_m", "skin_above_tumour_ct",
              "tumour_centroid_cov_ct")

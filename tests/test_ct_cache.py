@@ -109,17 +109,18 @@ def test_nrrd_list_data_files_hash_the_folder(tmp_path):
     assert ct_cache_key(tmp_path / "ct.nhdr") != k0
 
 
-def test_code_digest_covers_the_markups_reader(monkeypatch):
+def test_code_digest_covers_the_markups_and_rt_structure_set_readers(monkeypatch):
     from pathlib import Path
 
     import ugrt.datasets.markups as markups
+    import ugrt.datasets.rtstruct as rtstruct
     from ugrt.registration import ct_cache
 
     read = []
     real = Path.read_bytes
     monkeypatch.setattr(Path, "read_bytes", lambda self: read.append(self.resolve()) or real(self))
     ct_cache._code_digest()
-    assert Path(markups.__file__).resolve() in read
+    assert Path(markups.__file__).resolve() in read and Path(rtstruct.__file__).resolve() in read
 
 @pytest.mark.parametrize("damage", ["truncate", "foreign"])
 def test_damaged_entry_is_rebuilt_with_a_warning(ct_dir, tmp_path, damage):
